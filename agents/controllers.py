@@ -1,0 +1,167 @@
+"""Controllers as step functions: own state + neighbours' latest messages -> a plan.
+
+The same code runs in the in-process runner and in a networked agent. A controller
+object holds only what must persist for one robot between steps (its set-up QP solver).
+
+- ``drhcc``: Problem 2 with every constraint, solved with PIQP (ALGORITHM.md section 4);
+  Algorithm 1 initialisation (first step: kappa = inf, all estimated controls zero);
+  fallback to the estimated control uhat_i when the QP is infeasible or fails.
+- ``lqr``: the same per-robot problem with no constraint, in closed form (section 6).
+- ``lloyd``: u = -k_p (p - C), scaled down to |u|_inf <= u_max (section 6).
+- ``crhcc`` is centralised: see ``agents.centralised``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.params import ControllerParams
+from agents.problem import LocalProblem, rollout, shift_and_pad
+from agents.qp import QPSolver
+from agents.region import ConvexRegion
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RobotView:
+    """What a robot knows of one robot (itself or a neighbour) at update t_k.
+
+    position p(t_k) [m], centroid C [m], plan: that robot's previous optimal plan (N,2)
+    [m/s] (None before its first plan).
+    """
+
+    id: int
+    position: FloatArray
+    centroid: FloatArray
+    plan: FloatArray | None
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """plan (N,2) [m/s]: apply plan[:m]; cost H_i* (None if the controller has none)."""
+
+    plan: FloatArray
+    fallback: bool
+    status: str
+    cost: float | None
+    timings: dict[str, float] = field(default_factory=dict)  # [s] per phase
+
+
+def saturate(u: FloatArray, u_max: float) -> FloatArray:
+    """Scale each input (rows) so |u|_inf <= u_max, keeping its direction."""
+    peak = np.max(np.abs(u), axis=-1, keepdims=True)
+    return u * np.minimum(1.0, u_max / np.maximum(peak, 1e-300))
+
+
+def build_local_problem(
+    params: ControllerParams,
+    region: ConvexRegion,
+    own: RobotView,
+    neighbours: Sequence[RobotView],
+    *,
+    constrained: bool = True,
+) -> LocalProblem:
+    """Problem 2's data for robot ``own`` (B5: estimated trajectories by shift-and-pad).
+
+    On the first step (own.plan is None) Algorithm 1 applies: every estimated control is
+    zero and the compatibility constraint is dropped (kappa = inf).
+    """
+    n, m = params.horizon, params.update_every
+    first = own.plan is None
+    if neighbours:
+        traj = np.stack([
+            rollout(nb.position, np.zeros((n, 2)) if first else shift_and_pad(nb.plan, m, n),
+                    params.dt)
+            for nb in neighbours
+        ])
+        offsets = np.stack([nb.centroid - own.centroid for nb in neighbours])
+    else:
+        traj = np.zeros((0, n, 2))
+        offsets = np.zeros((0, 2))
+    compat_lo = compat_hi = None
+    if constrained and not first and math.isfinite(params.delta):
+        own_est = rollout(own.position, shift_and_pad(own.plan, m, n), params.dt)
+        compat_lo, compat_hi = own_est - params.delta, own_est + params.delta
+    return LocalProblem(
+        p0=np.asarray(own.position, dtype=float),
+        centroid=np.asarray(own.centroid, dtype=float),
+        neighbour_traj=traj,
+        offsets=offsets,
+        xi=params.xi, eta=params.eta, sigma=params.sigma, dt=params.dt,
+        u_max=params.u_max if constrained else math.inf,
+        region=region,
+        compat_lo=compat_lo, compat_hi=compat_hi,
+        terminal_half_width=params.terminal_half_width if constrained else math.inf,
+    )
+
+
+class Controller:
+    """One robot's controller; ``step`` is B5-B7 of the paper's Table I."""
+
+    def __init__(self, params: ControllerParams, region: ConvexRegion) -> None:
+        self.params = params
+        self.region = region
+
+    def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
+        raise NotImplementedError
+
+
+class DRHCC(Controller):
+    """Distributed RHC: Problem 2 with input, region, compatibility and terminal constraints."""
+
+    def __init__(self, params: ControllerParams, region: ConvexRegion) -> None:
+        super().__init__(params, region)
+        self.solver = QPSolver(params.qp_form)
+
+    def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
+        t0 = time.perf_counter()
+        problem = build_local_problem(self.params, self.region, own, neighbours)
+        data = problem.staged() if self.params.qp_form == "sparse" else problem.condensed()
+        t1 = time.perf_counter()
+        result = self.solver.solve(data)
+        t2 = time.perf_counter()
+        timings = {"qp_build": t1 - t0, "qp_solve": t2 - t1}
+        n = self.params.horizon
+        if result.x is None:
+            # the estimated control keeps compatibility and (if the last plan did) S
+            plan = shift_and_pad(own.plan, self.params.update_every, n)
+            return StepResult(plan, True, result.status, problem.cost(plan), timings)
+        plan = result.x[: 2 * n].reshape(n, 2).copy()
+        return StepResult(plan, False, result.status, problem.cost(plan), timings)
+
+
+class LQR(Controller):
+    """The same per-robot problem, unconstrained, in closed form (a linear feedback)."""
+
+    def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
+        t0 = time.perf_counter()
+        problem = build_local_problem(self.params, self.region, own, neighbours, constrained=False)
+        plan = problem.unconstrained()
+        return StepResult(plan, False, "closed_form", problem.cost(plan),
+                          {"qp_solve": time.perf_counter() - t0})
+
+
+class Lloyd(Controller):
+    """Cortes' gradient law u = -k_p (p - C), saturated at u_max; the plan repeats it."""
+
+    def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
+        u = saturate(-self.params.lloyd_gain * (own.position - own.centroid), self.params.u_max)
+        return StepResult(np.tile(u, (self.params.horizon, 1)), False, "gradient", None)
+
+
+def make_controller(params: ControllerParams, region: ConvexRegion) -> Controller:
+    """The per-robot controller for params.kind (crhcc has none: it is centralised)."""
+    kinds: dict[str, type[Controller]] = {"drhcc": DRHCC, "lqr": LQR, "lloyd": Lloyd}
+    if params.kind not in kinds:
+        raise ValueError(
+            f"controller {params.kind!r} has no per-robot step (known: {', '.join(kinds)}); "
+            "crhcc is solved centrally by agents.centralised"
+        )
+    return kinds[params.kind](params, region)

@@ -1,0 +1,152 @@
+"""Mass, first and second moments of a density over a convex polygon.
+
+    M = int_V phi,   L = int_V s phi,   Q = int_V ||s||^2 phi    (s in V [m])
+
+A uniform density has closed forms (shoelace sums). Any other density is integrated by
+an adaptive, vectorised rule: the polygon is fanned into triangles, each triangle gets a
+collapsed (Duffy) tensor Gauss-Legendre rule, and a triangle whose estimate changes
+between itself and its four midpoint children by more than its share of the tolerance is
+split again. That resolves the paper's sharp ridge exp(-400 (x-y)^2) to 1e-6 of the
+region's diameter in the centroid, where any fixed coarse grid fails.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.density import Density
+
+FloatArray = NDArray[np.float64]
+
+#: points per axis of the reference rule; 5x5 = 25 points per triangle
+RULE_ORDER = 5
+#: relative tolerance on (M, L/diam) against the cell's mass
+RTOL = 1e-10
+MAX_LEVELS = 12
+
+
+@dataclass(frozen=True)
+class Moments:
+    """M [phi m^2], L [phi m^3] (2,), Q [phi m^4]; the cell's area [m^2]."""
+
+    mass: float
+    first: FloatArray
+    second: float
+    area: float
+
+
+@lru_cache(maxsize=8)
+def _reference_rule(order: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Barycentric coords (l1, l2) and weights on the unit triangle, weights sum to 1/2."""
+    g, w = np.polynomial.legendre.leggauss(order)
+    g = 0.5 * (g + 1.0)
+    w = 0.5 * w
+    xi, eta = np.meshgrid(g, g, indexing="ij")
+    wi, wj = np.meshgrid(w, w, indexing="ij")
+    l1 = xi.ravel()
+    l2 = (eta * (1.0 - xi)).ravel()
+    weights = (wi * wj * (1.0 - xi)).ravel()
+    for a in (l1, l2, weights):
+        a.setflags(write=False)
+    return l1, l2, weights
+
+
+def polygon_moments_uniform(vertices: FloatArray, weight: float = 1.0) -> Moments:
+    """Closed forms for phi = w over a polygon (counter-clockwise vertices).
+
+    A = 1/2 sum c_i, Lx = 1/6 sum (x_i + x_j) c_i, Ly likewise,
+    Q = 1/12 sum (x_i^2 + x_i x_j + x_j^2 + y_i^2 + y_i y_j + y_j^2) c_i,
+    with c_i = x_i y_j - x_j y_i, j = i + 1.
+    """
+    x, y = vertices[:, 0], vertices[:, 1]
+    xj, yj = np.roll(x, -1), np.roll(y, -1)
+    c = x * yj - xj * y
+    area = 0.5 * float(c.sum())
+    lx = float(((x + xj) * c).sum()) / 6.0
+    ly = float(((y + yj) * c).sum()) / 6.0
+    q = float(((x * x + x * xj + xj * xj + y * y + y * yj + yj * yj) * c).sum()) / 12.0
+    return Moments(weight * area, np.array([weight * lx, weight * ly]), weight * q, area)
+
+
+def _triangle_integrals(tris: FloatArray, density: Density, order: int) -> FloatArray:
+    """(T, 4) integrals of [phi, x phi, y phi, (x^2+y^2) phi] over each triangle (T,3,2)."""
+    l1, l2, w = _reference_rule(order)
+    a = tris[:, 0, :]
+    e1 = tris[:, 1, :] - a
+    e2 = tris[:, 2, :] - a
+    jac = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])  # 2 |T|
+    px = a[:, 0:1] + l1 * e1[:, 0:1] + l2 * e2[:, 0:1]
+    py = a[:, 1:2] + l1 * e1[:, 1:2] + l2 * e2[:, 1:2]
+    f = density(px, py) * (w * jac[:, None])
+    out = np.empty((len(tris), 4))
+    out[:, 0] = f.sum(axis=1)
+    out[:, 1] = (f * px).sum(axis=1)
+    out[:, 2] = (f * py).sum(axis=1)
+    out[:, 3] = (f * (px * px + py * py)).sum(axis=1)
+    return out
+
+
+def _split(tris: FloatArray) -> FloatArray:
+    """Each triangle (T,3,2) into its four midpoint children (T,4,3,2)."""
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+    ab, bc, ca = 0.5 * (a + b), 0.5 * (b + c), 0.5 * (c + a)
+    return np.stack(
+        [
+            np.stack([a, ab, ca], axis=1),
+            np.stack([ab, b, bc], axis=1),
+            np.stack([ca, bc, c], axis=1),
+            np.stack([ab, bc, ca], axis=1),
+        ],
+        axis=1,
+    )
+
+
+def polygon_moments(
+    vertices: FloatArray, density: Density, rtol: float = RTOL, order: int = RULE_ORDER
+) -> Moments:
+    """Moments of ``density`` over a convex polygon; exact for a uniform density."""
+    if density.is_uniform:
+        return polygon_moments_uniform(vertices, float(density(np.zeros(1), np.zeros(1))[0]))
+    n = len(vertices)
+    tris = np.stack(
+        [np.repeat(vertices[:1], n - 2, axis=0), vertices[1:-1], vertices[2:]], axis=1
+    )
+    area_total = 0.5 * float(
+        np.abs(
+            (tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
+            - (tris[:, 1, 1] - tris[:, 0, 1]) * (tris[:, 2, 0] - tris[:, 0, 0])
+        ).sum()
+    )
+    extent = float(np.max(np.ptp(vertices, axis=0)))
+    coarse = _triangle_integrals(tris, density, order)
+    total = np.zeros(4)
+    scale: float | None = None
+    for _level in range(MAX_LEVELS):
+        children = _split(tris)
+        fine4 = _triangle_integrals(children.reshape(-1, 3, 2), density, order).reshape(-1, 4, 4)
+        fine = fine4.sum(axis=1)
+        if scale is None:
+            # tolerance scale: the cell's mass estimate; floor so a vanishing density ends
+            scale = max(abs(float(fine[:, 0].sum())), 1e-300)
+        err = np.maximum(
+            np.abs(fine[:, 0] - coarse[:, 0]),
+            np.max(np.abs(fine[:, 1:3] - coarse[:, 1:3]), axis=1) / max(extent, 1e-300),
+        )
+        tri_area = 0.5 * np.abs(
+            (tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
+            - (tris[:, 1, 1] - tris[:, 0, 1]) * (tris[:, 2, 0] - tris[:, 0, 0])
+        )
+        ok = err <= rtol * scale * tri_area / area_total
+        # Richardson-free: accept the finer estimate where converged
+        total += fine[ok].sum(axis=0)
+        if ok.all():
+            break
+        tris = children[~ok].reshape(-1, 3, 2)
+        coarse = fine4[~ok].reshape(-1, 4)
+    else:
+        total += coarse.sum(axis=0)
+    return Moments(float(total[0]), total[1:3].copy(), float(total[3]), area_total)

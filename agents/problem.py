@@ -1,0 +1,197 @@
+"""Problem 2 of one robot, as data (ALGORITHM.md section 4), and its two QP forms.
+
+Predicted positions p(k) = p0 + dt sum_{l<k} u(l), k = 1..N. The cost
+
+    H_i = sum_{k=1..N} dt [ sum_j xi/2 ||p(k) - phat_j(k) + d_ij||^2 + xi ||p(k) - C_i||^2 ]
+        + sum_{k=0..N-1} dt eta ||u(k)||^2 + sigma ||p(N) - C_i||^2
+
+is, up to a constant, sum_k w_k ||p(k) - r_k||^2 + dt eta ||u||^2 with
+w_k = dt xi (n_i/2 + 1) (+ sigma at k = N) and r_k the w-weighted mean of the targets
+phat_j(k) - d_ij (weight dt xi/2 each), C_i (dt xi) and, at k = N, C_i (sigma).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from agents.qp import QPData
+from agents.region import ConvexRegion
+
+FloatArray = NDArray[np.float64]
+
+
+def shift_and_pad(plan: FloatArray | None, m: int, horizon: int) -> FloatArray:
+    """Estimated control uhat (N,2): the previous plan shifted by m steps, zero-padded."""
+    out = np.zeros((horizon, 2))
+    if plan is not None:
+        rest = np.asarray(plan, dtype=float)[m:horizon]
+        out[: len(rest)] = rest
+    return out
+
+
+def rollout(p0: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
+    """Positions p(1..N) (N,2) [m] from p0 [m] under zero-order-hold controls (N,2) [m/s]."""
+    return np.asarray(p0, dtype=float) + dt * np.cumsum(controls, axis=0)
+
+
+@dataclass(frozen=True)
+class LocalProblem:
+    """Everything robot i's QP depends on at one update.
+
+    p0 (2,) [m]; centroid C_i (2,) [m]; neighbour_traj (n_i,N,2) estimated phat_j [m];
+    offsets d_ij = C_j - C_i (n_i,2) [m]; compat_lo/hi (N,2) [m] or None; terminal box
+    half-width [m] (inf: none); region half-planes.
+    """
+
+    p0: FloatArray
+    centroid: FloatArray
+    neighbour_traj: FloatArray
+    offsets: FloatArray
+    xi: float
+    eta: float
+    sigma: float
+    dt: float
+    u_max: float
+    region: ConvexRegion
+    compat_lo: FloatArray | None
+    compat_hi: FloatArray | None
+    terminal_half_width: float
+
+    @property
+    def horizon(self) -> int:
+        return int(self.neighbour_traj.shape[1]) if self.neighbour_traj.ndim == 3 else 0
+
+    def cost(self, u: FloatArray) -> float:
+        """H_i of a control sequence u (N,2) [m/s], straight from the formula above."""
+        u = np.asarray(u, dtype=float).reshape(-1, 2)
+        p = rollout(self.p0, u, self.dt)
+        coupling = p[None, :, :] - self.neighbour_traj + self.offsets[:, None, :]
+        stage = 0.5 * self.xi * np.sum(coupling**2) + self.xi * np.sum((p - self.centroid) ** 2)
+        return float(
+            self.dt * stage
+            + self.dt * self.eta * np.sum(u**2)
+            + self.sigma * np.sum((p[-1] - self.centroid) ** 2)
+        )
+
+    def tracking(self, n_steps: int) -> tuple[FloatArray, FloatArray]:
+        """Weights w (N,) and targets r (N,2) of sum_k w_k ||p(k) - r_k||^2."""
+        n_j = len(self.offsets)
+        w_c = self.dt * self.xi
+        w_j = 0.5 * self.dt * self.xi
+        total = np.full(n_steps, w_c + n_j * w_j)
+        acc = np.broadcast_to(w_c * self.centroid, (n_steps, 2)).copy()
+        if n_j:
+            acc += w_j * np.sum(self.neighbour_traj - self.offsets[:, None, :], axis=0)
+        total[-1] += self.sigma
+        acc[-1] += self.sigma * self.centroid
+        return total, acc / total[:, None]
+
+    def position_bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Box on p(1..N) (N,2) [m]: compatibility and, at N, the terminal box."""
+        n = self.horizon
+        lo = np.full((n, 2), -np.inf)
+        hi = np.full((n, 2), np.inf)
+        if self.compat_lo is not None and self.compat_hi is not None:
+            lo, hi = self.compat_lo.copy(), self.compat_hi.copy()
+        if math.isfinite(self.terminal_half_width):
+            lo[-1] = np.maximum(lo[-1], self.centroid - self.terminal_half_width)
+            hi[-1] = np.minimum(hi[-1], self.centroid + self.terminal_half_width)
+        return lo, hi
+
+    def staged(self) -> QPData:
+        """Inputs and positions as variables x = [u(0..N-1), p(1..N)] (interleaved x,y).
+
+        Dynamics p(k+1) - p(k) - dt u(k) = 0 as equalities; region rows A p(k) <= b; input
+        box and compatibility/terminal boxes as bounds. P is diagonal, all else banded.
+        """
+        n = self.horizon
+        w, r = self.tracking(n)
+        nu = 2 * n
+        p_diag = np.concatenate([np.full(nu, 2.0 * self.dt * self.eta), 2.0 * np.repeat(w, 2)])
+        c = np.concatenate([np.zeros(nu), -2.0 * (w[:, None] * r).ravel()])
+        a_eq, g_mat = _staged_matrices(n, self.dt, self.region)
+        b_eq = np.zeros(nu)
+        b_eq[:2] = self.p0
+        lo, hi = self.position_bounds()
+        x_l = np.concatenate([np.full(nu, -self.u_max), lo.ravel()])
+        x_u = np.concatenate([np.full(nu, self.u_max), hi.ravel()])
+        h_u = np.tile(self.region.b, n)
+        return QPData(
+            P=sp.diags(p_diag, format="csc"), c=c, A=a_eq, b=b_eq, G=g_mat,
+            h_l=np.full(len(h_u), -np.inf), h_u=h_u, x_l=x_l, x_u=x_u,
+        )
+
+    def condensed(self) -> QPData:
+        """Only the inputs u (2N,) as variables; p = P0 + dt T u with T = L (x) I_2.
+
+        P = 2 (dt^2 T^T W T + dt eta I), c = 2 dt T^T W (P0 - r). Region and box rows on p
+        become dense rows of G.
+        """
+        n = self.horizon
+        w, r = self.tracking(n)
+        t_mat = _lower_ones(n)
+        wd = np.repeat(w, 2)
+        p0 = np.tile(self.p0, n)
+        hess = 2.0 * (self.dt**2 * (t_mat.T * wd) @ t_mat + self.dt * self.eta * np.eye(2 * n))
+        c = 2.0 * self.dt * t_mat.T @ (wd * (p0 - r.ravel()))
+        a_blk = np.kron(np.eye(n), self.region.A)
+        g_rows = [self.dt * a_blk @ t_mat]
+        h_u = [np.tile(self.region.b, n) - a_blk @ p0]
+        h_l = [np.full(len(h_u[0]), -np.inf)]
+        lo, hi = self.position_bounds()
+        lo, hi = lo.ravel(), hi.ravel()
+        box = np.isfinite(lo) | np.isfinite(hi)
+        if box.any():
+            g_rows.append(self.dt * t_mat[box])
+            h_l.append(lo[box] - p0[box])
+            h_u.append(hi[box] - p0[box])
+        return QPData(
+            P=hess, c=c, A=None, b=None, G=np.vstack(g_rows), h_l=np.concatenate(h_l),
+            h_u=np.concatenate(h_u), x_l=np.full(2 * n, -self.u_max),
+            x_u=np.full(2 * n, self.u_max),
+        )
+
+    def unconstrained(self) -> FloatArray:
+        """Closed-form minimiser of H_i with no constraint: u = -P^-1 c (N,2) [m/s]."""
+        data = self.condensed()
+        return np.linalg.solve(np.asarray(data.P), -data.c).reshape(-1, 2)
+
+
+@lru_cache(maxsize=1)
+def _lower_ones_cached(n: int) -> FloatArray:
+    t = np.kron(np.tril(np.ones((n, n))), np.eye(2))
+    t.setflags(write=False)
+    return t
+
+
+def _lower_ones(n: int) -> FloatArray:
+    """T = L (x) I_2 with L[k, l] = 1 for l <= k: p(k+1) - p0 = dt sum_{l<=k} u(l)."""
+    return _lower_ones_cached(n)
+
+
+_staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}
+
+
+def _staged_matrices(n: int, dt: float, region: ConvexRegion) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+    """Dynamics equality matrix (2N x 4N) and region rows (N E x 4N); cached per shape."""
+    key = (n, dt, region.A.tobytes() + region.b.tobytes())
+    hit = _staged_cache.get(key)
+    if hit is not None:
+        return hit
+    nu = 2 * n
+    eye2 = sp.identity(2)
+    # rows k: p(k+1) - p(k) - dt u(k) = 0 (p(0) = p0 moves to the right-hand side)
+    du = -dt * sp.identity(nu)
+    dp = sp.identity(nu) - sp.kron(sp.eye(n, k=-1), eye2)
+    a_eq = sp.hstack([du, dp], format="csc")
+    g_mat = sp.hstack(
+        [sp.csc_matrix((n * len(region.b), nu)), sp.kron(sp.identity(n), region.A)], format="csc"
+    )
+    _staged_cache[key] = (a_eq, g_mat)
+    return a_eq, g_mat

@@ -1,0 +1,183 @@
+"""One robot's Voronoi cell inside S, its neighbours, and what it weighs under phi.
+
+V_i = {s in S : ||s - p_i|| <= ||s - p_j|| for all j} is S clipped by one half-plane per
+other robot, ``(p_j - p_i) . s <= (||p_j||^2 - ||p_i||^2) / 2``. Robots are taken nearest
+first; once the next one is farther than twice the cell's circumradius R around p_i its
+bisector (at distance > R from p_i) cannot cut the cell, nor can anyone farther, so the
+cell is certain (ALGORITHM.md section 2).
+
+Each edge of the cell remembers which robot's bisector made it (or -1 for the region's
+boundary). Neighbours are the robots owning an edge of positive length: the Delaunay
+graph restricted to S, so a Delaunay edge whose common Voronoi edge lies outside S does
+not count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.density import Density
+from agents.integrate import polygon_moments, polygon_moments_uniform
+from agents.region import ConvexRegion
+
+FloatArray = NDArray[np.float64]
+
+BOUNDARY = -1
+#: relative edge length [1/m * diam] below which a shared edge is a mere touch
+EDGE_EPS = 1e-9
+#: mass below this fraction of (area * max density sample) means "no density here"
+MASS_EPS = 1e-14
+
+
+@dataclass(frozen=True)
+class Cell:
+    """The cell of robot ``owner`` at ``position`` [m].
+
+    ``vertices`` (K,2) counter-clockwise [m]; ``edge_owner[k]`` is the robot whose
+    bisector makes the edge from vertex k to k+1, or -1 for the region's boundary.
+    """
+
+    owner: int
+    position: FloatArray
+    vertices: FloatArray
+    edge_owner: tuple[int, ...]
+    neighbours: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class CellMetrics:
+    """Mass M_i, centroid C_i [m], area [m^2], local cost J_i = int 1/2||s-p_i||^2 phi."""
+
+    mass: float
+    centroid: FloatArray
+    area: float
+    cost: float
+    massless: bool  # density vanished on the cell: centroid is the area centroid
+
+
+def _clip(
+    poly: list[tuple[float, float]],
+    labels: list[int],
+    nx: float,
+    ny: float,
+    c: float,
+    label: int,
+) -> tuple[list[tuple[float, float]], list[int]]:
+    """Keep the part of a convex polygon with nx x + ny y <= c (Sutherland-Hodgman).
+
+    labels[k] belongs to the edge poly[k] -> poly[k+1]; the new edge gets ``label``.
+    """
+    n = len(poly)
+    d = [nx * x + ny * y - c for x, y in poly]
+    if max(d) <= 0.0:
+        return poly, labels
+    out: list[tuple[float, float]] = []
+    out_labels: list[int] = []
+    for k in range(n):
+        x0, y0 = poly[k]
+        d0 = d[k]
+        k1 = k + 1 if k + 1 < n else 0
+        d1 = d[k1]
+        if d0 <= 0.0:
+            out.append((x0, y0))
+            if d1 <= 0.0:
+                out_labels.append(labels[k])
+            else:
+                t = d0 / (d0 - d1)
+                x1, y1 = poly[k1]
+                out_labels.append(labels[k])
+                out.append((x0 + t * (x1 - x0), y0 + t * (y1 - y0)))
+                out_labels.append(label)
+        elif d1 <= 0.0:
+            t = d0 / (d0 - d1)
+            x1, y1 = poly[k1]
+            out.append((x0 + t * (x1 - x0), y0 + t * (y1 - y0)))
+            out_labels.append(labels[k])
+    return out, out_labels
+
+
+def voronoi_cell(
+    region: ConvexRegion,
+    owner: int,
+    position: Sequence[float] | FloatArray,
+    other_ids: Sequence[int],
+    other_positions: FloatArray,
+) -> Cell:
+    """Cell of robot ``owner`` at ``position`` given other robots' ids and positions (M,2).
+
+    Robots exactly at ``position`` have no bisector: the tie is broken by id with the
+    half-plane through ``position`` normal to the x axis (lower id takes the left side).
+    """
+    px, py = float(position[0]), float(position[1])
+    poly = [(float(x), float(y)) for x, y in region.vertices]
+    labels = [BOUNDARY] * len(poly)
+    others = np.asarray(other_positions, dtype=float).reshape(-1, 2)
+    if len(others):
+        dist2 = (others[:, 0] - px) ** 2 + (others[:, 1] - py) ** 2
+        order = np.argsort(dist2, kind="stable")
+        r2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in poly)
+        for idx in order:
+            d2 = float(dist2[idx])
+            if d2 > 4.0 * r2:  # farther than 2R: no bisector can reach the cell
+                break
+            qx, qy = float(others[idx, 0]), float(others[idx, 1])
+            oid = int(other_ids[idx])
+            if d2 == 0.0:
+                sign = 1.0 if owner < oid else -1.0
+                poly, labels = _clip(poly, labels, sign, 0.0, sign * px, oid)
+            else:
+                nx, ny = qx - px, qy - py
+                c = 0.5 * (qx * qx + qy * qy - px * px - py * py)
+                poly, labels = _clip(poly, labels, nx, ny, c, oid)
+            if len(poly) < 3:
+                break
+            r2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in poly)
+    vertices = np.array(poly, dtype=float).reshape(-1, 2)
+    min_len = EDGE_EPS * region.diameter
+    nbrs = set()
+    for k, lab in enumerate(labels):
+        if lab == BOUNDARY:
+            continue
+        x0, y0 = poly[k]
+        x1, y1 = poly[(k + 1) % len(poly)]
+        if math.hypot(x1 - x0, y1 - y0) > min_len:
+            nbrs.add(lab)
+    vertices.setflags(write=False)
+    pos = np.array([px, py])
+    pos.setflags(write=False)
+    return Cell(owner, pos, vertices, tuple(labels), tuple(sorted(nbrs)))
+
+
+def cell_metrics(cell: Cell, density: Density) -> CellMetrics:
+    """M_i, C_i = L_i / M_i and J_i = 1/2 (Q - 2 p.L + ||p||^2 M) over the cell."""
+    if len(cell.vertices) < 3:
+        return CellMetrics(0.0, cell.position.copy(), 0.0, 0.0, True)
+    mom = polygon_moments(cell.vertices, density)
+    p = cell.position
+    probe = float(np.max(density(cell.vertices[:, 0], cell.vertices[:, 1])))
+    if mom.mass <= MASS_EPS * max(mom.area, 1e-300) * max(probe, 1.0):
+        area_mom = polygon_moments_uniform(cell.vertices)
+        return CellMetrics(mom.mass, area_mom.first / area_mom.mass, mom.area, 0.0, True)
+    centroid = mom.first / mom.mass
+    cost = 0.5 * (mom.second - 2.0 * float(p @ mom.first) + float(p @ p) * mom.mass)
+    return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)
+
+
+def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -> list[Cell]:
+    """Every robot's cell from the full position set (in-process and reference use)."""
+    positions = np.asarray(positions, dtype=float)
+    ids = list(ids)
+    cells = []
+    for n, rid in enumerate(ids):
+        mask = np.ones(len(ids), dtype=bool)
+        mask[n] = False
+        cells.append(
+            voronoi_cell(region, rid, positions[n], [i for i, m in zip(ids, mask, strict=True) if m],
+                         positions[mask])
+        )
+    return cells
