@@ -30,8 +30,8 @@ FloatArray = NDArray[np.float64]
 BOUNDARY = -1
 #: relative edge length [1/m * diam] below which a shared edge is a mere touch
 EDGE_EPS = 1e-9
-#: mass below this fraction of (area * max density sample) means "no density here"
-MASS_EPS = 1e-14
+#: mass per area [phi] below which the density has vanished (underflow, not a small tail)
+MASS_EPS = 1e-280
 
 
 @dataclass(frozen=True)
@@ -159,8 +159,7 @@ def cell_metrics(cell: Cell, density: Density) -> CellMetrics:
         return CellMetrics(0.0, cell.position.copy(), 0.0, 0.0, True)
     mom = polygon_moments(cell.vertices, density)
     p = cell.position
-    probe = float(np.max(density(cell.vertices[:, 0], cell.vertices[:, 1])))
-    if mom.mass <= MASS_EPS * max(mom.area, 1e-300) * max(probe, 1.0):
+    if mom.mass <= MASS_EPS * mom.area:
         area_mom = polygon_moments_uniform(cell.vertices)
         return CellMetrics(mom.mass, area_mom.first / area_mom.mass, mom.area, 0.0, True)
     centroid = mom.first / mom.mass

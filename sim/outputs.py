@@ -1,0 +1,151 @@
+"""What a run leaves behind: summary.json, run.mcap and the paper's figures."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sim.figures import write_figures
+from sim.local import RunResult, StepRecord
+from sim.recording import Recorder
+
+SCHEMA_VERSION = 1
+LOCAL_SWARM = "local"
+
+
+def default_out_dir(scenario_name: str, root: Path = Path("recordings")) -> Path:
+    """recordings/<scenario>-<UTC stamp>/ (stamp to the millisecond, so runs never collide)."""
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+    return root / f"{scenario_name}-{stamp[:-4]}Z"
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def summary_dict(result: RunResult) -> dict[str, Any]:
+    """The summary.json content (ISSUE 2 field list), per-step lists included."""
+    sc = result.scenario
+    steps = result.steps
+    last = steps[-1]
+    h_star = [_finite_or_none(s.H_star) for s in steps]
+    rises = [(b - a) / a for a, b in zip(h_star, h_star[1:], strict=False)
+             if a is not None and b is not None and a > 0 and b > a]
+    at_02 = [s.residual for s in steps if abs(s.t - 0.2) < 1e-9]
+    return {
+        "scenario": sc.name,
+        "controller": result.controller,
+        "region": sc.region.vertices.tolist(),
+        "density": sc.density_table,
+        "params": {k: (v if not isinstance(v, float) or math.isfinite(v) else str(v))
+                   for k, v in vars(sc.params).items()},
+        "ids": list(result.ids),
+        "initial_positions": steps[0].positions.tolist(),
+        "final_positions": last.positions.tolist(),
+        "steps": len(steps) - 1,
+        "sim_time": last.t,
+        "wall_time": result.wall_time,
+        "converged": result.converged,
+        "residual_tol": sc.residual_tol * sc.region.diameter,
+        "final_residual": last.residual,
+        "residual_at_0.2s": at_02[0] if at_02 else None,
+        "final_J": last.J,
+        "t": [s.t for s in steps],
+        "residual": [s.residual for s in steps],
+        "J": [s.J for s in steps],
+        "H_star": h_star,
+        "H_star_rises": {"count": len(rises), "of": max(len([h for h in h_star if h]) - 1, 0),
+                         "largest_relative": max(rises) if rises else 0.0},
+        "left_region": result.left_region,
+        "fallbacks": result.fallbacks,
+    }
+
+
+def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]:
+    """One msgpack message per kind for this update."""
+    base = {"v": SCHEMA_VERSION, "k": rec.k, "t": rec.t, "ids": ids}
+    msgs: dict[str, dict[str, Any]] = {
+        "positions": {**base, "positions": rec.positions.tolist()},
+        "centroids": {**base, "centroids": rec.centroids.tolist()},
+        "cells": {**base, "cells": [c.tolist() for c in rec.cells]},
+        "neighbours": {**base, "neighbours": [list(n) for n in rec.neighbours]},
+        "metrics": {**base, "residual": rec.residual, "J": rec.J, "H_star": rec.H_star,
+                    "fallbacks": rec.fallbacks, "wall": rec.wall},
+    }
+    if rec.plans is not None:
+        msgs["plans"] = {**base, "plans": rec.plans.tolist()}
+    return msgs
+
+
+def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
+    """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics."""
+    sc = result.scenario
+    meta = {
+        "scenario": {
+            "name": sc.name,
+            "source": sc.source,
+            "table": json.dumps(sc.table, default=str),
+        },
+        "run": {"controller": result.controller, "transport": "local",
+                "schema_version": str(SCHEMA_VERSION)},
+    }
+    with Recorder(path, metadata=meta) as rec:
+        for step in result.steps:
+            t_ns = int(round(step.t * 1e9))
+            for kind, payload in _step_messages(step, result.ids).items():
+                rec.write(f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns,
+                          publish_time_ns=t_ns)
+
+
+def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:
+    """Write summary.json, run.mcap and the figures into out_dir; return their paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summary_dict(result)
+    paths = {"summary": out_dir / "summary.json", "mcap": out_dir / "run.mcap"}
+    paths["summary"].write_text(json.dumps(summary, indent=1))
+    write_mcap(paths["mcap"], result)
+    first, last = result.steps[0], result.steps[-1]
+    figs = write_figures(
+        out_dir,
+        region=result.scenario.region.vertices,
+        density=result.scenario.density,
+        ids=result.ids,
+        trajectory=result.trajectory,
+        cells_start=first.cells,
+        cells_end=last.cells,
+        centroids_end=last.centroids,
+        t=summary["t"],
+        residual=summary["residual"],
+        J=summary["J"],
+        H_star=summary["H_star"],
+        title=f"{result.scenario.name} ({result.controller})",
+    )
+    for f in figs:
+        paths[f.stem] = f
+    return paths
+
+
+def summary_table(summary: dict[str, Any]) -> str:
+    """A few lines a person reads at the end of a run."""
+    rows = [
+        ("scenario", summary["scenario"]),
+        ("controller", summary["controller"]),
+        ("robots", len(summary["ids"])),
+        ("steps", summary["steps"]),
+        ("sim time [s]", f"{summary['sim_time']:.3f}"),
+        ("wall time [s]", f"{summary['wall_time']:.2f}"),
+        ("converged", summary["converged"]),
+        ("residual [m]", f"{summary['final_residual']:.3e} (tol {summary['residual_tol']:.1e})"),
+        ("residual at 0.2 s [m]",
+         "-" if summary["residual_at_0.2s"] is None else f"{summary['residual_at_0.2s']:.3e}"),
+        ("J (start -> end)", f"{summary['J'][0]:.4e} -> {summary['J'][-1]:.4e}"),
+        ("H* rises", f"{summary['H_star_rises']['count']} of {summary['H_star_rises']['of']}"),
+        ("left region [robot-steps]", summary["left_region"]),
+        ("fallbacks", summary["fallbacks"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
