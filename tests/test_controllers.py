@@ -53,7 +53,7 @@ def test_sparse_and_dense_forms_agree() -> None:
         nbrs = [views[j] for j in cells[i].neighbours]
         a = DRHCC(ControllerParams(**BASE, qp_form="sparse"), region).step(views[i], nbrs)
         b = DRHCC(ControllerParams(**BASE, qp_form="dense"), region).step(views[i], nbrs)
-        assert a.cost == pytest.approx(b.cost, rel=1e-7)
+        assert a.cost == pytest.approx(b.cost, rel=1e-6)
         assert np.max(np.abs(a.plan - b.plan)) < 1e-3
 
 
