@@ -4,9 +4,9 @@
 
 A uniform density has closed forms (shoelace sums). Any other density is integrated by
 an adaptive, vectorised rule: the polygon is fanned into triangles, each triangle gets a
-collapsed (Duffy) tensor Gauss-Legendre rule, and a triangle whose estimate changes
-between itself and its four midpoint children by more than its share of the tolerance is
-split again. That resolves the paper's sharp ridge exp(-400 (x-y)^2) to 1e-6 of the
+collapsed (Duffy) tensor Gauss-Legendre rule and an embedded lower-order one, and a
+triangle where the two differ by more than its share of the tolerance is split into its
+four midpoint children. That resolves the paper's sharp ridge exp(-400 (x-y)^2) to 1e-6 of the
 region's diameter in the centroid, where any fixed coarse grid fails.
 """
 
@@ -107,52 +107,51 @@ def _split(tris: FloatArray) -> FloatArray:
     )
 
 
+def _fan(vertices: FloatArray) -> FloatArray:
+    """Triangles (n-2, 3, 2) fanning a convex polygon from its first vertex."""
+    n = len(vertices)
+    return np.stack([np.repeat(vertices[:1], n - 2, axis=0), vertices[1:-1], vertices[2:]], axis=1)
+
+
+def _areas(tris: FloatArray) -> FloatArray:
+    e1 = tris[:, 1] - tris[:, 0]
+    e2 = tris[:, 2] - tris[:, 0]
+    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def polygon_moments(
     vertices: FloatArray, density: Density, rtol: float = RTOL, order: int = RULE_ORDER
 ) -> Moments:
-    """Moments of ``density`` over a convex polygon; exact for a uniform density."""
+    """Moments of ``density`` over a convex polygon; exact for a uniform density.
+
+    Each active triangle gets the rule of ``order`` and an embedded lower-order rule
+    (``order - 3``); where they differ by more than the triangle's share of
+    ``rtol * M`` (mass and first moment over the polygon's extent), it is split in four.
+    """
     if density.is_uniform:
         return polygon_moments_uniform(vertices, float(density(np.zeros(1), np.zeros(1))[0]))
-    n = len(vertices)
-    tris = np.stack(
-        [np.repeat(vertices[:1], n - 2, axis=0), vertices[1:-1], vertices[2:]], axis=1
-    )
-    area_total = 0.5 * float(
-        np.abs(
-            (tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
-            - (tris[:, 1, 1] - tris[:, 0, 1]) * (tris[:, 2, 0] - tris[:, 0, 0])
-        ).sum()
-    )
-    extent = float(np.max(np.ptp(vertices, axis=0)))
-    coarse = _triangle_integrals(tris, density, order)
+    tris = _fan(vertices)
+    area_total = float(_areas(tris).sum())
+    extent = max(float(np.max(np.ptp(vertices, axis=0))), 1e-300)
     total = np.zeros(4)
     scale: float | None = None
-    for _level in range(MAX_LEVELS):
-        children = _split(tris)
-        fine4 = _triangle_integrals(children.reshape(-1, 3, 2), density, order).reshape(-1, 4, 4)
-        fine = fine4.sum(axis=1)
+    for level in range(MAX_LEVELS):
+        fine = _triangle_integrals(tris, density, order)
+        coarse = _triangle_integrals(tris, density, order - 3)
         if scale is None:
             # tolerance scale: the cell's mass estimate; floor so a vanishing density ends
             scale = max(abs(float(fine[:, 0].sum())), 1e-300)
         err = np.maximum(
             np.abs(fine[:, 0] - coarse[:, 0]),
-            np.max(np.abs(fine[:, 1:3] - coarse[:, 1:3]), axis=1) / max(extent, 1e-300),
+            np.max(np.abs(fine[:, 1:3] - coarse[:, 1:3]), axis=1) / extent,
         )
-        tri_area = 0.5 * np.abs(
-            (tris[:, 1, 0] - tris[:, 0, 0]) * (tris[:, 2, 1] - tris[:, 0, 1])
-            - (tris[:, 1, 1] - tris[:, 0, 1]) * (tris[:, 2, 0] - tris[:, 0, 0])
-        )
-        ok = err <= rtol * scale * tri_area / area_total
-        # Richardson-free: accept the finer estimate where converged
+        ok = err <= rtol * scale * _areas(tris) / area_total
         total += fine[ok].sum(axis=0)
         if ok.all():
             break
-        if np.count_nonzero(~ok) > MAX_ACTIVE:
+        if np.count_nonzero(~ok) > MAX_ACTIVE or level == MAX_LEVELS - 1:
             # cells where phi is vanishingly small relative to its peak (e^-100 tails)
             total += fine[~ok].sum(axis=0)
             break
-        tris = children[~ok].reshape(-1, 3, 2)
-        coarse = fine4[~ok].reshape(-1, 4)
-    else:
-        total += coarse.sum(axis=0)
+        tris = _split(tris[~ok]).reshape(-1, 3, 2)
     return Moments(float(total[0]), total[1:3].copy(), float(total[3]), area_total)

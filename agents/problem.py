@@ -123,7 +123,7 @@ class LocalProblem:
         x_u = np.concatenate([np.full(nu, self.u_max), hi.ravel()])
         h_u = np.tile(self.region.b, n)
         return QPData(
-            P=sp.diags(p_diag, format="csc"), c=c, A=a_eq, b=b_eq, G=g_mat,
+            P=_diagonal_csc(p_diag), c=c, A=a_eq, b=b_eq, G=g_mat,
             h_l=np.full(len(h_u), -np.inf), h_u=h_u, x_l=x_l, x_u=x_u,
         )
 
@@ -173,6 +173,19 @@ def _lower_ones_cached(n: int) -> FloatArray:
 def _lower_ones(n: int) -> FloatArray:
     """T = L (x) I_2 with L[k, l] = 1 for l <= k: p(k+1) - p0 = dt sum_{l<=k} u(l)."""
     return _lower_ones_cached(n)
+
+
+@lru_cache(maxsize=8)
+def _diagonal_pattern(size: int) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    idx = np.arange(size, dtype=np.int32)
+    ptr = np.arange(size + 1, dtype=np.int32)
+    return idx, ptr  # writeable: piqp maps them as Eigen arrays
+
+
+def _diagonal_csc(values: FloatArray) -> sp.csc_matrix:
+    """diag(values) as CSC, built straight from its (cached) index arrays."""
+    idx, ptr = _diagonal_pattern(len(values))
+    return sp.csc_matrix((values, idx, ptr), shape=(len(values), len(values)))
 
 
 _staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}

@@ -48,19 +48,27 @@ class QPResult:
         return self.x is not None
 
 
-def _structure(data: QPData) -> tuple[object, ...]:
-    """Shapes and sparsity patterns: what must match for ``update()`` instead of ``setup()``."""
+def _same_matrix(a: object, b: object) -> bool:
+    """Same object, or equal shape and sparsity pattern (values may differ)."""
+    if a is b:
+        return True
+    if a is None or b is None:
+        return False
+    if sp.issparse(a) and sp.issparse(b):
+        return bool(
+            a.shape == b.shape  # type: ignore[attr-defined]
+            and np.array_equal(a.indptr, b.indptr)  # type: ignore[attr-defined]
+            and np.array_equal(a.indices, b.indices)  # type: ignore[attr-defined]
+        )
+    return bool(np.shape(a) == np.shape(b))  # type: ignore[arg-type]
 
-    def sig(m: object) -> object:
-        if m is None:
-            return None
-        if sp.issparse(m):
-            csc = sp.csc_matrix(m)
-            return (csc.shape, hash(csc.indptr.tobytes()), hash(csc.indices.tobytes()))
-        return np.shape(m)  # type: ignore[arg-type]
 
-    return (sig(data.P), sig(data.A), sig(data.G), data.c.shape,
-            data.x_l is None, data.x_u is None, data.h_l is None, data.h_u is None)
+def _same_values(a: object, b: object) -> bool:
+    if a is b:
+        return True
+    if sp.issparse(a):
+        return bool(np.array_equal(a.data, b.data))  # type: ignore[attr-defined]
+    return bool(np.array_equal(a, b))  # type: ignore[arg-type]
 
 
 class QPSolver:
@@ -73,7 +81,7 @@ class QPSolver:
         self.form = form
         self._eps = (eps_abs, eps_rel, max_iter)
         self._solver: piqp.SparseSolver | piqp.DenseSolver | None = None
-        self._structure: tuple[object, ...] | None = None
+        self._last: QPData | None = None  # the data the solver holds now
 
     def _new_solver(self) -> piqp.SparseSolver | piqp.DenseSolver:
         s = piqp.SparseSolver() if self.form == "sparse" else piqp.DenseSolver()
@@ -85,38 +93,57 @@ class QPSolver:
         if m is None:
             return None
         if self.form == "sparse":
-            return sp.csc_matrix(m)
+            return m if isinstance(m, sp.csc_matrix) else sp.csc_matrix(m)
         return np.asfortranarray(m.toarray() if sp.issparse(m) else m)  # type: ignore[union-attr]
 
+    def _can_update(self, data: QPData) -> bool:
+        last = self._last
+        if self._solver is None or last is None:
+            return False
+        same = all(_same_matrix(getattr(data, k), getattr(last, k)) for k in ("P", "A", "G"))
+        vectors = ("c", "b", "h_l", "h_u", "x_l", "x_u")
+        return same and all(
+            (getattr(data, k) is None) == (getattr(last, k) is None)
+            and np.shape(getattr(data, k)) == np.shape(getattr(last, k))
+            for k in vectors
+        )
+
     def solve(self, data: QPData) -> QPResult:
-        """Solve, reusing the set-up solver when only the numbers changed."""
+        """Solve, reusing the set-up solver when only the numbers changed.
+
+        On update only the matrices whose values changed are handed to piqp.
+        """
         t0 = time.perf_counter()
         if data.x_l is not None and data.x_u is not None and np.any(data.x_l > data.x_u):
             return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
         if data.h_l is not None and data.h_u is not None and np.any(data.h_l > data.h_u):
             return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
-        args = dict(
-            P=self._convert(data.P), c=data.c, A=self._convert(data.A), b=data.b,
-            G=self._convert(data.G), h_l=data.h_l, h_u=data.h_u, x_l=data.x_l, x_u=data.x_u,
-        )
-        structure = _structure(data)
+        data = QPData(P=self._convert(data.P), c=data.c, A=self._convert(data.A),  # type: ignore[arg-type]
+                      b=data.b, G=self._convert(data.G), h_l=data.h_l, h_u=data.h_u,  # type: ignore[arg-type]
+                      x_l=data.x_l, x_u=data.x_u)
         try:
             updated = False
-            if self._solver is not None and structure == self._structure:
+            if self._can_update(data):
+                last = self._last
+                assert self._solver is not None and last is not None
+                changed = {k: (None if _same_values(getattr(data, k), getattr(last, k))
+                               else getattr(data, k)) for k in ("P", "A", "G")}
                 try:
-                    self._solver.update(**args)
+                    self._solver.update(c=data.c, b=data.b, h_l=data.h_l, h_u=data.h_u,
+                                        x_l=data.x_l, x_u=data.x_u, **changed)
                     updated = True
                 except (ValueError, RuntimeError):
-                    updated = False  # a changed sparsity pattern: set up afresh
+                    updated = False  # piqp refused the update: set up afresh
             if not updated:
-                self._solver, self._structure = None, None
+                self._solver, self._last = None, None
                 solver = self._new_solver()
-                solver.setup(**args)
-                self._solver, self._structure = solver, structure
-            assert self._solver is not None
+                solver.setup(P=data.P, c=data.c, A=data.A, b=data.b, G=data.G, h_l=data.h_l,
+                             h_u=data.h_u, x_l=data.x_l, x_u=data.x_u)
+                self._solver = solver
+            self._last = data
             status = self._solver.solve()
         except (ValueError, RuntimeError, TypeError) as err:
-            self._solver, self._structure = None, None
+            self._solver, self._last = None, None
             return QPResult(None, f"error: {err}", 0, time.perf_counter() - t0)
         result = self._solver.result
         elapsed = time.perf_counter() - t0
