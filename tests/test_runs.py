@@ -1,0 +1,123 @@
+"""The paper's claims on whole in-process runs (ALGORITHM.md section 7)."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from agents.params import ControllerParams
+from sim.local import RunResult, run_local
+from sim.scenario import Scenario, bundled_scenarios, load_scenario
+
+
+@cache
+def _run(name: str, controller: str | None = None, kappa: float | None = None) -> RunResult:
+    sc = load_scenario(name, controller=controller)
+    if kappa is not None:
+        sc = Scenario(**{**vars(sc), "params": ControllerParams(**{**vars(sc.params),
+                                                                     "kappa": kappa})})
+    return run_local(sc)
+
+
+def _tol(res: RunResult) -> float:
+    return res.scenario.residual_tol * res.scenario.region.diameter
+
+
+PAPER_20 = ["paper-uniform-20", "paper-gaussian-20", "paper-line-20", "paper-disk-20"]
+
+
+@pytest.mark.parametrize("name", PAPER_20)
+def test_paper_scenarios_converge_within_their_duration(name: str) -> None:
+    """DRHCC reaches residual < 1e-3 diam before the scenario's duration ends."""
+    res = _run(name)
+    assert res.converged
+    assert res.steps[-1].residual < _tol(res)
+    assert res.steps[-1].t < res.scenario.duration
+
+
+@pytest.mark.parametrize("name", ["paper-uniform-20", "paper-gaussian-20"])
+@pytest.mark.parametrize("kappa", [math.inf, 200.0])
+def test_h_star_decays_overall(name: str, kappa: float) -> None:
+    """Theorem 1's H* falls by orders of magnitude over the run (not necessarily monotone)."""
+    res = _run(name, kappa=kappa)
+    hs = [s.H_star for s in res.steps if s.H_star is not None]
+    assert len(hs) == len(res.steps) - 1
+    assert hs[-1] < 1e-2 * hs[0]
+    # and the late part is below the early part at every step: no blow-up after settling
+    assert max(hs[len(hs) // 2:]) < hs[0]
+
+
+@pytest.mark.parametrize("name", PAPER_20 + ["paper-lqr-3-far", "paper-lqr-20"])
+def test_drhcc_never_leaves_the_region(name: str) -> None:
+    """Invariance: no DRHCC robot is ever outside S (every dt step, every robot)."""
+    res = _run(name)
+    assert res.left_region == 0
+    traj = res.trajectory
+    assert np.all(res.scenario.region.distance_outside(traj.reshape(-1, 2)) <= 1e-9)
+
+
+def test_robots_stay_in_their_own_cells() -> None:
+    """Under DRHCC no robot leaves its own Voronoi cell between two updates."""
+    res = _run("paper-gaussian-20")
+    from shapely.geometry import Point, Polygon
+
+    for a, b in zip(res.steps, res.steps[1:], strict=False):
+        for i, cell in enumerate(a.cells):
+            assert Polygon(cell).buffer(1e-9).contains(Point(b.positions[i]))
+
+
+def test_line_density_lines_robots_up_on_the_diagonal() -> None:
+    """Fig. 3: with exp(-400 (x-y)^2) every robot ends within the ridge of y = x."""
+    res = _run("paper-line-20")
+    p = res.steps[-1].positions
+    distance = np.abs(p[:, 0] - p[:, 1]) / math.sqrt(2)
+    ridge = 1.0 / math.sqrt(2 * 400.0)  # one standard deviation of the ridge [m]
+    assert np.all(distance < ridge)
+    start = res.steps[0].positions
+    assert np.max(np.abs(start[:, 0] - start[:, 1])) / math.sqrt(2) > 5 * ridge
+
+
+def test_disk_density_spreads_robots_inside_the_disk() -> None:
+    """Sec. 7: with the disk density every robot ends inside the disk."""
+    res = _run("paper-disk-20")
+    table = res.scenario.density_table
+    c, r = np.array(table["center"]), float(table["r"])
+    assert np.all(np.linalg.norm(res.steps[-1].positions - c, axis=1) < r)
+
+
+def test_lqr_far_offset_report() -> None:
+    """Sec. 8: with > 7 m offsets DRHCC stays in S; the run reports whether LQR left it."""
+    drhcc = _run("paper-lqr-3-far")
+    lqr = _run("paper-lqr-3-far", controller="lqr")
+    assert drhcc.left_region == 0
+    assert lqr.left_region >= 0  # reported; the bench table shows the number
+    near = _run("paper-lqr-3-near", controller="lqr")
+    assert near.converged
+
+
+@pytest.mark.parametrize("controller", ["crhcc", "lloyd", "lqr"])
+def test_other_controllers_converge_on_the_gaussian_scenario(controller: str) -> None:
+    """The baselines reach the same kind of CVT: residual below tolerance."""
+    res = _run("paper-gaussian-20", controller=controller)
+    assert res.converged and res.steps[-1].residual < _tol(res)
+
+
+def test_distributed_and_centralised_reach_similar_cost() -> None:
+    """DRHCC's final J is within 2 % of CRHCC's on the Gaussian scenario."""
+    d = _run("paper-gaussian-20")
+    c = _run("paper-gaussian-20", controller="crhcc")
+    assert d.steps[-1].J == pytest.approx(c.steps[-1].J, rel=0.02)
+
+
+@pytest.mark.parametrize("name", [n for n, _ in bundled_scenarios()])
+@pytest.mark.parametrize("controller", ["drhcc", "crhcc", "lloyd", "lqr"])
+def test_every_bundled_scenario_runs_briefly(name: str, controller: str) -> None:
+    """Each bundled scenario runs a few updates with each controller, finite throughout."""
+    sc = load_scenario(name, controller=controller)
+    sc = Scenario(**{**vars(sc), "duration": 5 * sc.params.h_c})
+    res = run_local(sc)
+    assert len(res.steps) >= 2
+    assert all(np.all(np.isfinite(s.positions)) and math.isfinite(s.J) for s in res.steps)
