@@ -63,20 +63,26 @@ def build_centralised(
     q_stage = params.dt * params.xi * sp.kron(lap.tocsr() + sp.identity(n_rob), sp.identity(2))
     q_last = q_stage + params.sigma * sp.identity(2 * n_rob)
     q_p = sp.block_diag([q_stage] * (n - 1) + [q_last])
-    hess = sp.block_diag([2.0 * params.dt * params.eta * sp.identity(size), 2.0 * q_p], format="csc")
+    hess = sp.block_diag(
+        [2.0 * params.dt * params.eta * sp.identity(size), 2.0 * q_p], format="csc"
+    )
     c_flat = np.tile(centroids.ravel(), n)
     c = np.concatenate([np.zeros(size), -2.0 * (q_p @ c_flat)])
     block = 2 * n_rob
     a_eq = sp.hstack(
-        [-params.dt * sp.identity(size),
-         sp.identity(size) - sp.kron(sp.eye(n, k=-1), sp.identity(block))],
+        [
+            -params.dt * sp.identity(size),
+            sp.identity(size) - sp.kron(sp.eye(n, k=-1), sp.identity(block)),
+        ],
         format="csc",
     )
     b_eq = np.zeros(size)
     b_eq[:block] = p0.ravel()
     g_mat = sp.hstack(
-        [sp.csc_matrix((n * n_rob * len(region.b), size)),
-         sp.kron(sp.identity(n * n_rob), region.A)],
+        [
+            sp.csc_matrix((n * n_rob * len(region.b), size)),
+            sp.kron(sp.identity(n * n_rob), region.A),
+        ],
         format="csc",
     )
     h_u = np.tile(region.b, n * n_rob)
@@ -86,8 +92,17 @@ def build_centralised(
         last = slice(size + (n - 1) * block, 2 * size)
         x_l[last] = centroids.ravel() - params.terminal_half_width
         x_u[last] = centroids.ravel() + params.terminal_half_width
-    return QPData(P=hess, c=c, A=a_eq, b=b_eq, G=g_mat, h_l=np.full(len(h_u), -np.inf),
-                  h_u=h_u, x_l=x_l, x_u=x_u)
+    return QPData(
+        P=hess,
+        c=c,
+        A=a_eq,
+        b=b_eq,
+        G=g_mat,
+        h_l=np.full(len(h_u), -np.inf),
+        h_u=h_u,
+        x_l=x_l,
+        x_u=x_u,
+    )
 
 
 def solve_centralised(

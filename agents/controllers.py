@@ -76,11 +76,16 @@ def build_local_problem(
     n, m = params.horizon, params.update_every
     first = own.plan is None
     if neighbours:
-        traj = np.stack([
-            rollout(nb.position, np.zeros((n, 2)) if first else shift_and_pad(nb.plan, m, n),
-                    params.dt)
-            for nb in neighbours
-        ])
+        traj = np.stack(
+            [
+                rollout(
+                    nb.position,
+                    np.zeros((n, 2)) if first else shift_and_pad(nb.plan, m, n),
+                    params.dt,
+                )
+                for nb in neighbours
+            ]
+        )
         offsets = np.stack([nb.centroid - own.centroid for nb in neighbours])
     else:
         traj = np.zeros((0, n, 2))
@@ -94,10 +99,14 @@ def build_local_problem(
         centroid=np.asarray(own.centroid, dtype=float),
         neighbour_traj=traj,
         offsets=offsets,
-        xi=params.xi, eta=params.eta, sigma=params.sigma, dt=params.dt,
+        xi=params.xi,
+        eta=params.eta,
+        sigma=params.sigma,
+        dt=params.dt,
         u_max=params.u_max if constrained else math.inf,
         region=region,
-        compat_lo=compat_lo, compat_hi=compat_hi,
+        compat_lo=compat_lo,
+        compat_hi=compat_hi,
         terminal_half_width=params.terminal_half_width if constrained else math.inf,
     )
 
@@ -144,8 +153,9 @@ class LQR(Controller):
         t0 = time.perf_counter()
         problem = build_local_problem(self.params, self.region, own, neighbours, constrained=False)
         plan = problem.unconstrained()
-        return StepResult(plan, False, "closed_form", problem.cost(plan),
-                          {"qp_solve": time.perf_counter() - t0})
+        return StepResult(
+            plan, False, "closed_form", problem.cost(plan), {"qp_solve": time.perf_counter() - t0}
+        )
 
 
 class Lloyd(Controller):

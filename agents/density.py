@@ -64,7 +64,9 @@ class Mixture(Density):
 
     def __call__(self, x: FloatArray, y: FloatArray) -> FloatArray:
         out = np.zeros(np.shape(x))
-        for w, (mx, my), (ixx, ixy, iyy) in zip(self.weights, self.means, self.inv_covs, strict=True):
+        for w, (mx, my), (ixx, ixy, iyy) in zip(
+            self.weights, self.means, self.inv_covs, strict=True
+        ):
             dx, dy = x - mx, y - my
             out += w * np.exp(-0.5 * (ixx * dx * dx + 2 * ixy * dx * dy + iyy * dy * dy))
         return out
@@ -161,7 +163,9 @@ def _num(table: Mapping[str, Any], key: str, where: str, default: float | None =
     return float(v)
 
 
-def _positive(table: Mapping[str, Any], key: str, where: str, default: float | None = None) -> float:
+def _positive(
+    table: Mapping[str, Any], key: str, where: str, default: float | None = None
+) -> float:
     v = _num(table, key, where, default)
     if v <= 0:
         raise DensityError(f"{where}.{key} must be positive, got {v}")
@@ -204,7 +208,11 @@ def density_from_table(
         a, b = _pair(table, "center", where)
         if ("k" in table) == ("std" in table):
             raise DensityError("density: give exactly one of k (paper form) or std [m]")
-        k = _positive(table, "k", where) if "k" in table else 0.5 / _positive(table, "std", where) ** 2
+        k = (
+            _positive(table, "k", where)
+            if "k" in table
+            else 0.5 / _positive(table, "std", where) ** 2
+        )
         return Gaussian(a, b, k, _positive(table, "weight", where, 1.0))
     if kind == "mixture":
         comps = table.get("components")

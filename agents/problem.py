@@ -123,8 +123,15 @@ class LocalProblem:
         x_u = np.concatenate([np.full(nu, self.u_max), hi.ravel()])
         h_u = np.tile(self.region.b, n)
         return QPData(
-            P=_diagonal_csc(p_diag), c=c, A=a_eq, b=b_eq, G=g_mat,
-            h_l=np.full(len(h_u), -np.inf), h_u=h_u, x_l=x_l, x_u=x_u,
+            P=_diagonal_csc(p_diag),
+            c=c,
+            A=a_eq,
+            b=b_eq,
+            G=g_mat,
+            h_l=np.full(len(h_u), -np.inf),
+            h_u=h_u,
+            x_l=x_l,
+            x_u=x_u,
         )
 
     def condensed(self) -> QPData:
@@ -152,27 +159,30 @@ class LocalProblem:
             h_l.append(lo[box] - p0[box])
             h_u.append(hi[box] - p0[box])
         return QPData(
-            P=hess, c=c, A=None, b=None, G=np.vstack(g_rows), h_l=np.concatenate(h_l),
-            h_u=np.concatenate(h_u), x_l=np.full(2 * n, -self.u_max),
+            P=hess,
+            c=c,
+            A=None,
+            b=None,
+            G=np.vstack(g_rows),
+            h_l=np.concatenate(h_l),
+            h_u=np.concatenate(h_u),
+            x_l=np.full(2 * n, -self.u_max),
             x_u=np.full(2 * n, self.u_max),
         )
 
     def unconstrained(self) -> FloatArray:
         """Closed-form minimiser of H_i with no constraint: u = -P^-1 c (N,2) [m/s]."""
         data = self.condensed()
-        return np.linalg.solve(np.asarray(data.P), -data.c).reshape(-1, 2)
+        u: FloatArray = np.linalg.solve(np.asarray(data.P), -data.c).reshape(-1, 2)
+        return u
 
 
-@lru_cache(maxsize=1)
-def _lower_ones_cached(n: int) -> FloatArray:
-    t = np.kron(np.tril(np.ones((n, n))), np.eye(2))
-    t.setflags(write=False)
-    return t
-
-
+@lru_cache(maxsize=4)
 def _lower_ones(n: int) -> FloatArray:
     """T = L (x) I_2 with L[k, l] = 1 for l <= k: p(k+1) - p0 = dt sum_{l<=k} u(l)."""
-    return _lower_ones_cached(n)
+    t: FloatArray = np.kron(np.tril(np.ones((n, n))), np.eye(2)).astype(np.float64)
+    t.setflags(write=False)
+    return t
 
 
 @lru_cache(maxsize=8)
@@ -191,7 +201,9 @@ def _diagonal_csc(values: FloatArray) -> sp.csc_matrix:
 _staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}
 
 
-def _staged_matrices(n: int, dt: float, region: ConvexRegion) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+def _staged_matrices(
+    n: int, dt: float, region: ConvexRegion
+) -> tuple[sp.csc_matrix, sp.csc_matrix]:
     """Dynamics equality matrix (2N x 4N) and region rows (N E x 4N); cached per shape."""
     key = (n, dt, region.A.tobytes() + region.b.tobytes())
     hit = _staged_cache.get(key)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import piqp
@@ -48,7 +49,7 @@ class QPResult:
         return self.x is not None
 
 
-def _same_matrix(a: object, b: object) -> bool:
+def _same_matrix(a: Any, b: Any) -> bool:
     """Same object, or equal shape and sparsity pattern (values may differ)."""
     if a is b:
         return True
@@ -56,26 +57,31 @@ def _same_matrix(a: object, b: object) -> bool:
         return False
     if sp.issparse(a) and sp.issparse(b):
         return bool(
-            a.shape == b.shape  # type: ignore[attr-defined]
-            and np.array_equal(a.indptr, b.indptr)  # type: ignore[attr-defined]
-            and np.array_equal(a.indices, b.indices)  # type: ignore[attr-defined]
+            a.shape == b.shape
+            and np.array_equal(a.indptr, b.indptr)
+            and np.array_equal(a.indices, b.indices)
         )
-    return bool(np.shape(a) == np.shape(b))  # type: ignore[arg-type]
+    return bool(np.shape(a) == np.shape(b))
 
 
-def _same_values(a: object, b: object) -> bool:
+def _same_values(a: Any, b: Any) -> bool:
     if a is b:
         return True
     if sp.issparse(a):
-        return bool(np.array_equal(a.data, b.data))  # type: ignore[attr-defined]
-    return bool(np.array_equal(a, b))  # type: ignore[arg-type]
+        return bool(np.array_equal(a.data, b.data))
+    return bool(np.array_equal(a, b))
 
 
 class QPSolver:
     """A reusable PIQP solver of one form: ``"sparse"`` or ``"dense"``."""
 
-    def __init__(self, form: str = "sparse", eps_abs: float = 1e-9, eps_rel: float = 1e-10,
-                 max_iter: int = 200) -> None:
+    def __init__(
+        self,
+        form: str = "sparse",
+        eps_abs: float = 1e-9,
+        eps_rel: float = 1e-10,
+        max_iter: int = 200,
+    ) -> None:
         if form not in ("sparse", "dense"):
             raise ValueError(f"qp form must be 'sparse' or 'dense', got {form!r}")
         self.form = form
@@ -89,12 +95,12 @@ class QPSolver:
         s.settings.verbose = False
         return s
 
-    def _convert(self, m: object) -> object:
+    def _convert(self, m: Any) -> Any:
         if m is None:
             return None
         if self.form == "sparse":
             return m if isinstance(m, sp.csc_matrix) else sp.csc_matrix(m)
-        return np.asfortranarray(m.toarray() if sp.issparse(m) else m)  # type: ignore[union-attr]
+        return np.asfortranarray(m.toarray() if sp.issparse(m) else m)
 
     def _can_update(self, data: QPData) -> bool:
         last = self._last
@@ -108,44 +114,76 @@ class QPSolver:
             for k in vectors
         )
 
-    def solve(self, data: QPData) -> QPResult:
-        """Solve, reusing the set-up solver when only the numbers changed.
+    def _updated(self, data: QPData) -> Any:
+        """The held solver with data updated in place, or None if it must be set up anew.
 
-        On update only the matrices whose values changed are handed to piqp.
+        Only the matrices whose values changed are handed to piqp.
         """
+        solver, last = self._solver, self._last
+        if solver is None or last is None or not self._can_update(data):
+            return None
+        changed = {
+            k: None if _same_values(getattr(data, k), getattr(last, k)) else getattr(data, k)
+            for k in ("P", "A", "G")
+        }
+        try:
+            solver.update(
+                c=data.c,
+                b=data.b,
+                h_l=data.h_l,
+                h_u=data.h_u,
+                x_l=data.x_l,
+                x_u=data.x_u,
+                **changed,
+            )
+        except (ValueError, RuntimeError):
+            return None  # piqp refused the update: set up afresh
+        return solver
+
+    def _set_up(self, data: QPData) -> Any:
+        """A new solver set up with data; on failure none is kept (never solve() it)."""
+        self._solver, self._last = None, None
+        solver = self._new_solver()
+        solver.setup(
+            P=data.P,
+            c=data.c,
+            A=data.A,
+            b=data.b,
+            G=data.G,
+            h_l=data.h_l,
+            h_u=data.h_u,
+            x_l=data.x_l,
+            x_u=data.x_u,
+        )
+        self._solver = solver
+        return solver
+
+    def solve(self, data: QPData) -> QPResult:
+        """Solve, reusing the set-up solver when only the numbers changed."""
         t0 = time.perf_counter()
         if data.x_l is not None and data.x_u is not None and np.any(data.x_l > data.x_u):
             return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
         if data.h_l is not None and data.h_u is not None and np.any(data.h_l > data.h_u):
             return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
-        data = QPData(P=self._convert(data.P), c=data.c, A=self._convert(data.A),  # type: ignore[arg-type]
-                      b=data.b, G=self._convert(data.G), h_l=data.h_l, h_u=data.h_u,  # type: ignore[arg-type]
-                      x_l=data.x_l, x_u=data.x_u)
+        data = QPData(
+            P=self._convert(data.P),
+            c=data.c,
+            A=self._convert(data.A),
+            b=data.b,
+            G=self._convert(data.G),
+            h_l=data.h_l,
+            h_u=data.h_u,
+            x_l=data.x_l,
+            x_u=data.x_u,
+        )
         try:
-            updated = False
-            if self._can_update(data):
-                last = self._last
-                assert self._solver is not None and last is not None
-                changed = {k: (None if _same_values(getattr(data, k), getattr(last, k))
-                               else getattr(data, k)) for k in ("P", "A", "G")}
-                try:
-                    self._solver.update(c=data.c, b=data.b, h_l=data.h_l, h_u=data.h_u,
-                                        x_l=data.x_l, x_u=data.x_u, **changed)
-                    updated = True
-                except (ValueError, RuntimeError):
-                    updated = False  # piqp refused the update: set up afresh
-            if not updated:
-                self._solver, self._last = None, None
-                solver = self._new_solver()
-                solver.setup(P=data.P, c=data.c, A=data.A, b=data.b, G=data.G, h_l=data.h_l,
-                             h_u=data.h_u, x_l=data.x_l, x_u=data.x_u)
-                self._solver = solver
+            solver = self._updated(data) or self._set_up(data)
             self._last = data
-            status = self._solver.solve()
+            status = solver.solve()
         except (ValueError, RuntimeError, TypeError) as err:
             self._solver, self._last = None, None
             return QPResult(None, f"error: {err}", 0, time.perf_counter() - t0)
-        result = self._solver.result
+        result = solver.result
         elapsed = time.perf_counter() - t0
         if status != piqp.PIQP_SOLVED:
             return QPResult(None, status.name, int(result.info.iter), elapsed)

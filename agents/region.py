@@ -115,6 +115,4 @@ def _check_convex_simple(v: FloatArray) -> None:
         )
     turning = np.sum(np.arctan2(cross, np.einsum("ij,ij->i", e, e_next)))
     if abs(turning - 2 * np.pi) > 1e-6:
-        raise RegionError(
-            "the polygon is self-intersecting (its edges wind around more than once)"
-        )
+        raise RegionError("the polygon is self-intersecting (its edges wind around more than once)")

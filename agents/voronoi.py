@@ -176,7 +176,12 @@ def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -
         mask = np.ones(len(ids), dtype=bool)
         mask[n] = False
         cells.append(
-            voronoi_cell(region, rid, positions[n], [i for i, m in zip(ids, mask, strict=True) if m],
-                         positions[mask])
+            voronoi_cell(
+                region,
+                rid,
+                positions[n],
+                [i for i, m in zip(ids, mask, strict=True) if m],
+                positions[mask],
+            )
         )
     return cells

@@ -21,16 +21,24 @@ from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.local import RunResult, run_local
 from sim.scenario import Scenario, load_scenario, scenario_from_table
 
-PAPER = ("paper-uniform-20", "paper-gaussian-20", "paper-line-20", "paper-disk-20",
-         "paper-lqr-3-near", "paper-lqr-3-far", "paper-lqr-20")
+PAPER = (
+    "paper-uniform-20",
+    "paper-gaussian-20",
+    "paper-line-20",
+    "paper-disk-20",
+    "paper-lqr-3-near",
+    "paper-lqr-3-far",
+    "paper-lqr-20",
+)
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A plain fixed-width table (markdown-compatible)."""
     cells = [[str(h) for h in headers]] + [[_fmt(v) for v in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    lines = ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |"
-             for r in cells]
+    lines = [
+        "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |" for r in cells
+    ]
     lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
     return "\n".join(lines)
 
@@ -49,8 +57,11 @@ def _stats_us(samples: list[float]) -> tuple[float, float]:
 
 
 def _swarm_scenario(n: int, seed: int = 11, density: str = "gaussian") -> Scenario:
-    dens = ({"kind": "gaussian", "center": [0.8, 0.8], "k": 1.0} if density == "gaussian"
-            else {"kind": "uniform"})
+    dens = (
+        {"kind": "gaussian", "center": [0.8, 0.8], "k": 1.0}
+        if density == "gaussian"
+        else {"kind": "uniform"}
+    )
     base = load_scenario("paper-gaussian-20").table
     tab = copy.deepcopy(base)
     tab.update({"name": f"bench-{n}", "density": dens, "robots": {"count": n, "seed": seed}})
@@ -78,7 +89,7 @@ def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) ->
             for r in range(reps):
                 i = chosen[r % len(chosen)]
                 others = np.delete(pos, i, axis=0)
-                oids = ids[:i] + ids[i + 1:]
+                oids = ids[:i] + ids[i + 1 :]
                 t0 = time.perf_counter()
                 cell = voronoi_cell(sc.region, ids[i], pos[i], oids, others)
                 t1 = time.perf_counter()
@@ -114,8 +125,22 @@ def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) ->
             t_closed.append(time.perf_counter() - t0)
         rows.append([n, "closed form", "", "", "", "", "", "", *_stats_us(t_closed), "", ""])
     return table(
-        ["N", "solver", "cell med", "cell p90", "centroid med", "centroid p90", "build med",
-         "build p90", "solve med", "solve p90", "total med", "total p90"], rows)
+        [
+            "N",
+            "solver",
+            "cell med",
+            "cell p90",
+            "centroid med",
+            "centroid p90",
+            "build med",
+            "build p90",
+            "solve med",
+            "solve p90",
+            "total med",
+            "total p90",
+        ],
+        rows,
+    )
 
 
 def bench_swarm_step(sizes: Sequence[int] = (20, 100, 1000), updates: int = 4) -> str:
@@ -132,12 +157,27 @@ def bench_swarm_step(sizes: Sequence[int] = (20, 100, 1000), updates: int = 4) -
             for k, v in rec.timings.items():
                 phases.setdefault(k, []).append(v)
         med = float(np.median(walls))
-        rows.append([n, med * 1e3, med / n * 1e6,
-                     float(np.median(phases["cells_centroids"])) * 1e3,
-                     float(np.median(phases["qp_build"])) * 1e3,
-                     float(np.median(phases["qp_solve"])) * 1e3])
-    return table(["robots", "step med [ms]", "per robot [us]", "cells+centroids [ms]",
-                  "QP build [ms]", "QP solve [ms]"], rows)
+        rows.append(
+            [
+                n,
+                med * 1e3,
+                med / n * 1e6,
+                float(np.median(phases["cells_centroids"])) * 1e3,
+                float(np.median(phases["qp_build"])) * 1e3,
+                float(np.median(phases["qp_solve"])) * 1e3,
+            ]
+        )
+    return table(
+        [
+            "robots",
+            "step med [ms]",
+            "per robot [us]",
+            "cells+centroids [ms]",
+            "QP build [ms]",
+            "QP solve [ms]",
+        ],
+        rows,
+    )
 
 
 def _until(result: RunResult) -> tuple[int | None, float | None]:
@@ -155,9 +195,11 @@ def _h_star_monotonicity(result: RunResult) -> tuple[int, int, float, float]:
     return len(rises), max(len(hs) - 1, 0), max(rises) if rises else 0.0, ratio
 
 
-def bench_convergence(names: Sequence[str] = PAPER,
-                      controllers: Sequence[str] = ("drhcc", "crhcc", "lloyd", "lqr"),
-                      runner: Callable[[Scenario], RunResult] = run_local) -> str:
+def bench_convergence(
+    names: Sequence[str] = PAPER,
+    controllers: Sequence[str] = ("drhcc", "crhcc", "lloyd", "lqr"),
+    runner: Callable[[Scenario], RunResult] = run_local,
+) -> str:
     """Table 3: steps and sim time to residual < tol * diam, J, robot-steps outside S."""
     rows = []
     for name in names:
@@ -166,28 +208,63 @@ def bench_convergence(names: Sequence[str] = PAPER,
             res = runner(sc)
             k, t = _until(res)
             at = [s.residual for s in res.steps if abs(s.t - 0.2) < 1e-9]
-            rows.append([name, kind, "-" if k is None else k, "-" if t is None else t,
-                         at[0] if at else "-", res.steps[-1].residual, res.steps[-1].J,
-                         res.left_region, res.fallbacks, round(res.wall_time, 2)])
-    return table(["scenario", "controller", "steps to tol", "sim time [s]",
-                  "residual @0.2 s [m]", "final residual [m]", "final J",
-                  "outside S [robot-steps]", "fallbacks", "wall [s]"], rows)
+            rows.append(
+                [
+                    name,
+                    kind,
+                    "-" if k is None else k,
+                    "-" if t is None else t,
+                    at[0] if at else "-",
+                    res.steps[-1].residual,
+                    res.steps[-1].J,
+                    res.left_region,
+                    res.fallbacks,
+                    round(res.wall_time, 2),
+                ]
+            )
+    return table(
+        [
+            "scenario",
+            "controller",
+            "steps to tol",
+            "sim time [s]",
+            "residual @0.2 s [m]",
+            "final residual [m]",
+            "final J",
+            "outside S [robot-steps]",
+            "fallbacks",
+            "wall [s]",
+        ],
+        rows,
+    )
 
 
-def bench_h_star(names: Sequence[str] = ("paper-uniform-20", "paper-gaussian-20"),
-                 kappas: Sequence[float] = (math.inf, 1000.0, 200.0)) -> str:
+def bench_h_star(
+    names: Sequence[str] = ("paper-uniform-20", "paper-gaussian-20"),
+    kappas: Sequence[float] = (math.inf, 1000.0, 200.0),
+) -> str:
     """Table 4: how far H* (Theorem 1's Lyapunov function) is from monotone."""
     rows = []
     for name in names:
         for kappa in kappas:
             sc = load_scenario(name)
-            sc = Scenario(**{**vars(sc),
-                             "params": ControllerParams(**{**vars(sc.params), "kappa": kappa})})
+            sc = Scenario(
+                **{**vars(sc), "params": ControllerParams(**{**vars(sc.params), "kappa": kappa})}
+            )
             res = run_local(sc)
             count, of, largest, ratio = _h_star_monotonicity(res)
             rows.append([name, kappa, f"{count} / {of}", largest, ratio, res.converged])
-    return table(["scenario", "kappa [1/s^2]", "H* rises", "largest rise (rel.)",
-                  "H* end / start", "converged"], rows)
+    return table(
+        [
+            "scenario",
+            "kappa [1/s^2]",
+            "H* rises",
+            "largest rise (rel.)",
+            "H* end / start",
+            "converged",
+        ],
+        rows,
+    )
 
 
 def bench_core(quick: bool = False) -> None:
@@ -201,5 +278,6 @@ def bench_core(quick: bool = False) -> None:
     names = PAPER[:2] if quick else PAPER
     print(bench_convergence(names), flush=True)
     print("\n## 4. H* monotonicity (DRHCC)\n")
-    print(bench_h_star(kappas=(math.inf, 200.0) if quick else (math.inf, 1000.0, 200.0)),
-          flush=True)
+    print(
+        bench_h_star(kappas=(math.inf, 200.0) if quick else (math.inf, 1000.0, 200.0)), flush=True
+    )

@@ -35,8 +35,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sim.progress import Progress
 
     if args.transport != "local":
-        print(f"drhcc run: transport {args.transport!r} is not available yet; "
-              "use --transport local", file=sys.stderr)
+        print(
+            f"drhcc run: transport {args.transport!r} is not available yet; use --transport local",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
@@ -72,10 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a scenario and write summary, recording, figures")
-    run.add_argument("scenario", help="a bundled scenario name (see `drhcc scenarios`) or a TOML path")
+    run.add_argument(
+        "scenario", help="a bundled scenario name (see `drhcc scenarios`) or a TOML path"
+    )
     run.add_argument("--controller", choices=CONTROLLERS, help="override the scenario's controller")
-    run.add_argument("--transport", default="local", choices=("local", "zenoh"),
-                     help="local: every robot in this process")
+    run.add_argument(
+        "--transport",
+        default="local",
+        choices=("local", "zenoh"),
+        help="local: every robot in this process",
+    )
     run.add_argument("--out", help="output folder (default recordings/<scenario>-<UTC stamp>/)")
     run.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     run.add_argument("--json", action="store_true", help="also print a one-line JSON result")

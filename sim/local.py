@@ -62,8 +62,9 @@ class RunResult:
         return np.stack([s.positions for s in self.steps])
 
 
-def measure(scenario: Scenario, ids: list[int], positions: FloatArray
-            ) -> tuple[list[Cell], list[CellMetrics]]:
+def measure(
+    scenario: Scenario, ids: list[int], positions: FloatArray
+) -> tuple[list[Cell], list[CellMetrics]]:
     """B1-B3 for every robot: cells and their metrics from the true positions."""
     cells = all_cells(scenario.region, ids, positions)
     return cells, [cell_metrics(c, scenario.density) for c in cells]
@@ -97,9 +98,14 @@ def run_local(
         centroids = np.array([mt.centroid for mt in metrics])
         residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
         rec = StepRecord(
-            k=k, t=k * params.h_c, positions=positions.copy(), centroids=centroids,
-            cells=[c.vertices for c in cells], neighbours=[c.neighbours for c in cells],
-            residual=residual, J=float(sum(mt.cost for mt in metrics)),
+            k=k,
+            t=k * params.h_c,
+            positions=positions.copy(),
+            centroids=centroids,
+            cells=[c.vertices for c in cells],
+            neighbours=[c.neighbours for c in cells],
+            residual=residual,
+            J=float(sum(mt.cost for mt in metrics)),
             timings={"cells_centroids": t1 - t0},
         )
         if residual < tol or k == max_updates:
@@ -112,10 +118,16 @@ def run_local(
         index = {rid: n for n, rid in enumerate(ids)}
         new_plans = np.zeros((n_rob, params.horizon, 2))
         if params.kind == "crhcc":
-            edges = sorted({(min(i, index[j]), max(i, index[j]))
-                            for i, c in enumerate(cells) for j in c.neighbours})
-            u, result = solve_centralised(params, region, positions, centroids, edges,
-                                          central_solver)
+            edges = sorted(
+                {
+                    (min(i, index[j]), max(i, index[j]))
+                    for i, c in enumerate(cells)
+                    for j in c.neighbours
+                }
+            )
+            u, result = solve_centralised(
+                params, region, positions, centroids, edges, central_solver
+            )
             if u is None:
                 rec.fallbacks = n_rob
                 for i in range(n_rob):
@@ -128,8 +140,10 @@ def run_local(
             costs: list[float | None] = []
             for i, rid in enumerate(ids):
                 own = RobotView(rid, positions[i], centroids[i], plans[i])
-                nbrs = [RobotView(j, positions[index[j]], centroids[index[j]], plans[index[j]])
-                        for j in cells[i].neighbours]
+                nbrs = [
+                    RobotView(j, positions[index[j]], centroids[index[j]], plans[index[j]])
+                    for j in cells[i].neighbours
+                ]
                 res = controllers[i].step(own, nbrs)
                 new_plans[i] = res.plan
                 rec.fallbacks += int(res.fallback)
@@ -148,5 +162,6 @@ def run_local(
         steps.append(rec)
         if on_step:
             on_step(rec)
-    return RunResult(scenario, params.kind, ids, steps, converged,
-                     time.perf_counter() - start, left, fallbacks)
+    return RunResult(
+        scenario, params.kind, ids, steps, converged, time.perf_counter() - start, left, fallbacks
+    )

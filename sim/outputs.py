@@ -32,16 +32,21 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
     steps = result.steps
     last = steps[-1]
     h_star = [_finite_or_none(s.H_star) for s in steps]
-    rises = [(b - a) / a for a, b in zip(h_star, h_star[1:], strict=False)
-             if a is not None and b is not None and a > 0 and b > a]
+    rises = [
+        (b - a) / a
+        for a, b in zip(h_star, h_star[1:], strict=False)
+        if a is not None and b is not None and a > 0 and b > a
+    ]
     at_02 = [s.residual for s in steps if abs(s.t - 0.2) < 1e-9]
     return {
         "scenario": sc.name,
         "controller": result.controller,
         "region": sc.region.vertices.tolist(),
         "density": sc.density_table,
-        "params": {k: (v if not isinstance(v, float) or math.isfinite(v) else str(v))
-                   for k, v in vars(sc.params).items()},
+        "params": {
+            k: (v if not isinstance(v, float) or math.isfinite(v) else str(v))
+            for k, v in vars(sc.params).items()
+        },
         "ids": list(result.ids),
         "initial_positions": steps[0].positions.tolist(),
         "final_positions": last.positions.tolist(),
@@ -57,8 +62,11 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "residual": [s.residual for s in steps],
         "J": [s.J for s in steps],
         "H_star": h_star,
-        "H_star_rises": {"count": len(rises), "of": max(len([h for h in h_star if h]) - 1, 0),
-                         "largest_relative": max(rises) if rises else 0.0},
+        "H_star_rises": {
+            "count": len(rises),
+            "of": max(len([h for h in h_star if h]) - 1, 0),
+            "largest_relative": max(rises) if rises else 0.0,
+        },
         "left_region": result.left_region,
         "fallbacks": result.fallbacks,
     }
@@ -72,8 +80,14 @@ def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]
         "centroids": {**base, "centroids": rec.centroids.tolist()},
         "cells": {**base, "cells": [c.tolist() for c in rec.cells]},
         "neighbours": {**base, "neighbours": [list(n) for n in rec.neighbours]},
-        "metrics": {**base, "residual": rec.residual, "J": rec.J, "H_star": rec.H_star,
-                    "fallbacks": rec.fallbacks, "wall": rec.wall},
+        "metrics": {
+            **base,
+            "residual": rec.residual,
+            "J": rec.J,
+            "H_star": rec.H_star,
+            "fallbacks": rec.fallbacks,
+            "wall": rec.wall,
+        },
     }
     if rec.plans is not None:
         msgs["plans"] = {**base, "plans": rec.plans.tolist()}
@@ -89,15 +103,19 @@ def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
             "source": sc.source,
             "table": json.dumps(sc.table, default=str),
         },
-        "run": {"controller": result.controller, "transport": "local",
-                "schema_version": str(SCHEMA_VERSION)},
+        "run": {
+            "controller": result.controller,
+            "transport": "local",
+            "schema_version": str(SCHEMA_VERSION),
+        },
     }
     with Recorder(path, metadata=meta) as rec:
         for step in result.steps:
             t_ns = int(round(step.t * 1e9))
             for kind, payload in _step_messages(step, result.ids).items():
-                rec.write(f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns,
-                          publish_time_ns=t_ns)
+                rec.write(
+                    f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns, publish_time_ns=t_ns
+                )
 
 
 def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:
@@ -139,8 +157,10 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("wall time [s]", f"{summary['wall_time']:.2f}"),
         ("converged", summary["converged"]),
         ("residual [m]", f"{summary['final_residual']:.3e} (tol {summary['residual_tol']:.1e})"),
-        ("residual at 0.2 s [m]",
-         "-" if summary["residual_at_0.2s"] is None else f"{summary['residual_at_0.2s']:.3e}"),
+        (
+            "residual at 0.2 s [m]",
+            "-" if summary["residual_at_0.2s"] is None else f"{summary['residual_at_0.2s']:.3e}",
+        ),
         ("J (start -> end)", f"{summary['J'][0]:.4e} -> {summary['J'][-1]:.4e}"),
         ("H* rises", f"{summary['H_star_rises']['count']} of {summary['H_star_rises']['of']}"),
         ("left region [robot-steps]", summary["left_region"]),
@@ -148,4 +168,3 @@ def summary_table(summary: dict[str, Any]) -> str:
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
-

@@ -13,8 +13,9 @@ class Progress:
     CI) only the final line is written.
     """
 
-    def __init__(self, duration: float, width: int = 30, stream: TextIO | None = None,
-                 every: int = 5) -> None:
+    def __init__(
+        self, duration: float, width: int = 30, stream: TextIO | None = None, every: int = 5
+    ) -> None:
         self.duration = duration
         self.width = width
         self.stream = stream or sys.stderr

@@ -11,9 +11,25 @@ import pytest
 
 from sim.recording import read_messages, read_metadata
 
-REQUIRED = ["scenario", "controller", "region", "density", "ids", "initial_positions",
-            "final_positions", "steps", "sim_time", "wall_time", "converged", "t",
-            "residual", "J", "H_star", "left_region", "fallbacks"]
+REQUIRED = [
+    "scenario",
+    "controller",
+    "region",
+    "density",
+    "ids",
+    "initial_positions",
+    "final_positions",
+    "steps",
+    "sim_time",
+    "wall_time",
+    "converged",
+    "t",
+    "residual",
+    "J",
+    "H_star",
+    "left_region",
+    "fallbacks",
+]
 
 GOOD = """
 [region]
@@ -28,8 +44,13 @@ duration = 0.05
 
 
 def drhcc(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "sim.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
 
 
 def test_scenarios_lists_every_paper_scenario() -> None:
@@ -37,8 +58,15 @@ def test_scenarios_lists_every_paper_scenario() -> None:
     out = drhcc("scenarios")
     assert out.returncode == 0
     names = {line.split()[0] for line in out.stdout.splitlines() if line.strip()}
-    for name in ("paper-uniform-20", "paper-gaussian-20", "paper-line-20", "paper-disk-20",
-                 "paper-lqr-3-near", "paper-lqr-3-far", "paper-lqr-20"):
+    for name in (
+        "paper-uniform-20",
+        "paper-gaussian-20",
+        "paper-line-20",
+        "paper-disk-20",
+        "paper-lqr-3-near",
+        "paper-lqr-3-far",
+        "paper-lqr-20",
+    ):
         assert name in names
 
 
@@ -66,22 +94,32 @@ def test_run_writes_summary_recording_and_figures(tmp_path: Path) -> None:
 
 def test_controller_switch(tmp_path: Path) -> None:
     """--controller replaces the scenario's controller in the run and its summary."""
-    out = drhcc("run", "paper-uniform-20", "--controller", "lloyd", "--duration", "0.03",
-                "--out", str(tmp_path))
+    out = drhcc(
+        "run",
+        "paper-uniform-20",
+        "--controller",
+        "lloyd",
+        "--duration",
+        "0.03",
+        "--out",
+        str(tmp_path),
+    )
     assert out.returncode == 0, out.stderr
     assert json.loads((tmp_path / "summary.json").read_text())["controller"] == "lloyd"
 
 
 BAD = {
     "unknown key": (GOOD.replace("[timing]", "[timing]\nspeed = 3"), "timing.speed"),
-    "wrong type": (GOOD.replace('kind = "uniform"', 'kind = "uniform"\nweight = "heavy"'),
-                   "density.weight"),
-    "non-convex region": (GOOD.replace("box = [0, 0, 1, 1]",
-                                       "vertices = [[0,0],[2,0],[1,0.5],[2,2],[0,2]]"),
-                          "convex"),
+    "wrong type": (
+        GOOD.replace('kind = "uniform"', 'kind = "uniform"\nweight = "heavy"'),
+        "density.weight",
+    ),
+    "non-convex region": (
+        GOOD.replace("box = [0, 0, 1, 1]", "vertices = [[0,0],[2,0],[1,0.5],[2,2],[0,2]]"),
+        "convex",
+    ),
     "robot outside": (GOOD.replace("[0.5, 0.8]", "[1.5, 0.8]"), "robots.positions"),
-    "robots on top of each other": (GOOD.replace("[0.5, 0.8]", "[0.2, 0.2]"),
-                                    "robots.positions"),
+    "robots on top of each other": (GOOD.replace("[0.5, 0.8]", "[0.2, 0.2]"), "robots.positions"),
     "non-positive weight": (GOOD + "\n[controller]\neta = -1.0\n", "controller.eta"),
     "non-finite number": (GOOD + "\n[controller]\nxi = nan\n", "controller.xi"),
 }

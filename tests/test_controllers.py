@@ -61,14 +61,17 @@ def test_sparse_and_dense_forms_agree() -> None:
 def test_active_constraints_all_hold(form: str) -> None:
     """Input box, region, compatibility and terminal box hold at the optimum, some active."""
     region = unit_square()
-    params = ControllerParams(**{**BASE, "u_max": 0.8, "kappa": 300.0, "eps": 0.02,
-                                 "qp_form": form})
+    params = ControllerParams(
+        **{**BASE, "u_max": 0.8, "kappa": 300.0, "eps": 0.02, "qp_form": form}
+    )
     p0 = np.array([0.03, 0.04])
     # neighbours and centroid pull the robot out through the corner
     own_plan = np.tile([-0.5, -0.5], (10, 1))
     own = RobotView(0, p0, np.array([0.06, 0.06]), own_plan)
-    nbrs = [RobotView(1, np.array([0.3, 0.05]), np.array([0.6, 0.4]), np.zeros((10, 2))),
-            RobotView(2, np.array([0.05, 0.3]), np.array([0.4, 0.6]), np.zeros((10, 2)))]
+    nbrs = [
+        RobotView(1, np.array([0.3, 0.05]), np.array([0.6, 0.4]), np.zeros((10, 2))),
+        RobotView(2, np.array([0.05, 0.3]), np.array([0.4, 0.6]), np.zeros((10, 2))),
+    ]
     res = DRHCC(params, region).step(own, nbrs)
     assert not res.fallback, res.status
     tol = 1e-7
@@ -103,8 +106,11 @@ def test_cvt_is_an_equilibrium() -> None:
     cen = np.array([cell_metrics(c, Uniform()).centroid for c in cells])
     assert np.max(np.abs(cen - pos)) < 1e-12
     views = _views(pos, cen, [np.zeros((10, 2))] * 9)
-    for ctrl in (DRHCC(ControllerParams(**BASE, kappa=100.0), region),
-                 LQR(ControllerParams(**BASE), region), Lloyd(ControllerParams(**BASE), region)):
+    for ctrl in (
+        DRHCC(ControllerParams(**BASE, kappa=100.0), region),
+        LQR(ControllerParams(**BASE), region),
+        Lloyd(ControllerParams(**BASE), region),
+    ):
         for i in range(9):
             res = ctrl.step(views[i], [views[j] for j in cells[i].neighbours])
             assert np.max(np.abs(res.plan)) < 1e-7
@@ -126,8 +132,7 @@ def test_sum_of_local_costs_equals_centralised_cost() -> None:
         prob = type(prob)(**{**vars(prob), "neighbour_traj": traj[list(c.neighbours)]})
         total += prob.cost(u[i])
         edges |= {(min(i, j), max(i, j)) for j in c.neighbours}
-    assert total == pytest.approx(centralised_cost(params, pos, u, cen, sorted(edges)),
-                                  rel=1e-12)
+    assert total == pytest.approx(centralised_cost(params, pos, u, cen, sorted(edges)), rel=1e-12)
 
 
 def test_centralised_qp_minimises_the_centralised_cost() -> None:
@@ -150,8 +155,9 @@ def test_lloyd_saturates_keeping_direction() -> None:
     """u = -k_p (p - C) scaled to |u|_inf <= u_max."""
     region = unit_square()
     params = ControllerParams(**BASE, lloyd_gain=100.0)
-    res = Lloyd(params, region).step(RobotView(0, np.array([0.1, 0.2]), np.array([0.5, 0.4]),
-                                               None), [])
+    res = Lloyd(params, region).step(
+        RobotView(0, np.array([0.1, 0.2]), np.array([0.5, 0.4]), None), []
+    )
     u = res.plan[0]
     assert np.max(np.abs(u)) == pytest.approx(params.u_max)
     assert math.isclose(u[1] / u[0], 0.2 / 0.4)

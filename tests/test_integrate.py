@@ -13,11 +13,16 @@ DENSITIES = {
     "uniform": {"kind": "uniform"},
     "gaussian-paper": {"kind": "gaussian", "center": [0.8, 0.8], "k": 1.0},
     "gaussian-std": {"kind": "gaussian", "center": [0.3, 0.6], "std": 0.1, "weight": 2.0},
-    "mixture": {"kind": "mixture", "components": [
-        {"weight": 1.0, "mean": [0.2, 0.3], "cov": [[0.01, 0.004], [0.004, 0.02]]},
-        {"weight": 0.5, "mean": [0.7, 0.8], "cov": [[0.03, -0.01], [-0.01, 0.02]]}]},
+    "mixture": {
+        "kind": "mixture",
+        "components": [
+            {"weight": 1.0, "mean": [0.2, 0.3], "cov": [[0.01, 0.004], [0.004, 0.02]]},
+            {"weight": 0.5, "mean": [0.7, 0.8], "cov": [[0.03, -0.01], [-0.01, 0.02]]},
+        ],
+    },
     "line-paper": {"kind": "line", "k": 400.0, "a": 1.0, "b": -1.0, "c": 0.0},
     "disk": {"kind": "disk", "k": 20.0, "center": [0.5, 0.5], "r": 0.3, "sharpness": 50.0},
+    "disk-sharp": {"kind": "disk", "k": 400.0, "center": [0.5, 0.5], "r": 0.3},
 }
 
 GRID = np.array([[0.1, 0.5, 1.0, 0.2], [0.3, 2.0, 0.1, 0.0], [1.0, 0.4, 0.6, 3.0]])
@@ -60,8 +65,9 @@ def _grid_reference(vertices: np.ndarray, values: np.ndarray) -> np.ndarray:
     ny, nx = values.shape
     hx, hy = 1.0 / (nx - 1), 1.0 / (ny - 1)
     poly = Polygon(vertices)
-    density = density_from_table({"kind": "grid", "values": values.tolist(),
-                                  "bounds": [0, 0, 1, 1]})
+    density = density_from_table(
+        {"kind": "grid", "values": values.tolist(), "bounds": [0, 0, 1, 1]}
+    )
     tot = np.zeros(4)
     for j in range(ny - 1):
         for i in range(nx - 1):
@@ -80,8 +86,7 @@ def _grid_reference(vertices: np.ndarray, values: np.ndarray) -> np.ndarray:
 def test_grid_centroid_matches_exact_piecewise_reference(cells) -> None:
     """A bilinear raster's centroid is within 1e-6 diam of the exact piecewise integral."""
     region, cs = cells
-    density = density_from_table({"kind": "grid", "values": GRID.tolist(),
-                                  "bounds": [0, 0, 1, 1]})
+    density = density_from_table({"kind": "grid", "values": GRID.tolist(), "bounds": [0, 0, 1, 1]})
     for cell in cs:
         got = cell_metrics(cell, density).centroid
         assert np.linalg.norm(got - _grid_reference(cell.vertices, GRID)) < 1e-6 * region.diameter
@@ -96,8 +101,9 @@ def test_coarse_fixed_grid_fails_the_line_density(cells) -> None:
         v = cell.vertices
         tris = np.stack([np.repeat(v[:1], len(v) - 2, 0), v[1:-1], v[2:]], axis=1)
         tot = integrate._triangle_integrals(tris, density, 5).sum(axis=0)
-        worst = max(worst, float(np.linalg.norm(tot[1:3] / tot[0]
-                                                - _fixed_rule_centroid(v, density, 6))))
+        worst = max(
+            worst, float(np.linalg.norm(tot[1:3] / tot[0] - _fixed_rule_centroid(v, density, 6)))
+        )
     assert worst > 1e-6 * region.diameter
 
 

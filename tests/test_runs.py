@@ -17,8 +17,9 @@ from sim.scenario import Scenario, bundled_scenarios, load_scenario
 def _run(name: str, controller: str | None = None, kappa: float | None = None) -> RunResult:
     sc = load_scenario(name, controller=controller)
     if kappa is not None:
-        sc = Scenario(**{**vars(sc), "params": ControllerParams(**{**vars(sc.params),
-                                                                     "kappa": kappa})})
+        sc = Scenario(
+            **{**vars(sc), "params": ControllerParams(**{**vars(sc.params), "kappa": kappa})}
+        )
     return run_local(sc)
 
 
@@ -47,7 +48,7 @@ def test_h_star_decays_overall(name: str, kappa: float) -> None:
     assert len(hs) == len(res.steps) - 1
     assert hs[-1] < 1e-2 * hs[0]
     # and the late part is below the early part at every step: no blow-up after settling
-    assert max(hs[len(hs) // 2:]) < hs[0]
+    assert max(hs[len(hs) // 2 :]) < hs[0]
 
 
 @pytest.mark.parametrize("name", PAPER_20 + ["paper-lqr-3-far", "paper-lqr-20"])

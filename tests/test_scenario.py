@@ -19,9 +19,15 @@ from sim.scenario import (
 
 BUNDLED = [name for name, _ in bundled_scenarios()]
 REQUIRED_BUNDLED = {
-    "paper-uniform-20", "paper-gaussian-20", "paper-line-20", "paper-disk-20",
-    "paper-lqr-3-near", "paper-lqr-3-far", "paper-lqr-20",
-    "hexagon-mixture-12", "triangle-uniform-10",
+    "paper-uniform-20",
+    "paper-gaussian-20",
+    "paper-line-20",
+    "paper-disk-20",
+    "paper-lqr-3-near",
+    "paper-lqr-3-far",
+    "paper-lqr-20",
+    "hexagon-mixture-12",
+    "triangle-uniform-10",
 }
 
 SECTIONS = {
@@ -86,8 +92,10 @@ def test_bundled_scenario_loads(name: str) -> None:
 
 def test_bundled_square_scenarios_share_parameters() -> None:
     """The unit-square scenarios use one parameter set and one duration."""
-    loaded = [load_scenario(n) for n in ("paper-uniform-20", "paper-gaussian-20",
-                                        "paper-line-20", "paper-disk-20")]
+    loaded = [
+        load_scenario(n)
+        for n in ("paper-uniform-20", "paper-gaussian-20", "paper-line-20", "paper-disk-20")
+    ]
     assert len({s.params for s in loaded}) == 1
     assert len({(s.duration, s.residual_tol) for s in loaded}) == 1
 
@@ -251,9 +259,14 @@ def test_inf_is_allowed_for_kappa_and_eps(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("section", "key"),
     [
-        ("controller", "xi"), ("controller", "eta"), ("controller", "sigma"),
-        ("controller", "u_max"), ("controller", "lloyd_gain"), ("timing", "dt"),
-        ("timing", "duration"), ("stop", "residual_tol"),
+        ("controller", "xi"),
+        ("controller", "eta"),
+        ("controller", "sigma"),
+        ("controller", "u_max"),
+        ("controller", "lloyd_gain"),
+        ("timing", "dt"),
+        ("timing", "duration"),
+        ("stop", "residual_tol"),
     ],
 )
 def test_inf_is_refused_elsewhere(tmp_path: Path, section: str, key: str) -> None:
@@ -265,9 +278,15 @@ def test_inf_is_refused_elsewhere(tmp_path: Path, section: str, key: str) -> Non
 @pytest.mark.parametrize(
     ("section", "key"),
     [
-        ("controller", "xi"), ("controller", "eta"), ("controller", "sigma"),
-        ("controller", "kappa"), ("controller", "eps"), ("controller", "u_max"),
-        ("controller", "lloyd_gain"), ("timing", "dt"), ("timing", "duration"),
+        ("controller", "xi"),
+        ("controller", "eta"),
+        ("controller", "sigma"),
+        ("controller", "kappa"),
+        ("controller", "eps"),
+        ("controller", "u_max"),
+        ("controller", "lloyd_gain"),
+        ("timing", "dt"),
+        ("timing", "duration"),
         ("stop", "residual_tol"),
     ],
 )
@@ -333,9 +352,7 @@ def test_degenerate_region_is_refused(tmp_path: Path) -> None:
     assert message.startswith("region:") and "zero area" in message
 
 
-@pytest.mark.parametrize(
-    "body", ["", "box = [0, 0, 1, 1]\nvertices = [[0, 0], [1, 0], [0, 1]]"]
-)
+@pytest.mark.parametrize("body", ["", "box = [0, 0, 1, 1]\nvertices = [[0, 0], [1, 0], [0, 1]]"])
 def test_region_needs_exactly_one_form(tmp_path: Path, body: str) -> None:
     """[region] takes exactly one of vertices or box."""
     assert load_error(tmp_path, scenario_text(region=body)).startswith("region:")
@@ -365,9 +382,7 @@ def test_density_errors_are_wrapped(tmp_path: Path) -> None:
 
 def test_robot_outside_region_is_refused(tmp_path: Path) -> None:
     """A start outside the region is refused naming its index and coordinates."""
-    text = scenario_text(
-        robots="positions = [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [1.2, 0.5]]"
-    )
+    text = scenario_text(robots="positions = [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [1.2, 0.5]]")
     message = load_error(tmp_path, text)
     assert message.startswith("robots.positions[3]: (1.2, 0.5) is outside the region")
 

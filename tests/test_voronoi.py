@@ -20,8 +20,9 @@ def _brute_force_cell(region_vertices: np.ndarray, p: np.ndarray, others: np.nda
         mid = 0.5 * (p + q)
         t = np.array([-n[1], n[0]]) / np.linalg.norm(n)
         u = -n / np.linalg.norm(n)
-        half = Polygon([mid + big * t, mid + big * t + big * u, mid - big * t + big * u,
-                        mid - big * t])
+        half = Polygon(
+            [mid + big * t, mid + big * t + big * u, mid - big * t + big * u, mid - big * t]
+        )
         cell = cell.intersection(half)
     return cell
 
@@ -70,8 +71,11 @@ def test_delaunay_edge_outside_region_is_not_a_neighbour() -> None:
     region = unit_square()
     pos = np.array([[0.2, 0.9], [0.8, 0.9], [0.5, 0.8], [0.5, 0.2]])
     tri = Delaunay(pos)
-    edges = {tuple(sorted((int(s[a]), int(s[b])))) for s in tri.simplices for a, b in
-             ((0, 1), (1, 2), (0, 2))}
+    edges = {
+        tuple(sorted((int(s[a]), int(s[b]))))
+        for s in tri.simplices
+        for a, b in ((0, 1), (1, 2), (0, 2))
+    }
     assert (0, 1) in edges
     cells = all_cells(region, range(4), pos)
     assert 1 not in cells[0].neighbours and 0 not in cells[1].neighbours

@@ -1,0 +1,519 @@
+"""Scenario files: one TOML file says where, what, who and how (ALGORITHM.md sections 1, 3, 8).
+
+A scenario is a bundled name (``drhcc scenarios`` lists them; the files live in
+``sim/scenarios/<name>.toml``) or the path of a ``.toml`` file. Every key is checked before
+anything runs; a wrong key, type or value is refused with a one-line ``ScenarioError`` that
+names the key, says what is wrong and how to fix it.
+
+Format (lengths in [m], times in [s])::
+
+    name = "paper-gaussian-20"     # optional, defaults to the file's stem
+    description = "Fig. 2: ..."    # optional, one line
+
+    [region]                       # required: exactly one of
+    vertices = [[0, 0], [1, 0], [1, 1], [0, 1]]   # a convex polygon (counter-clockwise) [m]
+    # box = [0, 0, 1, 1]                          # [xmin, ymin, xmax, ymax] [m]
+
+    [density]                      # required; kind and its parameters:
+    kind = "gaussian"              #   uniform:  weight
+    center = [0.8, 0.8]            #   gaussian: center, k [1/m^2] (paper form) or std [m], weight
+    k = 1.0                        #   mixture:  components = [{weight, mean, cov}, ...]
+                                   #   line:     k, a, b, c      (exp(-k (a x + b y + c)^2))
+                                   #   disk:     k, center, r, a, b, sharpness
+                                   #   grid:     values (rows along y), bounds (default: bbox)
+
+    [robots]                       # required: either random positions ...
+    count = 20                     #   number of robots (>= 1)
+    seed = 1                       #   numpy default_rng(seed), uniform in the region
+    # positions = [[0.1, 0.2], ...]  # ... or explicit start points [m] (count optional)
+    # ids = [0, 1, ...]            # optional unique non-negative ints, default 0..n-1
+
+    [controller]                   # optional; defaults are agents.params.ControllerParams
+    kind = "drhcc"                 # drhcc | crhcc | lloyd | lqr
+    xi = 1.0                       # coupling and centroid weight [1/s]
+    eta = 0.01                     # input weight [s]
+    sigma = 1.0                    # terminal weight [1]
+    kappa = inf                    # compatibility constant [1/s^2]; inf drops the constraint
+    eps = inf                      # terminal level [m^2]; inf drops the terminal set
+    u_max = 1.0                    # input box |u|_inf <= u_max [m/s]
+    lloyd_gain = 10.0              # k_p of the Lloyd law [1/s]
+    qp_form = "sparse"             # sparse | dense
+
+    [timing]                       # optional
+    dt = 0.01                      # integration step [s]
+    horizon = 10                   # N >= 2 steps
+    update_every = 1               # m steps between updates, 1 <= m < N
+    duration = 1.0                 # simulated time [s]
+
+    [stop]                         # optional
+    residual_tol = 1e-3            # stop when max_i |p_i - C_i| < residual_tol * diam(S)
+
+Rules: integers are accepted where a number is expected, booleans never; ``horizon``,
+``update_every``, ``count``, ``seed`` and ``ids`` must be integers. No number may be nan,
+and only ``controller.kappa`` and ``controller.eps`` may be ``inf``. All weights, ``dt``,
+``duration`` and ``residual_tol`` must be positive. Random starts are drawn by rejection
+sampling in the region's bounding box, at least 1e-3 * diam(S) apart; explicit starts must
+lie in the region and no two may be closer than 1e-9 * diam(S).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from agents.density import Density, DensityError, density_from_table
+from agents.params import CONTROLLERS, QP_FORMS, ControllerParams
+from agents.region import ConvexRegion, RegionError
+
+FloatArray = NDArray[np.float64]
+
+#: random starts keep at least this separation [diam(S)]
+RANDOM_SEPARATION = 1e-3
+#: explicit starts closer than this [diam(S)] count as the same point
+SAME_POINT = 1e-9
+#: candidates drawn per robot before rejection sampling gives up
+MAX_DRAWS_PER_ROBOT = 10_000
+
+_TABLES: dict[str, tuple[str, ...]] = {
+    "region": ("vertices", "box"),
+    "robots": ("count", "seed", "positions", "ids"),
+    "controller": ("kind", "xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain", "qp_form"),
+    "timing": ("dt", "horizon", "update_every", "duration"),
+    "stop": ("residual_tol",),
+}
+_TOP_KEYS = ("name", "description", "region", "density", "robots", "controller", "timing", "stop")
+_REQUIRED = ("region", "density", "robots")
+_POSITIVE_CONTROLLER = ("xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain")
+_MAY_BE_INF = ("kappa", "eps")
+DEFAULT_DURATION = 1.0  # [s]
+DEFAULT_RESIDUAL_TOL = 1e-3  # [diam(S)]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the one-line message names the key and the fix."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(message.split()))
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario, ready to run.
+
+    ``positions`` (n,2) [m] is read-only; ``ids`` are the robots' ids in the same order.
+    ``duration`` [s] is the simulated time; the run stops early once
+    ``max_i |p_i - C_i| < residual_tol * region.diameter``. ``density_table`` is the
+    ``[density]`` table exactly as given and ``table`` the whole parsed file (metadata).
+    ``source`` is the bundled name or the file path. (``eq=False``: arrays inside, so
+    scenarios compare by identity.)
+    """
+
+    name: str
+    description: str
+    region: ConvexRegion
+    density: Density
+    density_table: dict[str, Any]
+    ids: tuple[int, ...]
+    positions: FloatArray
+    params: ControllerParams
+    duration: float
+    residual_tol: float
+    source: str
+    table: dict[str, Any]
+
+
+# --- public API -----------------------------------------------------------------------
+
+
+def bundled_scenarios() -> list[tuple[str, str]]:
+    """(name, one-line description) of every bundled scenario, sorted by name."""
+    out = []
+    for name, text in _bundled_files().items():
+        try:
+            description = tomllib.loads(text).get("description", "")
+        except tomllib.TOMLDecodeError:
+            description = "(unreadable: TOML syntax error)"
+        out.append((name, str(description)))
+    return sorted(out)
+
+
+def load_scenario(
+    name_or_path: str, *, controller: str | None = None, duration: float | None = None
+) -> Scenario:
+    """Load a bundled scenario by name, or a ``.toml`` file by path, and validate it.
+
+    ``controller`` overrides ``controller.kind``; ``duration`` [s] overrides
+    ``timing.duration``. Both are validated like the file's own values.
+    """
+    bundled = _bundled_files()
+    path = Path(name_or_path)
+    if name_or_path in bundled:
+        text, source = bundled[name_or_path], name_or_path
+    elif name_or_path.endswith(".toml") or path.is_file() or len(path.parts) > 1:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(
+                f"scenario file {name_or_path!r}: cannot read it ({exc}) "
+                "(give an existing .toml file or a bundled name)"
+            ) from None
+        source = name_or_path
+    else:
+        raise ScenarioError(
+            f"scenario {name_or_path!r}: not a bundled scenario nor a .toml file "
+            f"(bundled: {', '.join(sorted(bundled))})"
+        )
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(
+            f"scenario file {source!r}: TOML syntax error: {exc} (fix the file's syntax)"
+        ) from None
+    if controller is not None:
+        table = _with(table, "controller", "kind", controller)
+    if duration is not None:
+        table = _with(table, "timing", "duration", duration)
+    return scenario_from_table(table, source)
+
+
+def scenario_from_table(table: dict[str, Any], source: str) -> Scenario:
+    """Validate a parsed scenario table (see the module docstring) and build the Scenario."""
+    _check_keys(table, _TOP_KEYS, "", "table or key")
+    for key in _REQUIRED:
+        if key not in table:
+            raise ScenarioError(f"{key}: missing required table (add a [{key}] table)")
+    for key in ("region", "density", "robots", "controller", "timing", "stop"):
+        if key in table and not isinstance(table[key], dict):
+            raise ScenarioError(
+                f"{key}: must be a table, got {_type(table[key])} (write it as [{key}])"
+            )
+    for key, known in _TABLES.items():
+        _check_keys(table.get(key, {}), known, key + ".", "key")
+
+    name = _string(table, "name", Path(source).stem)
+    if not name:
+        raise ScenarioError("name: must not be empty (give the scenario a name)")
+    description = _string(table, "description", "")
+    region = _region(table["region"])
+    density_table = table["density"]
+    try:
+        density = density_from_table(density_table, _bbox(region))
+    except DensityError as exc:
+        raise ScenarioError(str(exc)) from None
+    params = _params(table.get("controller", {}), table.get("timing", {}))
+    timing = table.get("timing", {})
+    duration = _number(timing, "timing.duration", DEFAULT_DURATION)
+    if duration < params.dt:
+        raise ScenarioError(
+            f"timing.duration: {duration} s is shorter than one step dt = {params.dt} s "
+            "(make duration >= dt)"
+        )
+    residual_tol = _number(table.get("stop", {}), "stop.residual_tol", DEFAULT_RESIDUAL_TOL)
+    ids, positions = _robots(table["robots"], region)
+    return Scenario(
+        name=name,
+        description=description,
+        region=region,
+        density=density,
+        density_table=density_table,
+        ids=ids,
+        positions=positions,
+        params=params,
+        duration=duration,
+        residual_tol=residual_tol,
+        source=source,
+        table=table,
+    )
+
+
+# --- sections ---------------------------------------------------------------------------
+
+
+def _region(t: Mapping[str, Any]) -> ConvexRegion:
+    """[region]: exactly one of vertices (convex polygon) or box."""
+    if ("vertices" in t) == ("box" in t):
+        raise ScenarioError(
+            "region: give exactly one of vertices = [[x, y], ...] or box = [xmin, ymin, xmax, ymax]"
+        )
+    try:
+        if "vertices" in t:
+            v = _points(t["vertices"], "region.vertices")
+            return ConvexRegion.from_vertices(v)
+        box = t["box"]
+        if not isinstance(box, list) or len(box) != 4 or not all(_is_number(c) for c in box):
+            raise ScenarioError(
+                f"region.box: must be 4 numbers [xmin, ymin, xmax, ymax], got {box!r}"
+            )
+        xmin, ymin, xmax, ymax = (float(c) for c in box)
+        if not all(math.isfinite(c) for c in (xmin, ymin, xmax, ymax)):
+            raise ScenarioError(f"region.box: must be finite, got {box!r} (use finite bounds)")
+        if not (xmax > xmin and ymax > ymin):
+            raise ScenarioError(
+                f"region.box: {box!r} has xmax <= xmin or ymax <= ymin "
+                "(write it as [xmin, ymin, xmax, ymax])"
+            )
+        return ConvexRegion.box(xmin, ymin, xmax, ymax)
+    except RegionError as exc:
+        raise ScenarioError(f"region: {exc}") from None
+
+
+def _params(ctrl: Mapping[str, Any], timing: Mapping[str, Any]) -> ControllerParams:
+    """[controller] and [timing] over the defaults of ControllerParams."""
+    d = ControllerParams()
+    values: dict[str, Any] = {}
+    kind = ctrl.get("kind", d.kind)
+    if not isinstance(kind, str) or kind not in CONTROLLERS:
+        raise ScenarioError(
+            f"controller.kind: unknown controller {kind!r} (use one of {', '.join(CONTROLLERS)})"
+        )
+    values["kind"] = kind
+    qp_form = ctrl.get("qp_form", d.qp_form)
+    if not isinstance(qp_form, str) or qp_form not in QP_FORMS:
+        raise ScenarioError(
+            f"controller.qp_form: unknown form {qp_form!r} (use one of {', '.join(QP_FORMS)})"
+        )
+    values["qp_form"] = qp_form
+    for key in _POSITIVE_CONTROLLER:
+        inf_ok = key in _MAY_BE_INF
+        values[key] = _number(ctrl, f"controller.{key}", getattr(d, key), allow_inf=inf_ok)
+    values["dt"] = _number(timing, "timing.dt", d.dt)
+    horizon = _integer(timing, "timing.horizon", d.horizon)
+    if horizon < 2:
+        raise ScenarioError(f"timing.horizon: must be at least 2 steps, got {horizon} (set N >= 2)")
+    every = _integer(timing, "timing.update_every", d.update_every)
+    if not 1 <= every < horizon:
+        raise ScenarioError(
+            f"timing.update_every: must satisfy 1 <= update_every < horizon = {horizon}, "
+            f"got {every} (lower it or raise timing.horizon)"
+        )
+    values["horizon"], values["update_every"] = horizon, every
+    return ControllerParams(**values)
+
+
+def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...], FloatArray]:
+    """[robots]: ids and (n,2) read-only start positions [m]."""
+    count = _integer(t, "robots.count", None) if "count" in t else None
+    if count is not None and count < 1:
+        raise ScenarioError(f"robots.count: must be at least 1, got {count} (set count >= 1)")
+    diam = region.diameter
+    if "positions" in t:
+        if "seed" in t:
+            raise ScenarioError(
+                "robots.seed: only used to draw random positions, but robots.positions is "
+                "given (remove one of them)"
+            )
+        positions = _points(t["positions"], "robots.positions")
+        if count is not None and count != len(positions):
+            raise ScenarioError(
+                f"robots.count: is {count} but robots.positions lists {len(positions)} "
+                "(make them agree or drop count)"
+            )
+        _check_inside(positions, region)
+        _check_apart(positions, SAME_POINT * diam)
+    else:
+        if count is None:
+            raise ScenarioError(
+                "robots: give count = <n> and seed = <int>, or positions = [[x, y], ...]"
+            )
+        if "seed" not in t:
+            raise ScenarioError(
+                "robots.seed: missing (random positions need seed = <int> to be repeatable)"
+            )
+        seed = _integer(t, "robots.seed", None)
+        if seed < 0:
+            raise ScenarioError(f"robots.seed: must be non-negative, got {seed} (use seed >= 0)")
+        positions = random_positions(region, count, seed)
+    n = len(positions)
+    if "ids" in t:
+        ids = _ids(t["ids"], n)
+    else:
+        ids = tuple(range(n))
+    positions.setflags(write=False)
+    return ids, positions
+
+
+def random_positions(region: ConvexRegion, count: int, seed: int) -> FloatArray:
+    """``count`` points [m] uniform in the region, >= 1e-3 diam(S) apart.
+
+    Rejection sampling in the bounding box with ``numpy.random.default_rng(seed)``: a
+    candidate is kept if it lies in the region and far enough from those kept before.
+    """
+    rng = np.random.default_rng(seed)
+    lo = region.vertices.min(axis=0)
+    hi = region.vertices.max(axis=0)
+    min_d2 = (RANDOM_SEPARATION * region.diameter) ** 2
+    kept: list[FloatArray] = []
+    for _ in range(MAX_DRAWS_PER_ROBOT * count):
+        p = rng.uniform(lo, hi)
+        if not region.contains(p, tol=0.0):
+            continue
+        if kept and float(np.min(np.sum((np.asarray(kept) - p) ** 2, axis=1))) < min_d2:
+            continue
+        kept.append(p)
+        if len(kept) == count:
+            return np.array(kept, dtype=float)
+    raise ScenarioError(
+        f"robots.count: could not place {count} robots at least "
+        f"{RANDOM_SEPARATION} * diameter apart (lower count)"
+    )
+
+
+# --- checks -----------------------------------------------------------------------------
+
+
+def _check_inside(positions: FloatArray, region: ConvexRegion) -> None:
+    outside = ~region.contains(positions, tol=SAME_POINT * region.diameter)
+    if np.any(outside):
+        i = int(np.argmax(outside))
+        x, y = positions[i]
+        raise ScenarioError(
+            f"robots.positions[{i}]: ({x:g}, {y:g}) is outside the region "
+            "(move it inside the region)"
+        )
+
+
+def _check_apart(positions: FloatArray, min_distance: float) -> None:
+    if len(positions) < 2:
+        return
+    pairs = cKDTree(positions).query_pairs(min_distance)
+    if pairs:
+        i, j = min(pairs)
+        x, y = positions[i]
+        raise ScenarioError(
+            f"robots.positions[{i}] and robots.positions[{j}]: both at ({x:g}, {y:g}) "
+            f"(closer than {SAME_POINT:g} * diameter; every robot needs its own start point)"
+        )
+
+
+def _ids(value: Any, n: int) -> tuple[int, ...]:
+    if not isinstance(value, list) or not all(_is_int(v) for v in value):
+        raise ScenarioError(f"robots.ids: must be a list of integers, got {value!r}")
+    if len(value) != n:
+        raise ScenarioError(
+            f"robots.ids: lists {len(value)} ids for {n} robots (give one id per robot)"
+        )
+    seen: dict[int, int] = {}
+    for k, v in enumerate(value):
+        if v < 0:
+            raise ScenarioError(f"robots.ids[{k}]: must be non-negative, got {v} (use ids >= 0)")
+        if v in seen:
+            raise ScenarioError(
+                f"robots.ids: id {v} appears twice (at [{seen[v]}] and [{k}]) (ids must be unique)"
+            )
+        seen[v] = k
+    return tuple(int(v) for v in value)
+
+
+def _check_keys(t: Mapping[str, Any], known: tuple[str, ...], prefix: str, what: str) -> None:
+    for key in t:
+        if key not in known:
+            raise ScenarioError(
+                f"{prefix}{key}: unknown {what} (known: {', '.join(sorted(known))})"
+            )
+
+
+# --- typed getters ----------------------------------------------------------------------
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _type(v: Any) -> str:
+    return {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        dict: "a table",
+    }.get(type(v), type(v).__name__)
+
+
+def _leaf(key: str) -> str:
+    return key.rsplit(".", 1)[-1]
+
+
+def _number(t: Mapping[str, Any], key: str, default: float, *, allow_inf: bool = False) -> float:
+    """A positive number [unit of the key]; ``key`` is the dotted name for messages."""
+    v = t.get(_leaf(key), default)
+    if not _is_number(v):
+        raise ScenarioError(f"{key}: must be a number, got {_type(v)} {v!r} (write e.g. 1.0)")
+    v = float(v)
+    if math.isnan(v):
+        raise ScenarioError(f"{key}: must be a number, got nan (give a finite value)")
+    if math.isinf(v) and not allow_inf:
+        raise ScenarioError(
+            f"{key}: must be finite, got {v} (only controller.kappa and controller.eps may be inf)"
+        )
+    if v <= 0:
+        raise ScenarioError(f"{key}: must be positive, got {v:g} (set a value > 0)")
+    return v
+
+
+def _integer(t: Mapping[str, Any], key: str, default: int | None) -> int:
+    v = t.get(_leaf(key), default)
+    if not _is_int(v):
+        raise ScenarioError(f"{key}: must be an integer, got {_type(v)} {v!r} (write e.g. 10)")
+    return int(v)
+
+
+def _string(t: Mapping[str, Any], key: str, default: str) -> str:
+    v = t.get(key, default)
+    if not isinstance(v, str):
+        raise ScenarioError(f"{key}: must be a string, got {_type(v)} {v!r} (quote it)")
+    if "\n" in v or "\r" in v:
+        raise ScenarioError(f"{key}: must be one line (remove the line breaks)")
+    return v
+
+
+def _points(value: Any, key: str) -> FloatArray:
+    """A list of [x, y] pairs of finite numbers [m] as an (n,2) array."""
+    if not isinstance(value, list) or not value:
+        raise ScenarioError(f"{key}: must be a non-empty list of [x, y] pairs, got {value!r}")
+    for i, p in enumerate(value):
+        if not isinstance(p, list) or len(p) != 2 or not all(_is_number(c) for c in p):
+            raise ScenarioError(f"{key}[{i}]: must be a pair of numbers [x, y], got {p!r}")
+        if not all(math.isfinite(c) for c in p):
+            raise ScenarioError(f"{key}[{i}]: must be finite, got {p!r} (no nan or inf)")
+    return np.array(value, dtype=float).reshape(-1, 2)
+
+
+# --- helpers ----------------------------------------------------------------------------
+
+
+def _bbox(region: ConvexRegion) -> tuple[float, float, float, float]:
+    lo = region.vertices.min(axis=0)
+    hi = region.vertices.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def _with(table: dict[str, Any], section: str, key: str, value: Any) -> dict[str, Any]:
+    """A shallow copy of ``table`` with ``[section].key = value``."""
+    out = dict(table)
+    sub = out.get(section, {})
+    out[section] = {**sub, key: value} if isinstance(sub, dict) else sub
+    return out
+
+
+def _bundled_files() -> dict[str, str]:
+    """Bundled scenario name (file stem) -> file text."""
+    files = resources.files("sim.scenarios")
+    return {
+        f.name[: -len(".toml")]: f.read_text(encoding="utf-8")
+        for f in files.iterdir()
+        if f.name.endswith(".toml")
+    }
