@@ -1,6 +1,8 @@
 """The ``drhcc`` command line.
 
-    drhcc run SCENARIO [--controller K] [--transport local] [--out DIR] [--duration S]
+    drhcc run SCENARIO [--controller K] [--transport zenoh|local] [--out DIR] [--duration S]
+    drhcc sim SCENARIO [--listen EP | --connect EP] [--swarm NAME]
+    drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]
     drhcc scenarios
     drhcc bench core [--quick]
 
@@ -11,12 +13,15 @@ before anything runs: one line on stderr naming the problem, exit code 2.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from agents.params import CONTROLLERS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
+
+if TYPE_CHECKING:
+    from sim.local import RunResult
 
 EXIT_USAGE = 2
 
@@ -29,31 +34,75 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
     return 0
 
 
+def _write_run(result: RunResult, out_dir: Path, *, with_mcap: bool) -> None:
+    from sim.outputs import summary_dict, summary_table, write_outputs
+
+    paths = write_outputs(result, out_dir, with_mcap=with_mcap)
+    print(summary_table(summary_dict(result)))
+    print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    from sim.local import run_local
-    from sim.outputs import default_out_dir, summary_dict, summary_table, write_outputs
+    from sim.outputs import default_out_dir
     from sim.progress import Progress
 
-    if args.transport != "local":
-        print(
-            f"drhcc run: transport {args.transport!r} is not available yet; use --transport local",
-            file=sys.stderr,
-        )
-        return EXIT_USAGE
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     progress = Progress(scenario.duration)
     try:
-        result = run_local(scenario, on_step=lambda rec: progress.update(rec.t, rec.residual))
+        if args.transport == "local":
+            from sim.local import run_local
+
+            result = run_local(scenario, on_step=lambda r: progress.update(r.t, r.residual))
+        else:
+            if scenario.params.kind == "crhcc":
+                raise ScenarioError(
+                    "controller.kind: crhcc is centralised and has no agents; "
+                    "use --transport local or another controller")
+            from sim.launcher import run_zenoh
+
+            result = run_zenoh(scenario, out_dir, port=args.port,
+                               max_processes=args.max_processes,
+                               step_timeout=args.step_timeout,
+                               on_step=lambda r: progress.update(r.t, r.residual))
     finally:
         progress.close()
-    paths = write_outputs(result, out_dir)
-    summary = summary_dict(result)
-    print(summary_table(summary))
-    print(f"outputs in {out_dir}/: " + ", ".join(p.name for p in paths.values()))
-    if args.json:
-        print(json.dumps({k: summary[k] for k in ("converged", "steps", "final_residual")}))
+    _write_run(result, out_dir, with_mcap=args.transport == "local")
     return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from agents.net import Bus, make_config
+    from sim.outputs import default_out_dir
+    from sim.progress import Progress
+    from sim.world import Simulator, open_recorder
+
+    scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
+    out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
+    if args.connect:
+        config = make_config("client", connect=args.connect)
+    else:
+        config = make_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"])
+    progress = Progress(scenario.duration)
+    with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
+        sim = Simulator(bus, scenario, args.swarm, rec, step_timeout=args.step_timeout,
+                        on_step=lambda r: progress.update(r.t, r.residual))
+        sim.start()
+        print(f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
+              file=sys.stderr, flush=True)
+        try:
+            sim.wait_for_robots(args.startup_timeout)
+            result = sim.run()
+        finally:
+            progress.close()
+    _write_run(result, out_dir, with_mcap=False)
+    return 0
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from agents.agent import main as agent_main
+
+    return agent_main(args.agent_args)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -64,6 +113,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     bench_core(quick=args.quick)
     return 0
+
+
+def _net_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--step-timeout", type=float, default=2.0,
+                   help="lockstep deadline per wait [s]; a late robot holds still")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,8 +140,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--out", help="output folder (default recordings/<scenario>-<UTC stamp>/)")
     run.add_argument("--duration", type=float, help="override the scenario's duration [s]")
-    run.add_argument("--json", action="store_true", help="also print a one-line JSON result")
+    _net_options(run)
+    run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
+    run.add_argument("--max-processes", type=int, default=20,
+                     help="agent processes at most; above, robots share host processes")
     run.set_defaults(func=_cmd_run)
+
+    sim = sub.add_parser("sim", help="the simulator process (and router) for agents elsewhere")
+    sim.add_argument("scenario", help="a bundled scenario name or a TOML path")
+    sim.add_argument("--listen", action="append", help="router endpoint, e.g. tcp/0.0.0.0:7447")
+    sim.add_argument("--connect", action="append", help="use an existing router instead")
+    sim.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    sim.add_argument("--controller", choices=CONTROLLERS, help="override the controller")
+    sim.add_argument("--out", help="output folder")
+    sim.add_argument("--duration", type=float, help="override the duration [s]")
+    sim.add_argument("--startup-timeout", type=float, default=120.0,
+                     help="how long to wait for every robot's agent [s]")
+    _net_options(sim)
+    sim.set_defaults(func=_cmd_sim)
+
+    agent = sub.add_parser("agent", help="one or more robots as an agent process",
+                           add_help=False)
+    agent.add_argument("agent_args", nargs=argparse.REMAINDER,
+                       help="--id I | --ids 0-9, --connect EP, --swarm NAME (see --help)")
+    agent.set_defaults(func=_cmd_agent)
 
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)

@@ -43,6 +43,7 @@ class StepRecord:
     fallbacks: int = 0
     wall: float = 0.0  # [s] compute time of this update
     timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
+    missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
 
 
 @dataclass
@@ -55,6 +56,7 @@ class RunResult:
     wall_time: float  # [s]
     left_region: int  # robot-steps (dt steps) outside S
     fallbacks: int
+    missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
 
     @property
     def trajectory(self) -> FloatArray:

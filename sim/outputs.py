@@ -118,13 +118,14 @@ def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
                 )
 
 
-def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:
-    """Write summary.json, run.mcap and the figures into out_dir; return their paths."""
+def write_outputs(result: RunResult, out_dir: Path, *, with_mcap: bool = True) -> dict[str, Path]:
+    """Write summary.json, run.mcap (unless a recorder already did) and the figures."""
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summary_dict(result)
     paths = {"summary": out_dir / "summary.json", "mcap": out_dir / "run.mcap"}
     paths["summary"].write_text(json.dumps(summary, indent=1))
-    write_mcap(paths["mcap"], result)
+    if with_mcap:
+        write_mcap(paths["mcap"], result)
     first, last = result.steps[0], result.steps[-1]
     figs = write_figures(
         out_dir,

@@ -1,0 +1,366 @@
+"""An agent process: one or more robots, each running the paper's Table I over Zenoh.
+
+Per update k, for each hosted robot (lockstep with the simulator):
+1. the simulator's ``robot/<id>/pose`` gives p_i(t_k) and the robots in the world;
+2. the robot publishes ``agent/<id>/position`` (B1) and waits for the positions of every
+   robot in the world (deadline: the scenario's step timeout);
+3. cell and centroid (B2, B3), published with the neighbour set on
+   ``agent/<id>/centroid`` (B4); it waits for its neighbours' centroids and their plans
+   of step k-1;
+4. the controller step (B5-B7, the same code as the in-process runner) and
+   ``agent/<id>/plan`` (C1-C3): the simulator applies it, neighbours estimate from it.
+
+A robot whose message misses the deadline is used with its last known data (a plan is
+shifted by its age); payloads that fail ``agents.protocol.decode`` are dropped and
+counted, and the count travels in every plan. The process holds one liveliness token
+per robot, exits on the simulator's ``stop`` or when the simulator's token disappears,
+and closes its session in ``finally`` on SIGINT / SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import protocol
+from agents.controllers import Controller, RobotView, make_controller
+from agents.density import Density, DensityError, density_from_table
+from agents.net import Bus, Event, make_config
+from agents.params import ControllerParams
+from agents.region import ConvexRegion, RegionError
+from agents.voronoi import cell_metrics, voronoi_cell
+
+FloatArray = NDArray[np.float64]
+STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
+
+
+class Stop(Exception):
+    """Raised by the signal handlers and the stop command to leave the main loop."""
+
+
+@dataclass
+class World:
+    """What the network told this process: per-step tables and the latest plans."""
+
+    ids: list[int] = field(default_factory=list)  # world order, from the last pose
+    positions: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
+    centroids: dict[int, dict[int, FloatArray]] = field(default_factory=dict)
+    plans: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id -> (k, u)
+    poses: dict[int, tuple[int, FloatArray, list[int]]] = field(default_factory=dict)
+    dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
+    stop: bool = False
+    sim_gone: bool = False
+
+    def forget_before(self, k: int) -> None:
+        for table in (self.positions, self.centroids):
+            for old in [s for s in table if s < k]:
+                del table[old]
+
+
+@dataclass
+class Robot:
+    """One hosted robot's state machine: waiting for its pose, positions, centroids."""
+
+    id: int
+    controller: Controller
+    phase: str = "pose"  # pose -> positions -> centroids
+    k: int = -1
+    t: float = 0.0
+    position: FloatArray = field(default_factory=lambda: np.zeros(2))
+    world: list[int] = field(default_factory=list)
+    prev_world: list[int] = field(default_factory=list)
+    deadline: float = 0.0
+    centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
+    neighbours: tuple[int, ...] = ()
+    own_plan: FloatArray | None = None
+    t_phase: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def parse_ids(text: str) -> list[int]:
+    """``"3"``, ``"0-9"`` or ``"0-4,7,9-10"`` -> sorted unique ids."""
+    out: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError as err:
+            raise ValueError(f"--ids: {part!r} is not an id or a range like 0-9") from err
+        if a < 0 or b < a:
+            raise ValueError(f"--ids: {part!r} must be non-negative and increasing")
+        out.update(range(a, b + 1))
+    if not out:
+        raise ValueError("--ids: no robot ids given")
+    return sorted(out)
+
+
+@dataclass(frozen=True)
+class SwarmSetup:
+    """What an agent needs from the simulator's scenario message."""
+
+    region: ConvexRegion
+    density: Density
+    params: ControllerParams
+    ids: list[int]
+    step_timeout: float  # [s]
+
+
+def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
+    """Build region, density and params from a decoded ``sim/scenario`` message."""
+    try:
+        region = ConvexRegion.from_vertices(msg["region"])
+        density = density_from_table(msg["density"])
+    except (RegionError, DensityError) as err:
+        raise protocol.ProtocolError("schema", str(err)) from err
+    known = set(ControllerParams.__dataclass_fields__)
+    raw = msg["params"]
+    if set(raw) - known:
+        raise protocol.ProtocolError("schema", f"unknown params {sorted(set(raw) - known)}")
+    values: dict[str, Any] = {}
+    for name, v in raw.items():
+        if name in ("kind", "qp_form"):
+            values[name] = protocol._str(v)
+        elif name in ("horizon", "update_every"):
+            values[name] = protocol._int(v)
+        elif isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or (
+            math.isinf(v) and name not in ("kappa", "eps")
+        ):
+            raise protocol.ProtocolError("schema", f"params.{name} = {v!r}")
+        else:
+            values[name] = float(v)
+    return SwarmSetup(region, density, ControllerParams(**values), list(msg["ids"]),
+                      float(msg["step_timeout"]))
+
+
+class AgentProcess:
+    """Hosts robots ``ids`` of swarm ``swarm`` on one Zenoh session."""
+
+    def __init__(self, bus: Bus, swarm: str, ids: Sequence[int], setup: SwarmSetup) -> None:
+        self.bus = bus
+        self.swarm = swarm
+        self.setup = setup
+        self.world = World()
+        self.robots = {
+            rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids
+        }
+
+    # -- receiving -----------------------------------------------------------------------
+
+    def handle(self, ev: Event) -> None:
+        """Store one event in the world tables (drop and count anything malformed)."""
+        if ev.kind == "gone":
+            if "/alive/sim/" in ev.key:
+                self.world.sim_gone = True
+            return
+        if ev.kind != "put":
+            return
+        try:
+            parsed = protocol.parse_key(self.swarm, ev.key)
+            if parsed is None:
+                return
+            kind, rid = parsed
+            if kind == "pose" and rid in self.robots:
+                m = protocol.decode("pose", ev.payload, rid)
+                self.world.poses[rid] = (m["k"], np.array(m["p"]), m["ids"])
+            elif kind == "position":
+                m = protocol.decode("position", ev.payload, rid)
+                self.world.positions.setdefault(m["k"], {})[m["id"]] = np.array(m["p"])
+            elif kind == "centroid":
+                m = protocol.decode("centroid", ev.payload, rid)
+                self.world.centroids.setdefault(m["k"], {})[m["id"]] = np.array(m["c"])
+            elif kind == "plan":
+                m = protocol.decode("plan", ev.payload, rid)
+                u = np.array(m["u"], dtype=float).reshape(-1, 2)
+                if len(u) != self.setup.params.horizon:
+                    raise protocol.ProtocolError("schema", "plan length != horizon")
+                old = self.world.plans.get(m["id"])
+                if old is None or old[0] <= m["k"]:
+                    self.world.plans[m["id"]] = (m["k"], u)
+            elif kind == "control":
+                m = protocol.decode("control", ev.payload)
+                if m["cmd"] == "stop":
+                    self.world.stop = True
+        except protocol.ProtocolError as err:
+            self.world.dropped.drop(err.reason)
+
+    # -- the step ----------------------------------------------------------------------
+
+    def _publish(self, kind: str, rid: int, k: int, t: float, **fields: Any) -> None:
+        self.bus.put(protocol.key(self.swarm, "agent", rid, kind),
+                     protocol.encode(kind, k, t, id=rid, **fields))
+
+    def advance(self, robot: Robot, now: float) -> bool:
+        """Move one robot through as many phases as its data allows; True if it moved."""
+        moved = False
+        w = self.world
+        if robot.phase == "pose":
+            pose = w.poses.get(robot.id)
+            if pose is None or pose[0] <= robot.k:
+                return False
+            robot.k, robot.position, ids = pose[0], pose[1], pose[2]
+            robot.t = robot.k * self.setup.params.h_c
+            robot.prev_world, robot.world = robot.world, list(ids)
+            w.positions.setdefault(robot.k, {})[robot.id] = robot.position
+            self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist())
+            robot.phase, robot.deadline, robot.t_phase = "positions", now + self.setup.step_timeout, now
+            moved = True
+        if robot.phase == "positions":
+            have = w.positions.get(robot.k, {})
+            missing = [j for j in robot.world if j not in have]
+            if missing and now < robot.deadline:
+                return moved
+            t0 = time.perf_counter()
+            others = [j for j in robot.world if j != robot.id and j in have]
+            pts = np.array([have[j] for j in others]).reshape(-1, 2)
+            cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
+            t1 = time.perf_counter()
+            met = cell_metrics(cell, self.setup.density)
+            t2 = time.perf_counter()
+            robot.timings = {"wait_positions": now - robot.t_phase, "cell": t1 - t0,
+                             "centroid": t2 - t1}
+            robot.centroid, robot.neighbours = met.centroid, cell.neighbours
+            w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
+            self._publish("centroid", robot.id, robot.k, robot.t, c=robot.centroid.tolist(),
+                          neighbours=list(cell.neighbours), mass=met.mass, cost=met.cost)
+            robot.phase, robot.deadline, robot.t_phase = ("centroids",
+                                                          now + self.setup.step_timeout, now)
+            moved = True
+        if robot.phase == "centroids":
+            cens = w.centroids.get(robot.k, {})
+            waiting = [j for j in robot.neighbours if j not in cens]
+            waiting += [j for j in robot.neighbours if j in robot.prev_world and robot.k > 0
+                        and w.plans.get(j, (-1,))[0] < robot.k - 1]
+            if waiting and now < robot.deadline:
+                return moved
+            self._solve(robot, now)
+            robot.phase = "pose"
+            moved = True
+        return moved
+
+    def _neighbour_plan(self, j: int, k: int) -> FloatArray | None:
+        """j's plan as if made at k-1: an older one is shifted by its extra age."""
+        entry = self.world.plans.get(j)
+        if entry is None:
+            return None
+        k_plan, u = entry
+        extra = (k - 1 - k_plan) * self.setup.params.update_every
+        if extra <= 0:
+            return u
+        out = np.zeros_like(u)
+        if extra < len(u):
+            out[: len(u) - extra] = u[extra:]
+        return out
+
+    def _solve(self, robot: Robot, now: float) -> None:
+        w = self.world
+        have_p = w.positions.get(robot.k, {})
+        cens = w.centroids.get(robot.k, {})
+        own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
+        nbrs = [RobotView(j, have_p[j], cens[j], self._neighbour_plan(j, robot.k))
+                for j in robot.neighbours if j in have_p and j in cens]
+        t0 = time.perf_counter()
+        res = robot.controller.step(own, nbrs)
+        compute = time.perf_counter() - t0
+        robot.own_plan = res.plan
+        timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
+        w.plans[robot.id] = (robot.k, res.plan)
+        self._publish("plan", robot.id, robot.k, robot.t, u=res.plan.tolist(),
+                      fallback=res.fallback, cost=res.cost, status=res.status[:64],
+                      dropped=w.dropped.total, compute=compute, timings=timings)
+
+    def run(self) -> None:
+        """Drain events and advance robots until the simulator says stop or vanishes."""
+        while not (self.world.stop or self.world.sim_gone):
+            now = time.monotonic()
+            progressed = any([self.advance(r, now) for r in self.robots.values()])
+            if progressed:
+                continue
+            deadlines = [r.deadline for r in self.robots.values() if r.phase != "pose"]
+            wait = max(min(deadlines) - now, 0.0) if deadlines else 0.5
+            ev = self.bus.next_event(min(wait, 0.5) if wait > 0 else 0)
+            if ev is not None:
+                self.handle(ev)
+                # drain whatever else already arrived before stepping again
+                while (ev := self.bus.next_event(0)) is not None:
+                    self.handle(ev)
+            ks = [r.k for r in self.robots.values()]
+            if ks:
+                self.world.forget_before(min(ks) - 1)
+
+
+def _raise_stop(signum: int, _frame: object) -> None:
+    raise Stop(signal.Signals(signum).name)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``."""
+    parser = argparse.ArgumentParser(prog="drhcc agent", description=__doc__.splitlines()[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--id", type=int, help="the robot's id")
+    group.add_argument("--ids", help="several robots in this process: 0-9 or 0-4,7")
+    parser.add_argument("--connect", action="append", default=[],
+                        help="Zenoh endpoint of the router (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    args = parser.parse_args(argv)
+    try:
+        ids = [args.id] if args.id is not None else parse_ids(args.ids)
+    except ValueError as err:
+        print(f"drhcc agent: {err}", file=sys.stderr)
+        return 2
+    if args.id is not None and args.id < 0:
+        print("drhcc agent: --id must be non-negative", file=sys.stderr)
+        return 2
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGINT, _raise_stop)
+    bus: Bus | None = None
+    try:
+        bus = Bus(make_config("client", connect=connect))
+        prefix = protocol.key(args.swarm)
+        bus.subscribe(f"{prefix}/agent/**")
+        bus.subscribe(f"{prefix}/sim/control")
+        for rid in ids:
+            bus.subscribe(f"{prefix}/robot/{rid}/pose")
+        bus.watch_liveliness(f"{prefix}/alive/sim/**")
+        raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
+        if raw is None:
+            print(f"drhcc agent: no simulator answered on {prefix}/sim/scenario via "
+                  f"{', '.join(connect)} within {STARTUP_TIMEOUT:.0f} s", file=sys.stderr)
+            return 1
+        try:
+            setup = setup_from_message(protocol.decode("scenario", raw))
+        except protocol.ProtocolError as err:
+            print(f"drhcc agent: the simulator's scenario is malformed ({err})", file=sys.stderr)
+            return 1
+        unknown = [rid for rid in ids if rid not in setup.ids]
+        if unknown:
+            print(f"drhcc agent: ids {unknown} are not in the scenario (its ids: "
+                  f"{setup.ids})", file=sys.stderr)
+            return 2
+        agent = AgentProcess(bus, args.swarm, ids, setup)
+        for rid in ids:
+            bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
+        agent.run()
+        return 0
+    except Stop:
+        return 0
+    finally:
+        if bus is not None:
+            bus.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""The one module that imports zenoh: sessions, a FIFO of incoming samples, tokens.
+
+Settings follow RELIABILITY.md: agents are clients of a router (the simulator's
+embedded one or any zenohd), every session has a 1 s lease so a frozen or cut-off
+process is noticed in about a second, multicast scouting is off (explicit endpoints
+only), publications use DROP congestion control, and callbacks do no work but append
+to a thread-safe queue that the main loop drains.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+LEASE_MS = 1000
+KEEP_ALIVE = 4  # keep-alives per lease
+
+
+@dataclass(frozen=True)
+class Event:
+    """One thing that arrived: a sample (``kind="put"``) or a liveliness change
+    (``"alive"`` / ``"gone"``) on ``key``; ``recv_ns`` is the wall-clock receive time."""
+
+    kind: str
+    key: str
+    payload: bytes
+    recv_ns: int
+
+
+def make_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                lease_ms: int = LEASE_MS) -> zenoh.Config:
+    """A zenoh.Config: mode "client", "peer" or "router"; endpoints like tcp/127.0.0.1:7447."""
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
+    cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    cfg.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE))
+    if mode == "client":
+        # retry forever at start-up: the router may come up after the agent
+        cfg.insert_json5("connect/timeout_ms", "-1")
+    return cfg
+
+
+class Bus:
+    """A zenoh session whose incoming samples and liveliness changes queue up in order.
+
+    Use as a context manager: the session (and everything declared on it) is closed on
+    exit, also on an exception.
+    """
+
+    def __init__(self, config: zenoh.Config) -> None:
+        self.session = zenoh.open(config)
+        self.events: queue.SimpleQueue[Event] = queue.SimpleQueue()
+        self._declared: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self.nonce = f"{os.getpid()}-{time.monotonic_ns() % 10**9}"
+
+    # -- receiving ---------------------------------------------------------------------
+
+    def subscribe(self, key_expr: str) -> None:
+        """Queue every sample on key_expr as Event("put", ...)."""
+        events = self.events
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            events.put(Event("put", str(sample.key_expr), sample.payload.to_bytes(),
+                             time.time_ns()))
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def watch_liveliness(self, key_expr: str) -> None:
+        """Queue Event("alive"/"gone", key) for tokens on key_expr, current ones first."""
+        events = self.events
+
+        def on_token(sample: zenoh.Sample) -> None:
+            kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
+            events.put(Event(kind, str(sample.key_expr), b"", time.time_ns()))
+
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(key_expr, on_token, history=True)
+        )
+
+    def next_event(self, timeout: float | None) -> Event | None:
+        """The next event, waiting at most timeout [s] (None: forever); None on timeout."""
+        try:
+            return self.events.get(timeout=timeout) if timeout is None or timeout > 0 \
+                else self.events.get_nowait()
+        except queue.Empty:
+            return None
+
+    def alive_tokens(self, key_expr: str, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens alive now (a query, not the event stream)."""
+        replies = self.session.liveliness().get(key_expr, timeout=timeout)
+        return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+    # -- sending -----------------------------------------------------------------------
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish bytes on key (declared publisher, DROP congestion control)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP)
+            self._publishers[key] = pub
+            self._declared.append(pub)
+        pub.put(payload)
+
+    def token(self, key: str) -> Any:
+        """Declare a liveliness token; undeclare it (or close the bus) to depart."""
+        tok = self.session.liveliness().declare_token(key)
+        self._declared.append(tok)
+        return tok
+
+    def serve(self, key: str, payload: bytes) -> None:
+        """Answer every query on key with the payload (the scenario, for agents)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            query.reply(key, payload)
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def fetch(self, key: str, timeout: float) -> bytes | None:
+        """The first reply's payload to a query on key, or None within timeout [s]."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            remaining = max(deadline - time.monotonic(), 0.05)
+            for reply in self.session.get(key, timeout=min(remaining, 1.0)):
+                if reply.ok is not None:
+                    return bytes(reply.ok.payload.to_bytes())
+        return None
+
+    # -- lifetime ----------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        for item in reversed(self._declared):
+            try:
+                item.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with its session
+                pass
+        self._declared.clear()
+        self._publishers.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

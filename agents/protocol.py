@@ -1,0 +1,221 @@
+"""The wire protocol: every key and message of a swarm, in one place.
+
+All keys live under ``drhcc/<swarm>/``. Payloads are msgpack maps carrying the schema
+version ``v``, the step ``k``, the sim time ``t`` [s] and the sender ``id``; vectors are
+lists of floats [m] or [m/s].
+
+| key (under drhcc/<swarm>/)     | from  | fields (besides v, k, t)                              |
+|--------------------------------|-------|-------------------------------------------------------|
+| ``robot/<id>/pose``            | sim   | id, p [m], ids (robots in the world at step k)        |
+| ``agent/<id>/position``        | agent | id, p [m]                       (B1)                  |
+| ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
+| ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
+|                                |       | compute [s]                     (C2, C3)              |
+| ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
+| ``sim/control``                | sim   | cmd ("start" or "stop")                               |
+| ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
+| ``alive/<id>/<nonce>``         | both  | liveliness tokens (no payload); the sim's id is "sim" |
+
+Everything from the network is untrusted: ``decode`` refuses payloads over
+``MAX_PAYLOAD`` bytes, unpacks with msgpack's size limits, checks the schema and that
+every number is finite, and that the id in the payload is the one in the key. A refused
+payload raises ``ProtocolError`` with a short ``reason`` that callers count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import msgpack
+
+VERSION = 1
+MAX_PAYLOAD = 64 * 1024  # [bytes]
+MAX_ARRAY = 4096
+MAX_MAP = 64
+MAX_STR = 256
+
+
+class ProtocolError(ValueError):
+    """A payload that is dropped; ``reason`` is one of the counted drop reasons."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def key(swarm: str, *parts: object) -> str:
+    """``drhcc/<swarm>/<part>/<part>...``."""
+    return "/".join(["drhcc", swarm, *(str(p) for p in parts)])
+
+
+# --- field checkers: return the value or raise ProtocolError("schema"/"non_finite") --
+
+
+def _int(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ProtocolError("schema", f"expected an integer, got {type(v).__name__}")
+    return v
+
+
+def _num(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ProtocolError("schema", f"expected a number, got {type(v).__name__}")
+    if not math.isfinite(v):
+        raise ProtocolError("non_finite", f"{v}")
+    return float(v)
+
+
+def _opt_num(v: Any) -> float | None:
+    return None if v is None else _num(v)
+
+
+def _bool(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ProtocolError("schema", "expected a boolean")
+    return v
+
+
+def _str(v: Any) -> str:
+    if not isinstance(v, str):
+        raise ProtocolError("schema", "expected a string")
+    return v
+
+
+def _point(v: Any) -> list[float]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise ProtocolError("schema", "expected a point [x, y]")
+    return [_num(v[0]), _num(v[1])]
+
+
+def _points(v: Any) -> list[list[float]]:
+    if not isinstance(v, list):
+        raise ProtocolError("schema", "expected a list of points")
+    return [_point(p) for p in v]
+
+
+def _ids(v: Any) -> list[int]:
+    if not isinstance(v, list):
+        raise ProtocolError("schema", "expected a list of ids")
+    return [_int(i) for i in v]
+
+
+def _map(v: Any) -> dict[str, Any]:
+    if not isinstance(v, dict):
+        raise ProtocolError("schema", "expected a map")
+    return v
+
+
+def _counts(v: Any) -> dict[str, int]:
+    return {_str(k): _int(n) for k, n in _map(v).items()}
+
+
+def _timings(v: Any) -> dict[str, float]:
+    return {_str(k): _num(n) for k, n in _map(v).items()}
+
+
+Checker = Callable[[Any], Any]
+_HEAD: dict[str, Checker] = {"v": _int, "k": _int, "t": _num}
+
+SCHEMAS: dict[str, dict[str, Checker]] = {
+    "pose": {"id": _int, "p": _point, "ids": _ids},
+    "position": {"id": _int, "p": _point},
+    "centroid": {"id": _int, "c": _point, "neighbours": _ids, "mass": _num, "cost": _num},
+    "plan": {"id": _int, "u": _points, "fallback": _bool, "cost": _opt_num, "status": _str,
+             "dropped": _int, "compute": _num},
+    "control": {"cmd": _str},
+    "scenario": {"swarm": _str, "region": _points, "density": _map, "params": _map,
+                 "ids": _ids, "positions": _points, "step_timeout": _num},
+    "metrics": {"residual": _num, "J": _num, "H_star": _opt_num, "missed": _ids,
+                "dropped": _counts},
+}
+#: fields a sender may add that receivers ignore unless they know them
+OPTIONAL: dict[str, dict[str, Checker]] = {"plan": {"timings": _timings}}
+
+
+def encode(kind: str, k: int, t: float, **fields: Any) -> bytes:
+    """msgpack bytes of one message; fields must match SCHEMAS[kind] (checked)."""
+    msg = {"v": VERSION, "k": int(k), "t": float(t), **fields}
+    _validate(kind, msg)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def unpack(raw: bytes | bytearray | memoryview) -> Any:
+    """Hardened msgpack unpack: size cap first, then msgpack's own limits."""
+    data = bytes(raw)
+    if len(data) > MAX_PAYLOAD:
+        raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_PAYLOAD}")
+    try:
+        return msgpack.unpackb(
+            data, raw=False, strict_map_key=True, max_array_len=MAX_ARRAY,
+            max_map_len=MAX_MAP, max_str_len=MAX_STR, max_bin_len=0, max_ext_len=0,
+        )
+    except (ValueError, TypeError, msgpack.UnpackException) as err:
+        # ValueError covers ExtraData, FormatError, StackError (nesting) and size limits
+        raise ProtocolError("not_msgpack", type(err).__name__) from err
+
+
+def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
+    schema = SCHEMAS[kind]
+    if not isinstance(msg, dict):
+        raise ProtocolError("schema", "payload is not a map")
+    if msg.get("v") != VERSION:
+        raise ProtocolError("version", f"v = {msg.get('v')!r}, expected {VERSION}")
+    out: dict[str, Any] = {}
+    optional = OPTIONAL.get(kind, {})
+    for name, check in {**_HEAD, **schema}.items():
+        if name not in msg:
+            raise ProtocolError("schema", f"missing field {name!r}")
+        out[name] = check(msg[name])
+    for name, value in msg.items():
+        if name in out:
+            continue
+        if name in optional:
+            out[name] = optional[name](value)
+        else:
+            raise ProtocolError("schema", f"unknown field {name!r}")
+    return out
+
+
+def decode(kind: str, raw: bytes | bytearray | memoryview, key_id: int | None = None
+           ) -> dict[str, Any]:
+    """Check and return one message of ``kind``; ``key_id`` is the id in the key."""
+    msg = _validate(kind, unpack(raw))
+    if key_id is not None and msg.get("id") != key_id:
+        raise ProtocolError("id_mismatch", f"key says {key_id}, payload {msg.get('id')}")
+    return msg
+
+
+def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
+    """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3); None if foreign.
+
+    Raises ProtocolError("bad_key") for a key under the swarm with a malformed id.
+    """
+    parts = full_key.split("/")
+    if len(parts) < 3 or parts[0] != "drhcc" or parts[1] != swarm:
+        return None
+    rest = parts[2:]
+    if len(rest) == 3 and rest[0] in ("agent", "robot"):
+        try:
+            rid = int(rest[1])
+        except ValueError as err:
+            raise ProtocolError("bad_key", full_key) from err
+        if rid < 0:
+            raise ProtocolError("bad_key", full_key)
+        return rest[2], rid
+    if len(rest) == 2 and rest[0] == "sim":
+        return rest[1], None
+    return None
+
+
+class DropCounter(Counter[str]):
+    """Dropped payloads by reason (``too_large``, ``not_msgpack``, ``schema``, ...)."""
+
+    def drop(self, reason: str) -> None:
+        self[reason] += 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.values())

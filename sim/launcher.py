@@ -1,0 +1,118 @@
+"""``drhcc run --transport zenoh``: embedded router + simulator here, agents as processes.
+
+The simulator's session is the Zenoh router (``tcp/127.0.0.1:<free port>``); agents are
+spawned (never forked: RELIABILITY.md) as ``python -m agents.agent`` clients of it. Up to
+``max_processes`` robots get a process each; a larger swarm is split into that many
+host processes of consecutive robots (``--ids``), since each Python process with the
+numeric stack and zenoh costs about 76 MB. Every child is stopped by PID on the way out:
+the ``stop`` message first, then SIGTERM, then SIGKILL.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from agents.net import Bus, make_config
+from sim.local import RunResult, StepRecord
+from sim.scenario import Scenario
+from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
+
+MAX_PROCESSES = 20
+STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def agent_groups(ids: Sequence[int], max_processes: int = MAX_PROCESSES) -> list[list[int]]:
+    """Robots per agent process: one each up to max_processes, else balanced groups."""
+    ids = list(ids)
+    n_proc = min(len(ids), max(1, max_processes))
+    size, extra = divmod(len(ids), n_proc)
+    groups, start = [], 0
+    for p in range(n_proc):
+        end = start + size + (1 if p < extra else 0)
+        groups.append(ids[start:end])
+        start = end
+    return groups
+
+
+def spawn_agents(groups: Sequence[Sequence[int]], endpoint: str, swarm: str,
+                 log_dir: Path | None = None) -> list[subprocess.Popen[bytes]]:
+    """Start one agent process per group (spawned, same process group as this one)."""
+    procs = []
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    for group in groups:
+        cmd = [sys.executable, "-m", "agents.agent", "--ids", ",".join(map(str, group)),
+               "--connect", endpoint, "--swarm", swarm]
+        err = subprocess.DEVNULL
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            err = open(log_dir / f"agent-{group[0]}.log", "wb")  # noqa: SIM115
+        procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                      stderr=err, env=env))
+    return procs
+
+
+def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace: float = STOP_GRACE) -> None:
+    """Wait for each child to leave, then SIGTERM, then SIGKILL; reap them all."""
+    deadline = time.monotonic() + grace
+    for p in procs:
+        try:
+            p.wait(timeout=max(deadline - time.monotonic(), 0.01))
+        except subprocess.TimeoutExpired:
+            pass
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        alive = [p for p in procs if p.poll() is None]
+        for p in alive:
+            p.send_signal(sig)
+        for p in alive:
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def run_zenoh(
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    swarm: str = "default",
+    port: int | None = None,
+    max_processes: int = MAX_PROCESSES,
+    step_timeout: float = DEFAULT_STEP_TIMEOUT,
+    on_step: Callable[[StepRecord], None] | None = None,
+    on_started: Callable[[list[int]], None] | None = None,
+) -> RunResult:
+    """The whole networked job on this machine; the recording goes to out_dir/run.mcap."""
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    procs: list[subprocess.Popen[bytes]] = []
+    bus = Bus(make_config("router", listen=[endpoint]))
+    recorder = None
+    try:
+        recorder = open_recorder(out_dir / "run.mcap", scenario, swarm)
+        sim = Simulator(bus, scenario, swarm, recorder, step_timeout=step_timeout,
+                        on_step=on_step)
+        sim.start()
+        procs = spawn_agents(agent_groups(scenario.ids, max_processes), endpoint, swarm,
+                             out_dir / "logs")
+        if on_started:
+            on_started([p.pid for p in procs])
+        sim.wait_for_robots()
+        return sim.run()
+    finally:
+        stop_processes(procs)
+        if recorder is not None:
+            recorder.close()
+        bus.close()

@@ -1,0 +1,268 @@
+"""The simulator process: true positions, the lockstep clock, the recording.
+
+Per update k: publish every robot's ``robot/<id>/pose``; collect ``agent/<id>/plan`` for
+step k from every robot in the world until all have arrived or the step deadline passes
+(a late robot holds still and the miss is recorded); integrate p(t + dt) = p(t) + dt u
+for m = update_every steps; compute cells, centroids and the metrics from the true
+positions; record. Every sample seen on ``drhcc/<swarm>/**`` goes to the MCAP file as it
+arrives (log time = receive time, publish time = the sim time of the current step), next
+to the per-update ``world/*`` channels that the in-process runner writes too.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import protocol
+from agents.net import Bus, Event
+from sim.local import RunResult, StepRecord, measure
+from sim.outputs import SCHEMA_VERSION
+from sim.outputs import _step_messages as step_messages
+from sim.recording import Recorder
+from sim.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
+STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
+
+
+class StartupError(RuntimeError):
+    """Not every robot of the scenario showed up in time."""
+
+
+def scenario_message(scenario: Scenario, swarm: str, step_timeout: float) -> bytes:
+    """The ``sim/scenario`` payload agents fetch at start."""
+    params = {k: v for k, v in vars(scenario.params).items()}
+    return protocol.encode(
+        "scenario", 0, 0.0, swarm=swarm, region=scenario.region.vertices.tolist(),
+        density=scenario.density_table, params=params, ids=list(scenario.ids),
+        positions=np.asarray(scenario.positions).tolist(), step_timeout=step_timeout,
+    )
+
+
+@dataclass
+class Simulator:
+    """Owns the world of one swarm on an open Bus; ``run()`` steps it to the end."""
+
+    bus: Bus
+    scenario: Scenario
+    swarm: str
+    recorder: Recorder | None
+    step_timeout: float = DEFAULT_STEP_TIMEOUT
+    on_step: Callable[[StepRecord], None] | None = None
+    alive: set[int] = field(default_factory=set)
+    dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
+    agent_dropped: dict[int, int] = field(default_factory=dict)
+    plans: dict[int, dict[str, Any]] = field(default_factory=dict)
+    k: int = 0
+    samples: int = 0
+
+    @property
+    def prefix(self) -> str:
+        return protocol.key(self.swarm)
+
+    def start(self) -> None:
+        """Subscribe, serve the scenario, declare the sim's token."""
+        self.bus.subscribe(f"{self.prefix}/**")
+        self.bus.watch_liveliness(f"{self.prefix}/alive/**")
+        self.bus.serve(f"{self.prefix}/sim/scenario",
+                       scenario_message(self.scenario, self.swarm, self.step_timeout))
+        self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
+
+    # -- events ------------------------------------------------------------------------
+
+    def _sim_time_ns(self) -> int:
+        return int(round(self.k * self.scenario.params.h_c * 1e9))
+
+    def handle(self, ev: Event) -> None:
+        """Record the sample, then use what the sim needs (plans, tokens)."""
+        if ev.kind in ("alive", "gone"):
+            parts = ev.key.split("/")
+            if len(parts) >= 5 and parts[3] != "sim":
+                try:
+                    rid = int(parts[3])
+                except ValueError:
+                    self.dropped.drop("bad_key")
+                    return
+                if ev.kind == "alive":
+                    self.alive.add(rid)
+                else:
+                    self.alive.discard(rid)
+            if self.recorder is not None:
+                self.recorder.write_json(
+                    f"{self.prefix}/events", {"t": self.k * self.scenario.params.h_c,
+                                              "event": ev.kind, "key": ev.key},
+                    schema_name="drhcc.Event", schema=_EVENT_SCHEMA,
+                    log_time_ns=ev.recv_ns, publish_time_ns=self._sim_time_ns())
+            return
+        self.samples += 1
+        if self.recorder is not None:
+            self.recorder.write_raw(ev.key, ev.payload[: protocol.MAX_PAYLOAD * 4],
+                                    log_time_ns=ev.recv_ns, publish_time_ns=self._sim_time_ns())
+        try:
+            parsed = protocol.parse_key(self.swarm, ev.key)
+        except protocol.ProtocolError as err:
+            self.dropped.drop(err.reason)
+            return
+        if parsed is None:
+            return
+        kind, rid = parsed
+        if kind != "plan" and ev.key.split("/")[2] == "agent":
+            # validate the rest too, so malformed traffic is counted where it is seen
+            try:
+                protocol.decode(kind, ev.payload, rid) if kind in protocol.SCHEMAS else None
+            except protocol.ProtocolError as err:
+                self.dropped.drop(err.reason)
+            return
+        if kind == "plan" and rid is not None:
+            try:
+                msg = protocol.decode("plan", ev.payload, rid)
+                if len(msg["u"]) != self.scenario.params.horizon:
+                    raise protocol.ProtocolError("schema", "plan length != horizon")
+            except protocol.ProtocolError as err:
+                self.dropped.drop(err.reason)
+                return
+            self.agent_dropped[rid] = msg["dropped"]
+            if msg["k"] == self.k:
+                self.plans[rid] = msg
+
+    def _pump(self, until: float, done: Callable[[], bool]) -> None:
+        """Handle events until done() or the monotonic deadline."""
+        while not done():
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return
+            ev = self.bus.next_event(remaining)
+            if ev is not None:
+                self.handle(ev)
+
+    def wait_for_robots(self, timeout: float = STARTUP_TIMEOUT) -> None:
+        """Block until every scenario robot's token is alive (event-driven)."""
+        want = set(self.scenario.ids)
+        self._pump(time.monotonic() + timeout, lambda: want <= self.alive)
+        if not want <= self.alive:
+            raise StartupError(
+                f"robots {sorted(want - self.alive)} did not come up within {timeout:.0f} s; "
+                "start their agents (drhcc agent --id I --connect ...) or raise the timeout")
+
+    # -- the run -----------------------------------------------------------------------
+
+    def run(self) -> RunResult:
+        sc = self.scenario
+        params, region = sc.params, sc.region
+        ids = list(sc.ids)
+        positions = np.array(sc.positions, dtype=float)
+        n_rob, m = len(ids), params.update_every
+        max_updates = math.ceil(sc.duration / params.h_c - 1e-9)
+        tol = sc.residual_tol * region.diameter
+        steps: list[StepRecord] = []
+        left = fallbacks = 0
+        converged = False
+        start = time.perf_counter()
+        for k in range(max_updates + 1):
+            self.k = k
+            t0 = time.perf_counter()
+            cells, metrics = measure(sc, ids, positions)
+            centroids = np.array([mt.centroid for mt in metrics])
+            residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
+            rec = StepRecord(
+                k=k, t=k * params.h_c, positions=positions.copy(), centroids=centroids,
+                cells=[c.vertices for c in cells], neighbours=[c.neighbours for c in cells],
+                residual=residual, J=float(sum(mt.cost for mt in metrics)),
+                timings={"cells_centroids": time.perf_counter() - t0},
+            )
+            if residual < tol or k == max_updates:
+                converged = residual < tol
+                rec.wall = time.perf_counter() - t0
+                self._finish_step(rec, ids, [])
+                steps.append(rec)
+                break
+            self.plans = {}
+            for i, rid in enumerate(ids):
+                self.bus.put(protocol.key(self.swarm, "robot", rid, "pose"),
+                             protocol.encode("pose", k, rec.t, id=rid, p=positions[i].tolist(),
+                                             ids=ids))
+            t_pub = time.perf_counter()
+            self._pump(time.monotonic() + self.step_timeout,
+                       lambda: all(rid in self.plans for rid in ids))
+            t_plans = time.perf_counter()
+            new_plans = np.zeros((n_rob, params.horizon, 2))
+            missed = [rid for rid in ids if rid not in self.plans]
+            costs: list[float | None] = []
+            for i, rid in enumerate(ids):
+                msg = self.plans.get(rid)
+                if msg is None:
+                    costs.append(None)
+                    continue  # holds still: zero input
+                new_plans[i] = np.array(msg["u"], dtype=float)
+                rec.fallbacks += int(bool(msg["fallback"]))
+                cost = msg["cost"]
+                costs.append(None if cost is None else float(cost))
+                for key, val in msg.get("timings", {}).items():
+                    rec.timings[key] = rec.timings.get(key, 0.0) + float(val)
+            if costs and all(c is not None for c in costs):
+                rec.H_star = float(sum(c for c in costs if c is not None))
+            rec.plans = new_plans
+            fallbacks += rec.fallbacks
+            for step in range(m):
+                positions = positions + params.dt * new_plans[:, step, :]
+                left += int(np.sum(region.distance_outside(positions) > 1e-9))
+            rec.timings["sim_publish"] = t_pub - t0
+            rec.timings["sim_wait_plans"] = t_plans - t_pub
+            rec.wall = time.perf_counter() - t0
+            self._finish_step(rec, ids, missed)
+            steps.append(rec)
+        self.bus.put(f"{self.prefix}/sim/control",
+                     protocol.encode("control", self.k, self.k * params.h_c, cmd="stop"))
+        return RunResult(sc, params.kind, ids, steps, converged, time.perf_counter() - start,
+                         left, fallbacks, missed=sum(len(s.missed) for s in steps))
+
+    def _finish_step(self, rec: StepRecord, ids: list[int], missed: list[int]) -> None:
+        rec.missed = missed
+        dropped = dict(self.dropped)
+        agent_total = sum(self.agent_dropped.values())
+        if agent_total:
+            dropped["agents"] = agent_total
+        if self.recorder is not None:
+            t_ns = int(round(rec.t * 1e9))
+            for kind, payload in step_messages(rec, ids).items():
+                if kind == "metrics":
+                    payload = {**payload, "missed": missed, "dropped": dropped}
+                self.recorder.write(f"{self.prefix}/world/{kind}", payload,
+                                    log_time_ns=time.time_ns(), publish_time_ns=t_ns)
+        self.bus.put(f"{self.prefix}/sim/metrics", protocol.encode(
+            "metrics", rec.k, rec.t, residual=rec.residual, J=rec.J, H_star=rec.H_star,
+            missed=missed, dropped=dropped))
+        if self.on_step:
+            self.on_step(rec)
+
+
+_EVENT_SCHEMA = {
+    "type": "object",
+    "properties": {"t": {"type": "number"}, "event": {"type": "string"},
+                   "key": {"type": "string"}},
+}
+
+
+def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, dict[str, str]]:
+    """MCAP metadata records: the scenario and how it ran."""
+    return {
+        "scenario": {"name": scenario.name, "source": scenario.source,
+                     "table": json.dumps(scenario.table, default=str)},
+        "run": {"controller": scenario.params.kind, "transport": transport, "swarm": swarm,
+                "schema_version": str(SCHEMA_VERSION)},
+    }
+
+
+def open_recorder(path: Path, scenario: Scenario, swarm: str) -> Recorder:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh"))
