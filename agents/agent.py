@@ -41,6 +41,7 @@ from agents.voronoi import cell_metrics, voronoi_cell
 
 FloatArray = NDArray[np.float64]
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
+PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
 
 
 class Stop(Exception):
@@ -54,16 +55,31 @@ class World:
     ids: list[int] = field(default_factory=list)  # world order, from the last pose
     positions: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
     centroids: dict[int, dict[int, FloatArray]] = field(default_factory=dict)
-    plans: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id -> (k, u)
+    plans: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # id -> k -> u
     poses: dict[int, tuple[int, FloatArray, list[int]]] = field(default_factory=dict)
+    raw: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)  # undecoded
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     sim_gone: bool = False
 
     def forget_before(self, k: int) -> None:
+        """Drop step tables older than k, and plans older than needed for staleness."""
         for table in (self.positions, self.centroids):
             for old in [s for s in table if s < k]:
                 del table[old]
+        for rid in list(self.raw):
+            if len(self.raw[rid]) > 2 * PLAN_MEMORY:
+                del self.raw[rid][: -2 * PLAN_MEMORY]
+        for by_step in self.plans.values():
+            if len(by_step) > PLAN_MEMORY:
+                for old in sorted(by_step)[:-PLAN_MEMORY]:
+                    del by_step[old]
+
+    def latest_plan_before(self, rid: int, k: int) -> tuple[int, FloatArray] | None:
+        """(k_plan, u) of robot rid's newest plan made before step k."""
+        by_step = self.plans.get(rid, {})
+        earlier = [s for s in by_step if s < k]
+        return (max(earlier), by_step[max(earlier)]) if earlier else None
 
 
 @dataclass
@@ -135,14 +151,18 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
             values[name] = protocol._str(v)
         elif name in ("horizon", "update_every"):
             values[name] = protocol._int(v)
-        elif isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or (
-            math.isinf(v) and name not in ("kappa", "eps")
+        elif (
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or math.isnan(v)
+            or (math.isinf(v) and name not in ("kappa", "eps"))
         ):
             raise protocol.ProtocolError("schema", f"params.{name} = {v!r}")
         else:
             values[name] = float(v)
-    return SwarmSetup(region, density, ControllerParams(**values), list(msg["ids"]),
-                      float(msg["step_timeout"]))
+    return SwarmSetup(
+        region, density, ControllerParams(**values), list(msg["ids"]), float(msg["step_timeout"])
+    )
 
 
 class AgentProcess:
@@ -153,9 +173,7 @@ class AgentProcess:
         self.swarm = swarm
         self.setup = setup
         self.world = World()
-        self.robots = {
-            rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids
-        }
+        self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
 
     # -- receiving -----------------------------------------------------------------------
 
@@ -178,17 +196,9 @@ class AgentProcess:
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
                 self.world.positions.setdefault(m["k"], {})[m["id"]] = np.array(m["p"])
-            elif kind == "centroid":
-                m = protocol.decode("centroid", ev.payload, rid)
-                self.world.centroids.setdefault(m["k"], {})[m["id"]] = np.array(m["c"])
-            elif kind == "plan":
-                m = protocol.decode("plan", ev.payload, rid)
-                u = np.array(m["u"], dtype=float).reshape(-1, 2)
-                if len(u) != self.setup.params.horizon:
-                    raise protocol.ProtocolError("schema", "plan length != horizon")
-                old = self.world.plans.get(m["id"])
-                if old is None or old[0] <= m["k"]:
-                    self.world.plans[m["id"]] = (m["k"], u)
+            elif kind in ("centroid", "plan") and rid is not None:
+                # decoded only when a hosted robot needs it (most are not neighbours)
+                self.world.raw.setdefault(rid, []).append((kind, ev.payload))
             elif kind == "control":
                 m = protocol.decode("control", ev.payload)
                 if m["cmd"] == "stop":
@@ -196,11 +206,31 @@ class AgentProcess:
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
 
+    def _decode_pending(self, rid: int) -> None:
+        """Decode robot rid's queued centroid and plan payloads into the tables."""
+        pending = self.world.raw.pop(rid, None)
+        if not pending:
+            return
+        for kind, payload in pending:
+            try:
+                m = protocol.decode(kind, payload, rid)
+                if kind == "centroid":
+                    self.world.centroids.setdefault(m["k"], {})[rid] = np.array(m["c"])
+                else:
+                    u = np.array(m["u"], dtype=float).reshape(-1, 2)
+                    if len(u) != self.setup.params.horizon:
+                        raise protocol.ProtocolError("schema", "plan length != horizon")
+                    self.world.plans.setdefault(rid, {})[m["k"]] = u
+            except protocol.ProtocolError as err:
+                self.world.dropped.drop(err.reason)
+
     # -- the step ----------------------------------------------------------------------
 
     def _publish(self, kind: str, rid: int, k: int, t: float, **fields: Any) -> None:
-        self.bus.put(protocol.key(self.swarm, "agent", rid, kind),
-                     protocol.encode(kind, k, t, id=rid, **fields))
+        self.bus.put(
+            protocol.key(self.swarm, "agent", rid, kind),
+            protocol.encode(kind, k, t, id=rid, **fields),
+        )
 
     def advance(self, robot: Robot, now: float) -> bool:
         """Move one robot through as many phases as its data allows; True if it moved."""
@@ -215,7 +245,11 @@ class AgentProcess:
             robot.prev_world, robot.world = robot.world, list(ids)
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
             self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist())
-            robot.phase, robot.deadline, robot.t_phase = "positions", now + self.setup.step_timeout, now
+            robot.phase, robot.deadline, robot.t_phase = (
+                "positions",
+                now + self.setup.step_timeout,
+                now,
+            )
             moved = True
         if robot.phase == "positions":
             have = w.positions.get(robot.k, {})
@@ -229,20 +263,39 @@ class AgentProcess:
             t1 = time.perf_counter()
             met = cell_metrics(cell, self.setup.density)
             t2 = time.perf_counter()
-            robot.timings = {"wait_positions": now - robot.t_phase, "cell": t1 - t0,
-                             "centroid": t2 - t1}
+            robot.timings = {
+                "wait_positions": now - robot.t_phase,
+                "cell": t1 - t0,
+                "centroid": t2 - t1,
+            }
             robot.centroid, robot.neighbours = met.centroid, cell.neighbours
             w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
-            self._publish("centroid", robot.id, robot.k, robot.t, c=robot.centroid.tolist(),
-                          neighbours=list(cell.neighbours), mass=met.mass, cost=met.cost)
-            robot.phase, robot.deadline, robot.t_phase = ("centroids",
-                                                          now + self.setup.step_timeout, now)
+            self._publish(
+                "centroid",
+                robot.id,
+                robot.k,
+                robot.t,
+                c=robot.centroid.tolist(),
+                neighbours=list(cell.neighbours),
+                mass=met.mass,
+                cost=met.cost,
+            )
+            robot.phase, robot.deadline, robot.t_phase = (
+                "centroids",
+                now + self.setup.step_timeout,
+                now,
+            )
             moved = True
         if robot.phase == "centroids":
+            for j in robot.neighbours:
+                self._decode_pending(j)
             cens = w.centroids.get(robot.k, {})
             waiting = [j for j in robot.neighbours if j not in cens]
-            waiting += [j for j in robot.neighbours if j in robot.prev_world and robot.k > 0
-                        and w.plans.get(j, (-1,))[0] < robot.k - 1]
+            waiting += [
+                j
+                for j in robot.neighbours
+                if j in robot.prev_world and robot.k > 0 and (robot.k - 1) not in w.plans.get(j, {})
+            ]
             if waiting and now < robot.deadline:
                 return moved
             self._solve(robot, now)
@@ -252,7 +305,7 @@ class AgentProcess:
 
     def _neighbour_plan(self, j: int, k: int) -> FloatArray | None:
         """j's plan as if made at k-1: an older one is shifted by its extra age."""
-        entry = self.world.plans.get(j)
+        entry = self.world.latest_plan_before(j, k)
         if entry is None:
             return None
         k_plan, u = entry
@@ -269,17 +322,30 @@ class AgentProcess:
         have_p = w.positions.get(robot.k, {})
         cens = w.centroids.get(robot.k, {})
         own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
-        nbrs = [RobotView(j, have_p[j], cens[j], self._neighbour_plan(j, robot.k))
-                for j in robot.neighbours if j in have_p and j in cens]
+        nbrs = [
+            RobotView(j, have_p[j], cens[j], self._neighbour_plan(j, robot.k))
+            for j in robot.neighbours
+            if j in have_p and j in cens
+        ]
         t0 = time.perf_counter()
         res = robot.controller.step(own, nbrs)
         compute = time.perf_counter() - t0
         robot.own_plan = res.plan
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
-        w.plans[robot.id] = (robot.k, res.plan)
-        self._publish("plan", robot.id, robot.k, robot.t, u=res.plan.tolist(),
-                      fallback=res.fallback, cost=res.cost, status=res.status[:64],
-                      dropped=w.dropped.total, compute=compute, timings=timings)
+        w.plans.setdefault(robot.id, {})[robot.k] = res.plan
+        self._publish(
+            "plan",
+            robot.id,
+            robot.k,
+            robot.t,
+            u=res.plan.tolist(),
+            fallback=res.fallback,
+            cost=res.cost,
+            status=res.status[:64],
+            dropped=w.dropped.total(),
+            compute=compute,
+            timings=timings,
+        )
 
     def run(self) -> None:
         """Drain events and advance robots until the simulator says stop or vanishes."""
@@ -311,8 +377,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--id", type=int, help="the robot's id")
     group.add_argument("--ids", help="several robots in this process: 0-9 or 0-4,7")
-    parser.add_argument("--connect", action="append", default=[],
-                        help="Zenoh endpoint of the router (default tcp/127.0.0.1:7447)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        help="Zenoh endpoint of the router (default tcp/127.0.0.1:7447)",
+    )
     parser.add_argument("--swarm", default="default", help="swarm name (key prefix)")
     args = parser.parse_args(argv)
     try:
@@ -337,8 +407,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         bus.watch_liveliness(f"{prefix}/alive/sim/**")
         raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
         if raw is None:
-            print(f"drhcc agent: no simulator answered on {prefix}/sim/scenario via "
-                  f"{', '.join(connect)} within {STARTUP_TIMEOUT:.0f} s", file=sys.stderr)
+            print(
+                f"drhcc agent: no simulator answered on {prefix}/sim/scenario via "
+                f"{', '.join(connect)} within {STARTUP_TIMEOUT:.0f} s",
+                file=sys.stderr,
+            )
             return 1
         try:
             setup = setup_from_message(protocol.decode("scenario", raw))
@@ -347,8 +420,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         unknown = [rid for rid in ids if rid not in setup.ids]
         if unknown:
-            print(f"drhcc agent: ids {unknown} are not in the scenario (its ids: "
-                  f"{setup.ids})", file=sys.stderr)
+            print(
+                f"drhcc agent: ids {unknown} are not in the scenario (its ids: {setup.ids})",
+                file=sys.stderr,
+            )
             return 2
         agent = AgentProcess(bus, args.swarm, ids, setup)
         for rid in ids:

@@ -34,8 +34,9 @@ class Event:
     recv_ns: int
 
 
-def make_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
-                lease_ms: int = LEASE_MS) -> zenoh.Config:
+def make_config(
+    mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (), lease_ms: int = LEASE_MS
+) -> zenoh.Config:
     """A zenoh.Config: mode "client", "peer" or "router"; endpoints like tcp/127.0.0.1:7447."""
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -74,8 +75,9 @@ class Bus:
         events = self.events
 
         def on_sample(sample: zenoh.Sample) -> None:
-            events.put(Event("put", str(sample.key_expr), sample.payload.to_bytes(),
-                             time.time_ns()))
+            events.put(
+                Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            )
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
@@ -94,8 +96,11 @@ class Bus:
     def next_event(self, timeout: float | None) -> Event | None:
         """The next event, waiting at most timeout [s] (None: forever); None on timeout."""
         try:
-            return self.events.get(timeout=timeout) if timeout is None or timeout > 0 \
+            return (
+                self.events.get(timeout=timeout)
+                if timeout is None or timeout > 0
                 else self.events.get_nowait()
+            )
         except queue.Empty:
             return None
 
@@ -111,7 +116,8 @@ class Bus:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP)
+                key, congestion_control=zenoh.CongestionControl.DROP
+            )
             self._publishers[key] = pub
             self._declared.append(pub)
         pub.put(payload)

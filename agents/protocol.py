@@ -93,6 +93,13 @@ def _point(v: Any) -> list[float]:
 def _points(v: Any) -> list[list[float]]:
     if not isinstance(v, list):
         raise ProtocolError("schema", "expected a list of points")
+    # fast path: msgpack gives floats as float; one pass over the flat values
+    if all(
+        type(p) is list and len(p) == 2 and type(p[0]) is float and type(p[1]) is float for p in v
+    ):
+        if not all(math.isfinite(p[0]) and math.isfinite(p[1]) for p in v):
+            raise ProtocolError("non_finite", "a point has nan or inf")
+        return v
     return [_point(p) for p in v]
 
 
@@ -123,13 +130,32 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
     "pose": {"id": _int, "p": _point, "ids": _ids},
     "position": {"id": _int, "p": _point},
     "centroid": {"id": _int, "c": _point, "neighbours": _ids, "mass": _num, "cost": _num},
-    "plan": {"id": _int, "u": _points, "fallback": _bool, "cost": _opt_num, "status": _str,
-             "dropped": _int, "compute": _num},
+    "plan": {
+        "id": _int,
+        "u": _points,
+        "fallback": _bool,
+        "cost": _opt_num,
+        "status": _str,
+        "dropped": _int,
+        "compute": _num,
+    },
     "control": {"cmd": _str},
-    "scenario": {"swarm": _str, "region": _points, "density": _map, "params": _map,
-                 "ids": _ids, "positions": _points, "step_timeout": _num},
-    "metrics": {"residual": _num, "J": _num, "H_star": _opt_num, "missed": _ids,
-                "dropped": _counts},
+    "scenario": {
+        "swarm": _str,
+        "region": _points,
+        "density": _map,
+        "params": _map,
+        "ids": _ids,
+        "positions": _points,
+        "step_timeout": _num,
+    },
+    "metrics": {
+        "residual": _num,
+        "J": _num,
+        "H_star": _opt_num,
+        "missed": _ids,
+        "dropped": _counts,
+    },
 }
 #: fields a sender may add that receivers ignore unless they know them
 OPTIONAL: dict[str, dict[str, Checker]] = {"plan": {"timings": _timings}}
@@ -149,8 +175,14 @@ def unpack(raw: bytes | bytearray | memoryview) -> Any:
         raise ProtocolError("too_large", f"{len(data)} bytes > {MAX_PAYLOAD}")
     try:
         return msgpack.unpackb(
-            data, raw=False, strict_map_key=True, max_array_len=MAX_ARRAY,
-            max_map_len=MAX_MAP, max_str_len=MAX_STR, max_bin_len=0, max_ext_len=0,
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_array_len=MAX_ARRAY,
+            max_map_len=MAX_MAP,
+            max_str_len=MAX_STR,
+            max_bin_len=0,
+            max_ext_len=0,
         )
     except (ValueError, TypeError, msgpack.UnpackException) as err:
         # ValueError covers ExtraData, FormatError, StackError (nesting) and size limits
@@ -179,8 +211,9 @@ def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def decode(kind: str, raw: bytes | bytearray | memoryview, key_id: int | None = None
-           ) -> dict[str, Any]:
+def decode(
+    kind: str, raw: bytes | bytearray | memoryview, key_id: int | None = None
+) -> dict[str, Any]:
     """Check and return one message of ``kind``; ``key_id`` is the id in the key."""
     msg = _validate(kind, unpack(raw))
     if key_id is not None and msg.get("id") != key_id:
@@ -215,7 +248,3 @@ class DropCounter(Counter[str]):
 
     def drop(self, reason: str) -> None:
         self[reason] += 1
-
-    @property
-    def total(self) -> int:
-        return sum(self.values())

@@ -35,11 +35,23 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 
 def _write_run(result: RunResult, out_dir: Path, *, with_mcap: bool) -> None:
-    from sim.outputs import summary_dict, summary_table, write_outputs
+    """Summary and figures; the recording too unless a networked recorder wrote it."""
+    from sim.outputs import summary_dict, summary_table, write_outputs, write_report
 
-    paths = write_outputs(result, out_dir, with_mcap=with_mcap)
+    if with_mcap:
+        paths = write_outputs(result, out_dir)
+    else:
+        paths = {**write_report(result, out_dir), "mcap": out_dir / "run.mcap"}
     print(summary_table(summary_dict(result)))
     print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
+
+
+def _announce_agents(pids: list[int]) -> None:
+    print(
+        f"drhcc run: started {len(pids)} agent processes, pids {' '.join(map(str, pids))}",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -58,13 +70,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
             if scenario.params.kind == "crhcc":
                 raise ScenarioError(
                     "controller.kind: crhcc is centralised and has no agents; "
-                    "use --transport local or another controller")
+                    "use --transport local or another controller"
+                )
             from sim.launcher import run_zenoh
 
-            result = run_zenoh(scenario, out_dir, port=args.port,
-                               max_processes=args.max_processes,
-                               step_timeout=args.step_timeout,
-                               on_step=lambda r: progress.update(r.t, r.residual))
+            result = run_zenoh(
+                scenario,
+                out_dir,
+                port=args.port,
+                max_processes=args.max_processes,
+                step_timeout=args.step_timeout,
+                on_step=lambda r: progress.update(r.t, r.residual),
+                on_started=_announce_agents,
+            )
     finally:
         progress.close()
     _write_run(result, out_dir, with_mcap=args.transport == "local")
@@ -85,11 +103,20 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         config = make_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"])
     progress = Progress(scenario.duration)
     with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
-        sim = Simulator(bus, scenario, args.swarm, rec, step_timeout=args.step_timeout,
-                        on_step=lambda r: progress.update(r.t, r.residual))
+        sim = Simulator(
+            bus,
+            scenario,
+            args.swarm,
+            rec,
+            step_timeout=args.step_timeout,
+            on_step=lambda r: progress.update(r.t, r.residual),
+        )
         sim.start()
-        print(f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
-              file=sys.stderr, flush=True)
+        print(
+            f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
+            file=sys.stderr,
+            flush=True,
+        )
         try:
             sim.wait_for_robots(args.startup_timeout)
             result = sim.run()
@@ -105,6 +132,52 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     return agent_main(args.agent_args)
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sim.outputs import summary_table
+    from sim.replay import load_recording, replay, republish
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"drhcc replay: {path} does not exist (give a run.mcap file)", file=sys.stderr)
+        return EXIT_USAGE
+    if args.republish:
+        if not (args.speed > 0 and args.speed < float("inf")):
+            print("drhcc replay: --speed must be a positive number", file=sys.stderr)
+            return EXIT_USAGE
+        sent = republish(path, args.connect or ["tcp/127.0.0.1:7447"], args.speed)
+        print(f"republished {sent} samples")
+        return 0
+    out_dir = Path(args.out) if args.out else path.parent / "replay"
+    try:
+        paths = replay(path, out_dir)
+        result, info = load_recording(path)
+    except ValueError as err:
+        print(f"drhcc replay: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    from sim.outputs import summary_dict
+
+    print(summary_table(summary_dict(result)))
+    if not info.complete:
+        print(f"(the file is truncated: {info.updates} complete updates recovered)")
+    print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
+    return 0
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from sim.replay import inspect_text
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"drhcc inspect: {path} does not exist (give a run.mcap file)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        print(inspect_text(path))
+    except ValueError as err:
+        print(f"drhcc inspect: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from sim.bench import bench_core
 
@@ -116,8 +189,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _net_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--step-timeout", type=float, default=2.0,
-                   help="lockstep deadline per wait [s]; a late robot holds still")
+    p.add_argument(
+        "--step-timeout",
+        type=float,
+        default=2.0,
+        help="lockstep deadline per wait [s]; a late robot holds still",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -134,16 +211,21 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--controller", choices=CONTROLLERS, help="override the scenario's controller")
     run.add_argument(
         "--transport",
-        default="local",
+        default="zenoh",
         choices=("local", "zenoh"),
-        help="local: every robot in this process",
+        help="zenoh: a process per robot over an embedded router (default); "
+        "local: every robot in this process",
     )
     run.add_argument("--out", help="output folder (default recordings/<scenario>-<UTC stamp>/)")
     run.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     _net_options(run)
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
-    run.add_argument("--max-processes", type=int, default=20,
-                     help="agent processes at most; above, robots share host processes")
+    run.add_argument(
+        "--max-processes",
+        type=int,
+        default=20,
+        help="agent processes at most; above, robots share host processes",
+    )
     run.set_defaults(func=_cmd_run)
 
     sim = sub.add_parser("sim", help="the simulator process (and router) for agents elsewhere")
@@ -154,19 +236,39 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", choices=CONTROLLERS, help="override the controller")
     sim.add_argument("--out", help="output folder")
     sim.add_argument("--duration", type=float, help="override the duration [s]")
-    sim.add_argument("--startup-timeout", type=float, default=120.0,
-                     help="how long to wait for every robot's agent [s]")
+    sim.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=120.0,
+        help="how long to wait for every robot's agent [s]",
+    )
     _net_options(sim)
     sim.set_defaults(func=_cmd_sim)
 
-    agent = sub.add_parser("agent", help="one or more robots as an agent process",
-                           add_help=False)
-    agent.add_argument("agent_args", nargs=argparse.REMAINDER,
-                       help="--id I | --ids 0-9, --connect EP, --swarm NAME (see --help)")
+    agent = sub.add_parser("agent", help="one or more robots as an agent process", add_help=False)
+    agent.add_argument(
+        "agent_args",
+        nargs=argparse.REMAINDER,
+        help="--id I | --ids 0-9, --connect EP, --swarm NAME (see --help)",
+    )
     agent.set_defaults(func=_cmd_agent)
 
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
+
+    rep = sub.add_parser("replay", help="rebuild a run (summary, figures) from its recording")
+    rep.add_argument("file", help="a run.mcap (a truncated one works too)")
+    rep.add_argument("--out", help="output folder (default: replay/ next to the file)")
+    rep.add_argument(
+        "--republish", action="store_true", help="publish the recorded samples on Zenoh again"
+    )
+    rep.add_argument("--speed", type=float, default=1.0, help="republish speed factor")
+    rep.add_argument("--connect", action="append", help="router endpoint for --republish")
+    rep.set_defaults(func=_cmd_replay)
+
+    ins = sub.add_parser("inspect", help="channels, counts, robots, time span of a recording")
+    ins.add_argument("file", help="a run.mcap")
+    ins.set_defaults(func=_cmd_inspect)
 
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument("suite", choices=("core",), help="core: step split, swarm step, convergence")

@@ -176,9 +176,7 @@ _ENTITY = _obj(
         "models": _array(_MODEL),
     }
 )
-_DELETION = _obj(
-    {"timestamp": _TIME, "type": _enum(DELETE_MATCHING_ID, DELETE_ALL), "id": _STRING}
-)
+_DELETION = _obj({"timestamp": _TIME, "type": _enum(DELETE_MATCHING_ID, DELETE_ALL), "id": _STRING})
 
 SCENE_UPDATE_SCHEMA: dict[str, Any] = {
     "title": "foxglove.SceneUpdate",

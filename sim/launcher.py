@@ -18,6 +18,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from agents.net import Bus, make_config
 from sim.local import RunResult, StepRecord
@@ -25,6 +26,13 @@ from sim.scenario import Scenario
 from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
 
 MAX_PROCESSES = 20
+#: one worker thread per zenoh runtime in each agent: 20 processes share 2 cores, and
+#: the default thread pools cost more in switching than they give (measured: 13 -> 18
+#: steps/s at n = 20). A ZENOH_RUNTIME set by the user wins.
+AGENT_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (worker_threads: 1), "
+    "tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
+)
 STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
 
 
@@ -48,20 +56,33 @@ def agent_groups(ids: Sequence[int], max_processes: int = MAX_PROCESSES) -> list
     return groups
 
 
-def spawn_agents(groups: Sequence[Sequence[int]], endpoint: str, swarm: str,
-                 log_dir: Path | None = None) -> list[subprocess.Popen[bytes]]:
+def spawn_agents(
+    groups: Sequence[Sequence[int]], endpoint: str, swarm: str, log_dir: Path | None = None
+) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned, same process group as this one)."""
     procs = []
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {"ZENOH_RUNTIME": AGENT_RUNTIME, **os.environ, "PYTHONUNBUFFERED": "1"}
     for group in groups:
-        cmd = [sys.executable, "-m", "agents.agent", "--ids", ",".join(map(str, group)),
-               "--connect", endpoint, "--swarm", swarm]
-        err = subprocess.DEVNULL
+        cmd = [
+            sys.executable,
+            "-m",
+            "agents.agent",
+            "--ids",
+            ",".join(map(str, group)),
+            "--connect",
+            endpoint,
+            "--swarm",
+            swarm,
+        ]
+        err: Any = subprocess.DEVNULL
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
             err = open(log_dir / f"agent-{group[0]}.log", "wb")  # noqa: SIM115
-        procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                      stderr=err, env=env))
+        procs.append(
+            subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env
+            )
+        )
     return procs
 
 
@@ -102,11 +123,11 @@ def run_zenoh(
     recorder = None
     try:
         recorder = open_recorder(out_dir / "run.mcap", scenario, swarm)
-        sim = Simulator(bus, scenario, swarm, recorder, step_timeout=step_timeout,
-                        on_step=on_step)
+        sim = Simulator(bus, scenario, swarm, recorder, step_timeout=step_timeout, on_step=on_step)
         sim.start()
-        procs = spawn_agents(agent_groups(scenario.ids, max_processes), endpoint, swarm,
-                             out_dir / "logs")
+        procs = spawn_agents(
+            agent_groups(scenario.ids, max_processes), endpoint, swarm, out_dir / "logs"
+        )
         if on_started:
             on_started([p.pid for p in procs])
         sim.wait_for_robots()

@@ -57,6 +57,7 @@ class RunResult:
     left_region: int  # robot-steps (dt steps) outside S
     fallbacks: int
     missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
+    dropped: dict[str, int] = field(default_factory=dict)  # malformed payloads by reason
 
     @property
     def trajectory(self) -> FloatArray:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.figures import write_figures
+from sim.foxglove import write_foxglove
 from sim.local import RunResult, StepRecord
 from sim.recording import Recorder
 
@@ -69,6 +70,8 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         },
         "left_region": result.left_region,
         "fallbacks": result.fallbacks,
+        "missed": result.missed,
+        "dropped": dict(result.dropped),
     }
 
 
@@ -95,7 +98,8 @@ def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]
 
 
 def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
-    """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics."""
+    """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics,
+    then the update's ``foxglove.SceneUpdate`` (sim/foxglove.py)."""
     sc = result.scenario
     meta = {
         "scenario": {
@@ -107,8 +111,10 @@ def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
             "controller": result.controller,
             "transport": "local",
             "schema_version": str(SCHEMA_VERSION),
+            "swarm": swarm,
         },
     }
+    region = sc.region.vertices
     with Recorder(path, metadata=meta) as rec:
         for step in result.steps:
             t_ns = int(round(step.t * 1e9))
@@ -116,16 +122,26 @@ def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
                 rec.write(
                     f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns, publish_time_ns=t_ns
                 )
+            write_foxglove(rec, step, result.ids, swarm, region=region)
 
 
-def write_outputs(result: RunResult, out_dir: Path, *, with_mcap: bool = True) -> dict[str, Path]:
-    """Write summary.json, run.mcap (unless a recorder already did) and the figures."""
+def write_report(
+    result: RunResult, out_dir: Path, summary: dict[str, Any] | None = None
+) -> dict[str, Path]:
+    """Write summary.json and the four figures into out_dir (not the recording).
+
+    Shared by a run (:func:`write_outputs`) and by ``sim.replay.replay``, so a replayed
+    recording yields the same files as the run did.
+
+    :param summary: the summary to write; default :func:`summary_dict` of ``result``.
+    :returns: ``{"summary": path, "start": path, "final": ..., "trajectories": ...,
+        "metrics": ...}``.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summary_dict(result)
-    paths = {"summary": out_dir / "summary.json", "mcap": out_dir / "run.mcap"}
+    if summary is None:
+        summary = summary_dict(result)
+    paths = {"summary": out_dir / "summary.json"}
     paths["summary"].write_text(json.dumps(summary, indent=1))
-    if with_mcap:
-        write_mcap(paths["mcap"], result)
     first, last = result.steps[0], result.steps[-1]
     figs = write_figures(
         out_dir,
@@ -147,6 +163,14 @@ def write_outputs(result: RunResult, out_dir: Path, *, with_mcap: bool = True) -
     return paths
 
 
+def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:
+    """Write summary.json, run.mcap and the figures into out_dir; return their paths."""
+    report = write_report(result, out_dir)
+    mcap = out_dir / "run.mcap"
+    write_mcap(mcap, result)
+    return {"summary": report.pop("summary"), "mcap": mcap, **report}
+
+
 def summary_table(summary: dict[str, Any]) -> str:
     """A few lines a person reads at the end of a run."""
     rows = [
@@ -166,6 +190,11 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("H* rises", f"{summary['H_star_rises']['count']} of {summary['H_star_rises']['of']}"),
         ("left region [robot-steps]", summary["left_region"]),
         ("fallbacks", summary["fallbacks"]),
+        ("missed deadlines [robot-steps]", summary.get("missed", 0)),
+        (
+            "dropped payloads",
+            ", ".join(f"{k} {v}" for k, v in summary.get("dropped", {}).items()) or "0",
+        ),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

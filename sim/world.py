@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from agents import protocol
 from agents.net import Bus, Event
+from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
 from sim.local import RunResult, StepRecord, measure
 from sim.outputs import SCHEMA_VERSION
 from sim.outputs import _step_messages as step_messages
@@ -43,9 +44,16 @@ def scenario_message(scenario: Scenario, swarm: str, step_timeout: float) -> byt
     """The ``sim/scenario`` payload agents fetch at start."""
     params = {k: v for k, v in vars(scenario.params).items()}
     return protocol.encode(
-        "scenario", 0, 0.0, swarm=swarm, region=scenario.region.vertices.tolist(),
-        density=scenario.density_table, params=params, ids=list(scenario.ids),
-        positions=np.asarray(scenario.positions).tolist(), step_timeout=step_timeout,
+        "scenario",
+        0,
+        0.0,
+        swarm=swarm,
+        region=scenario.region.vertices.tolist(),
+        density=scenario.density_table,
+        params=params,
+        ids=list(scenario.ids),
+        positions=np.asarray(scenario.positions).tolist(),
+        step_timeout=step_timeout,
     )
 
 
@@ -74,8 +82,10 @@ class Simulator:
         """Subscribe, serve the scenario, declare the sim's token."""
         self.bus.subscribe(f"{self.prefix}/**")
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
-        self.bus.serve(f"{self.prefix}/sim/scenario",
-                       scenario_message(self.scenario, self.swarm, self.step_timeout))
+        self.bus.serve(
+            f"{self.prefix}/sim/scenario",
+            scenario_message(self.scenario, self.swarm, self.step_timeout),
+        )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
 
     # -- events ------------------------------------------------------------------------
@@ -89,25 +99,33 @@ class Simulator:
             parts = ev.key.split("/")
             if len(parts) >= 5 and parts[3] != "sim":
                 try:
-                    rid = int(parts[3])
+                    token_id = int(parts[3])
                 except ValueError:
                     self.dropped.drop("bad_key")
                     return
                 if ev.kind == "alive":
-                    self.alive.add(rid)
+                    self.alive.add(token_id)
                 else:
-                    self.alive.discard(rid)
+                    self.alive.discard(token_id)
             if self.recorder is not None:
+                t = self.k * self.scenario.params.h_c
                 self.recorder.write_json(
-                    f"{self.prefix}/events", {"t": self.k * self.scenario.params.h_c,
-                                              "event": ev.kind, "key": ev.key},
-                    schema_name="drhcc.Event", schema=_EVENT_SCHEMA,
-                    log_time_ns=ev.recv_ns, publish_time_ns=self._sim_time_ns())
+                    f"{self.prefix}/foxglove/log",
+                    log_message(t, f"{ev.kind} {ev.key}"),
+                    schema_name="foxglove.Log",
+                    schema=LOG_SCHEMA,
+                    log_time_ns=ev.recv_ns,
+                    publish_time_ns=self._sim_time_ns(),
+                )
             return
         self.samples += 1
         if self.recorder is not None:
-            self.recorder.write_raw(ev.key, ev.payload[: protocol.MAX_PAYLOAD * 4],
-                                    log_time_ns=ev.recv_ns, publish_time_ns=self._sim_time_ns())
+            self.recorder.write_raw(
+                ev.key,
+                ev.payload[: protocol.MAX_PAYLOAD * 4],
+                log_time_ns=ev.recv_ns,
+                publish_time_ns=self._sim_time_ns(),
+            )
         try:
             parsed = protocol.parse_key(self.swarm, ev.key)
         except protocol.ProtocolError as err:
@@ -116,10 +134,12 @@ class Simulator:
         if parsed is None:
             return
         kind, rid = parsed
-        if kind != "plan" and ev.key.split("/")[2] == "agent":
+        if kind != "plan" and rid is not None:
             # validate the rest too, so malformed traffic is counted where it is seen
             try:
-                protocol.decode(kind, ev.payload, rid) if kind in protocol.SCHEMAS else None
+                if kind not in protocol.SCHEMAS:
+                    raise protocol.ProtocolError("bad_key", ev.key)
+                protocol.decode(kind, ev.payload, rid)
             except protocol.ProtocolError as err:
                 self.dropped.drop(err.reason)
             return
@@ -152,7 +172,8 @@ class Simulator:
         if not want <= self.alive:
             raise StartupError(
                 f"robots {sorted(want - self.alive)} did not come up within {timeout:.0f} s; "
-                "start their agents (drhcc agent --id I --connect ...) or raise the timeout")
+                "start their agents (drhcc agent --id I --connect ...) or raise the timeout"
+            )
 
     # -- the run -----------------------------------------------------------------------
 
@@ -171,14 +192,30 @@ class Simulator:
         for k in range(max_updates + 1):
             self.k = k
             t0 = time.perf_counter()
+            self.plans = {}
+            # poses first: the agents work while the sim measures the world (B1-B3 twice:
+            # the agents for their own cells, the sim for the record and the stop test)
+            for i, rid in enumerate(ids):
+                self.bus.put(
+                    protocol.key(self.swarm, "robot", rid, "pose"),
+                    protocol.encode(
+                        "pose", k, k * params.h_c, id=rid, p=positions[i].tolist(), ids=ids
+                    ),
+                )
+            t_pub = time.perf_counter()
             cells, metrics = measure(sc, ids, positions)
             centroids = np.array([mt.centroid for mt in metrics])
             residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
             rec = StepRecord(
-                k=k, t=k * params.h_c, positions=positions.copy(), centroids=centroids,
-                cells=[c.vertices for c in cells], neighbours=[c.neighbours for c in cells],
-                residual=residual, J=float(sum(mt.cost for mt in metrics)),
-                timings={"cells_centroids": time.perf_counter() - t0},
+                k=k,
+                t=k * params.h_c,
+                positions=positions.copy(),
+                centroids=centroids,
+                cells=[c.vertices for c in cells],
+                neighbours=[c.neighbours for c in cells],
+                residual=residual,
+                J=float(sum(mt.cost for mt in metrics)),
+                timings={"cells_centroids": time.perf_counter() - t_pub},
             )
             if residual < tol or k == max_updates:
                 converged = residual < tol
@@ -186,14 +223,9 @@ class Simulator:
                 self._finish_step(rec, ids, [])
                 steps.append(rec)
                 break
-            self.plans = {}
-            for i, rid in enumerate(ids):
-                self.bus.put(protocol.key(self.swarm, "robot", rid, "pose"),
-                             protocol.encode("pose", k, rec.t, id=rid, p=positions[i].tolist(),
-                                             ids=ids))
-            t_pub = time.perf_counter()
-            self._pump(time.monotonic() + self.step_timeout,
-                       lambda: all(rid in self.plans for rid in ids))
+            self._pump(
+                time.monotonic() + self.step_timeout, lambda: all(rid in self.plans for rid in ids)
+            )
             t_plans = time.perf_counter()
             new_plans = np.zeros((n_rob, params.horizon, 2))
             missed = [rid for rid in ids if rid not in self.plans]
@@ -221,45 +253,84 @@ class Simulator:
             rec.wall = time.perf_counter() - t0
             self._finish_step(rec, ids, missed)
             steps.append(rec)
-        self.bus.put(f"{self.prefix}/sim/control",
-                     protocol.encode("control", self.k, self.k * params.h_c, cmd="stop"))
-        return RunResult(sc, params.kind, ids, steps, converged, time.perf_counter() - start,
-                         left, fallbacks, missed=sum(len(s.missed) for s in steps))
+        self.bus.put(
+            f"{self.prefix}/sim/control",
+            protocol.encode("control", self.k, self.k * params.h_c, cmd="stop"),
+        )
+        return RunResult(
+            sc,
+            params.kind,
+            ids,
+            steps,
+            converged,
+            time.perf_counter() - start,
+            left,
+            fallbacks,
+            missed=sum(len(s.missed) for s in steps),
+            dropped=self.dropped_counts(),
+        )
 
-    def _finish_step(self, rec: StepRecord, ids: list[int], missed: list[int]) -> None:
-        rec.missed = missed
+    def dropped_counts(self) -> dict[str, int]:
+        """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
         dropped = dict(self.dropped)
         agent_total = sum(self.agent_dropped.values())
         if agent_total:
             dropped["agents"] = agent_total
+        return dropped
+
+    def _finish_step(self, rec: StepRecord, ids: list[int], missed: list[int]) -> None:
+        rec.missed = missed
+        dropped = self.dropped_counts()
         if self.recorder is not None:
             t_ns = int(round(rec.t * 1e9))
             for kind, payload in step_messages(rec, ids).items():
                 if kind == "metrics":
                     payload = {**payload, "missed": missed, "dropped": dropped}
-                self.recorder.write(f"{self.prefix}/world/{kind}", payload,
-                                    log_time_ns=time.time_ns(), publish_time_ns=t_ns)
-        self.bus.put(f"{self.prefix}/sim/metrics", protocol.encode(
-            "metrics", rec.k, rec.t, residual=rec.residual, J=rec.J, H_star=rec.H_star,
-            missed=missed, dropped=dropped))
+                self.recorder.write(
+                    f"{self.prefix}/world/{kind}",
+                    payload,
+                    log_time_ns=time.time_ns(),
+                    publish_time_ns=t_ns,
+                )
+            write_foxglove(
+                self.recorder,
+                rec,
+                ids,
+                self.swarm,
+                region=self.scenario.region.vertices,
+                log_time_ns=time.time_ns(),
+            )
+        self.bus.put(
+            f"{self.prefix}/sim/metrics",
+            protocol.encode(
+                "metrics",
+                rec.k,
+                rec.t,
+                residual=rec.residual,
+                J=rec.J,
+                H_star=rec.H_star,
+                missed=missed,
+                dropped=dropped,
+            ),
+        )
         if self.on_step:
             self.on_step(rec)
-
-
-_EVENT_SCHEMA = {
-    "type": "object",
-    "properties": {"t": {"type": "number"}, "event": {"type": "string"},
-                   "key": {"type": "string"}},
-}
 
 
 def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, dict[str, str]]:
     """MCAP metadata records: the scenario and how it ran."""
     return {
-        "scenario": {"name": scenario.name, "source": scenario.source,
-                     "table": json.dumps(scenario.table, default=str)},
-        "run": {"controller": scenario.params.kind, "transport": transport, "swarm": swarm,
-                "schema_version": str(SCHEMA_VERSION)},
+        "scenario": {
+            "name": scenario.name,
+            "source": scenario.source,
+            "table": json.dumps(scenario.table, default=str),
+        },
+        "run": {
+            "controller": scenario.params.kind,
+            "transport": transport,
+            "swarm": swarm,
+            "schema_version": str(SCHEMA_VERSION),
+        },
     }
 
 

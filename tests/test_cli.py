@@ -72,7 +72,16 @@ def test_scenarios_lists_every_paper_scenario() -> None:
 
 def test_run_writes_summary_recording_and_figures(tmp_path: Path) -> None:
     """A short run writes summary.json with every field, a readable run.mcap, 4 figures."""
-    out = drhcc("run", "paper-uniform-20", "--duration", "0.05", "--out", str(tmp_path))
+    out = drhcc(
+        "run",
+        "paper-uniform-20",
+        "--transport",
+        "local",
+        "--duration",
+        "0.05",
+        "--out",
+        str(tmp_path),
+    )
     assert out.returncode == 0, out.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     for key in REQUIRED:

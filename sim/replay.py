@@ -1,0 +1,424 @@
+"""Replay: rebuild a run from its ``run.mcap`` alone, describe it, re-publish it.
+
+ARCHITECTURE.md, "Recording and replay". Works on recordings of both transports:
+
+- ``local`` runs (sim/outputs.write_mcap): the world channels and the Foxglove scene;
+- ``zenoh`` runs: the same world channels (their metrics also carry ``missed`` and
+  ``dropped``) plus every raw sample seen on the network, under its own key.
+
+The run is rebuilt from the world channels ``drhcc/<swarm>/world/<kind>`` only; raw
+samples are counted (and re-published by :func:`republish`), never interpreted. The
+scenario comes from the ``scenario`` metadata record (its TOML table as JSON), so no
+scenario file is needed.
+
+A truncated recording (writer killed) replays as the prefix of complete updates it
+holds: an update missing one of its channels at the cut is dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.local import RunResult, StepRecord
+from sim.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
+from sim.recording import RecordedMessage, read_messages, read_metadata
+from sim.scenario import Scenario, ScenarioError, scenario_from_table
+
+__all__ = [
+    "WORLD_KINDS",
+    "RecordingInfo",
+    "load_recording",
+    "replay",
+    "inspect_text",
+    "republish",
+]
+
+_log = logging.getLogger(__name__)
+
+REQUIRED_KINDS = ("positions", "centroids", "cells", "neighbours", "metrics")
+"""World channels every update has."""
+WORLD_KINDS = (*REQUIRED_KINDS[:4], "plans", "metrics")
+"""Every world channel, in the order a run writes them. ``plans`` is absent from an
+update after which nothing was planned (the last update of a run)."""
+
+
+@dataclass(frozen=True)
+class RecordingInfo:
+    """What a recording holds, as read (see :func:`inspect_text`).
+
+    :param path: the file.
+    :param complete: the file has its summary and footer and every chunk reads; False
+        for a truncated or damaged file, whose messages are a prefix.
+    :param channels: message count per topic, every topic of the file.
+    :param robots: robot ids seen in the world channels, in order of first appearance.
+    :param time_span: (first, last) sim time of the complete updates [s].
+    :param updates: number of complete updates (``len(result.steps)``).
+    :param dropped_updates: updates with some world channel missing, left out.
+    :param dropped: network samples dropped by the simulator, summed over the metrics,
+        per reason (zenoh runs; empty for local ones).
+    :param missed: plans that missed their deadline, summed over the metrics.
+    :param swarm: the swarm name of the world channels.
+    :param transport: ``"local"`` or ``"zenoh"`` (from the metadata).
+    :param raw_samples: messages that are neither world nor Foxglove channels (the
+        network samples of a zenoh run).
+    :param metadata: every metadata record of the file.
+    """
+
+    path: Path
+    complete: bool
+    channels: dict[str, int]
+    robots: list[int]
+    time_span: tuple[float, float]
+    updates: int
+    dropped_updates: int
+    dropped: dict[str, int]
+    missed: int
+    swarm: str
+    transport: str
+    raw_samples: int
+    metadata: dict[str, dict[str, str]] = field(repr=False)
+
+    @property
+    def dropped_total(self) -> int:
+        """All dropped samples, every reason."""
+        return sum(self.dropped.values())
+
+
+# -- loading ---------------------------------------------------------------------------
+
+
+def _is_raw(topic: str) -> bool:
+    """A network sample's topic: neither a world nor a Foxglove channel."""
+    return "/world/" not in topic and "/foxglove/" not in topic
+
+
+def _world_kind(topic: str, swarm: str) -> str | None:
+    prefix = f"drhcc/{swarm}/world/"
+    return topic[len(prefix) :] if topic.startswith(prefix) else None
+
+
+def _swarm(metadata: dict[str, dict[str, str]], messages: list[RecordedMessage]) -> str:
+    """The swarm of the world channels: the metadata's, else from the topics."""
+    swarm = metadata.get("run", {}).get("swarm")
+    if swarm:
+        return swarm
+    for m in messages:
+        parts = m.topic.split("/")
+        if len(parts) == 4 and parts[0] == "drhcc" and parts[2] == "world":
+            return parts[1]
+    return LOCAL_SWARM
+
+
+def _scenario(metadata: dict[str, dict[str, str]], path: Path) -> Scenario:
+    meta = metadata.get("scenario")
+    if not meta or "table" not in meta:
+        raise ValueError(
+            f"{path}: no 'scenario' metadata with a 'table' (not a drhcc recording, or "
+            "cut before its first flush)"
+        )
+    try:
+        table = json.loads(meta["table"])
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: scenario metadata is not JSON ({exc})") from None
+    try:
+        return scenario_from_table(table, meta.get("source", meta.get("name", "recording")))
+    except ScenarioError as exc:
+        raise ValueError(f"{path}: the recorded scenario does not validate: {exc}") from None
+
+
+def _floats(value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A float array; ``None`` entries (unknown) become NaN."""
+    if value is None:
+        return np.full(shape, np.nan)
+    a = np.array(value, dtype=float)
+    return a.reshape(shape) if a.size == math.prod(shape) else a
+
+
+def _opt_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+def _step(k: int, parts: dict[str, dict[str, Any]], ids: list[int]) -> StepRecord:
+    """A StepRecord from one update's decoded world messages, rows in ``ids`` order.
+
+    Robots of ``ids`` absent from this update get NaN positions, centroids and plans,
+    an empty cell and no neighbours (the figures draw NaN as unknown).
+    """
+    n = len(ids)
+    metrics = parts["metrics"]
+
+    def rows(kind: str) -> dict[int, Any]:
+        msg = parts[kind]
+        return dict(zip((int(i) for i in msg["ids"]), msg[kind], strict=True))
+
+    pos, cen, cel, nbr = (rows(kind) for kind in REQUIRED_KINDS[:4])
+    positions = np.full((n, 2), np.nan)
+    centroids = np.full((n, 2), np.nan)
+    for row, rid in enumerate(ids):
+        if rid in pos:
+            positions[row] = _floats(pos[rid], (2,))
+        if rid in cen:
+            centroids[row] = _floats(cen[rid], (2,))
+    plans = None
+    if "plans" in parts:
+        pl = rows("plans")
+        horizon = max((len(p) for p in pl.values() if p is not None), default=0)
+        plans = np.full((n, horizon, 2), np.nan)
+        for row, rid in enumerate(ids):
+            if pl.get(rid) is not None:
+                plans[row] = _floats(pl[rid], (horizon, 2))
+    t = float(parts["positions"]["t"])
+    return StepRecord(
+        k=k,
+        t=t,
+        positions=positions,
+        centroids=centroids,
+        cells=[np.array(cel.get(rid) or [], dtype=float).reshape(-1, 2) for rid in ids],
+        neighbours=[tuple(int(j) for j in nbr.get(rid) or ()) for rid in ids],
+        residual=float(metrics["residual"]),
+        J=float(metrics["J"]),
+        H_star=_opt_float(metrics.get("H_star")),
+        plans=plans,
+        fallbacks=int(metrics.get("fallbacks", 0)),
+        wall=float(metrics.get("wall", 0.0)),
+    )
+
+
+def _is_final(parts: dict[str, dict[str, Any]], scenario: Scenario) -> bool:
+    """True if nothing is planned after this update: converged or out of time."""
+    params = scenario.params
+    max_updates = math.ceil(scenario.duration / params.h_c - 1e-9)
+    tol = scenario.residual_tol * scenario.region.diameter
+    k = int(parts["metrics"]["k"])
+    return k >= max_updates or float(parts["metrics"]["residual"]) < tol
+
+
+def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
+    """Rebuild the run of a recording, and describe the recording.
+
+    The :class:`RunResult` has the scenario of the metadata, one :class:`StepRecord`
+    per complete update (sorted by ``k``; ``timings`` are not recorded and stay
+    empty), and totals recomputed from those updates:
+
+    - ``converged``: final residual < ``residual_tol * diam(S)``;
+    - ``wall_time``: the sum of the updates' compute times ``wall`` [s];
+    - ``fallbacks``: the sum of the updates' fallbacks;
+    - ``left_region``: robot positions outside S over the recorded updates after the
+      first. A local run counts after every dt step instead, so the two agree when
+      ``update_every == 1`` and the replayed count can be lower otherwise (a robot
+      that leaves and re-enters S between two updates).
+
+    An update is complete when it has positions, centroids, cells, neighbours and
+    metrics, and plans too unless it is a final update (converged or out of time) or
+    the recording has no plans at all. In a complete file every update is; in a
+    truncated one the update at the cut usually is not and is dropped.
+
+    :raises ValueError: not an MCAP file, no scenario metadata, no complete update.
+    """
+    path = Path(path)
+    messages, complete = read_messages(path)
+    metadata = read_metadata(path)
+    run_meta = metadata.get("run", {})
+    version = run_meta.get("schema_version")
+    if version is not None and version.isdigit() and int(version) > SCHEMA_VERSION:
+        _log.warning(
+            "%s: schema version %s is newer than this reader's %d; reading anyway",
+            path,
+            version,
+            SCHEMA_VERSION,
+        )
+    scenario = _scenario(metadata, path)
+    swarm = _swarm(metadata, messages)
+
+    by_k: dict[int, dict[str, dict[str, Any]]] = {}
+    for m in messages:
+        kind = _world_kind(m.topic, swarm)
+        if kind not in WORLD_KINDS:
+            continue
+        payload = m.decode()
+        by_k.setdefault(int(payload["k"]), {})[kind] = payload
+    with_plans = any("plans" in parts for parts in by_k.values())
+
+    kept: list[tuple[int, dict[str, dict[str, Any]]]] = []
+    for k in sorted(by_k):
+        parts = by_k[k]
+        if any(kind not in parts for kind in REQUIRED_KINDS):
+            continue
+        if with_plans and "plans" not in parts and not _is_final(parts, scenario):
+            continue
+        kept.append((k, parts))
+    if not kept:
+        raise ValueError(
+            f"{path}: no complete update in the recording "
+            f"({len(messages)} messages, {'complete' if complete else 'truncated'} file)"
+        )
+
+    ids: list[int] = []
+    seen: set[int] = set()
+    for _, parts in kept:
+        for rid in parts["positions"]["ids"]:
+            if int(rid) not in seen:
+                seen.add(int(rid))
+                ids.append(int(rid))
+    steps = [_step(k, parts, ids) for k, parts in kept]
+
+    region = scenario.region
+    left = sum(int(np.sum(region.distance_outside(s.positions) > 1e-9)) for s in steps[1:])
+    tol = scenario.residual_tol * region.diameter
+    controller = run_meta.get("controller") or scenario.params.kind
+    result = RunResult(
+        scenario=scenario,
+        controller=controller,
+        ids=ids,
+        steps=steps,
+        converged=steps[-1].residual < tol,
+        wall_time=float(sum(s.wall for s in steps)),
+        left_region=left,
+        fallbacks=sum(s.fallbacks for s in steps),
+    )
+
+    dropped: Counter[str] = Counter()
+    missed = 0
+    for _, parts in kept:
+        metrics = parts["metrics"]
+        missed += len(metrics.get("missed") or ())
+        for reason, count in (metrics.get("dropped") or {}).items():
+            dropped[str(reason)] += int(count)
+    channels = Counter(m.topic for m in messages)
+    info = RecordingInfo(
+        path=path,
+        complete=complete,
+        channels=dict(sorted(channels.items())),
+        robots=list(ids),
+        time_span=(steps[0].t, steps[-1].t),
+        updates=len(steps),
+        dropped_updates=len(by_k) - len(kept),
+        dropped=dict(sorted(dropped.items())),
+        missed=missed,
+        swarm=swarm,
+        transport=run_meta.get("transport", "local"),
+        raw_samples=sum(n for topic, n in channels.items() if _is_raw(topic)),
+        metadata=metadata,
+    )
+    return result, info
+
+
+# -- replay and inspect ------------------------------------------------------------------
+
+
+def replay(path: Path, out_dir: Path) -> dict[str, Path]:
+    """Write the run's summary.json and figures again, from the recording alone.
+
+    The same files as the run wrote (sim/outputs.write_report), not the recording.
+    Fields that depend on what is recorded, not on the run, may differ: ``wall_time``
+    (sum of the updates' compute times) and, for ``update_every > 1``,
+    ``left_region`` (see :func:`load_recording`).
+
+    :returns: ``{"summary": ..., "start": ..., "final": ..., "trajectories": ...,
+        "metrics": ...}`` paths.
+    """
+    result, _ = load_recording(path)
+    return write_report(result, Path(out_dir))
+
+
+def inspect_text(path: Path) -> str:
+    """A few lines about a recording: state, scenario, robots, time span, channels."""
+    result, info = load_recording(path)
+    sc = result.scenario
+    state = "complete" if info.complete else "truncated (a prefix was read)"
+    t0, t1 = info.time_span
+    dropped = ", ".join(f"{k} {v}" for k, v in info.dropped.items()) or "none"
+    lines = [
+        f"file        {info.path}",
+        f"state       {state}",
+        f"scenario    {sc.name} (source {sc.source})",
+        f"controller  {result.controller}, transport {info.transport}, swarm {info.swarm}",
+        f"robots      {len(info.robots)}: {_id_ranges(info.robots)}",
+        f"time span   {t0:.3f} .. {t1:.3f} s ({info.updates} complete updates"
+        + (f", {info.dropped_updates} incomplete left out)" if info.dropped_updates else ")"),
+        f"dropped     {info.dropped_total} samples ({dropped})",
+        f"missed      {info.missed} plans past their deadline",
+        f"raw samples {info.raw_samples}",
+        "channels (a * stands for a robot id):",
+    ]
+    groups = _channel_groups(info.channels)
+    width = max((len(t) for t in groups), default=0)
+    for pattern, (count, keys) in groups.items():
+        note = f"  ({keys} keys)" if keys > 1 else ""
+        lines.append(f"  {pattern:<{width}}  {count:>7}{note}")
+    return "\n".join(lines)
+
+
+def _id_ranges(ids: list[int]) -> str:
+    """Sorted ids with runs folded: ``0-4, 7, 9-12``."""
+    runs: list[list[int]] = []
+    for i in sorted(set(ids)):
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+def _channel_groups(channels: dict[str, int]) -> dict[str, tuple[int, int]]:
+    """Message count and number of topics per topic pattern, numeric segments as ``*``.
+
+    World and Foxglove channels have no numeric segment and stay one line each; the
+    per-robot network keys of a zenoh run (``agent/3/plan``) fold into one line each.
+    """
+    groups: dict[str, tuple[int, int]] = {}
+    for topic, count in channels.items():
+        pattern = "/".join("*" if part.isdigit() else part for part in topic.split("/"))
+        total, keys = groups.get(pattern, (0, 0))
+        groups[pattern] = (total + count, keys + 1)
+    return dict(sorted(groups.items()))
+
+
+# -- republish ---------------------------------------------------------------------------
+
+
+def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
+    """Publish every recorded network sample again on Zenoh, paced like the recording.
+
+    Raw samples only (topics outside ``/world/`` and ``/foxglove/``), each on its own
+    key with its recorded bytes, in log-time order; sample i goes out
+    ``(log_time_i - log_time_0) / speed`` after the first. A truncated file
+    re-publishes its prefix.
+
+    :param swarm_connect: Zenoh endpoints to connect to as a client, e.g.
+        ``["tcp/127.0.0.1:7447"]``.
+    :param speed: playback speed, > 0 (1 = real time, 10 = ten times faster).
+    :returns: the number of samples published.
+    """
+    if not (math.isfinite(speed) and speed > 0.0):
+        raise ValueError(f"speed must be finite and > 0, got {speed}")
+    messages, _ = read_messages(Path(path))
+    # stable: a truncated file is in file order, equal log times keep it
+    samples = sorted((m for m in messages if _is_raw(m.topic)), key=lambda m: m.log_time_ns)
+    if not samples:
+        _log.info("%s: no network samples to re-publish", path)
+        return 0
+    from agents.net import Bus, make_config  # the only module importing zenoh
+
+    bus = Bus(make_config("client", connect=list(swarm_connect)))
+    try:
+        start = time.monotonic()
+        t0 = samples[0].log_time_ns
+        for sample in samples:
+            due = start + (sample.log_time_ns - t0) / 1e9 / speed
+            wait = due - time.monotonic()
+            if wait > 0.0:
+                time.sleep(wait)  # pacing: hold each sample until its due time
+            bus.put(sample.topic, sample.data)
+    finally:
+        bus.close()
+    return len(samples)

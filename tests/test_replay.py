@@ -1,0 +1,423 @@
+"""Tests of sim.replay and sim.foxglove: a run rebuilt from its recording alone."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import types
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sim.foxglove import (
+    LINE_LOOP,
+    LOG_SCHEMA,
+    SCENE_UPDATE_SCHEMA,
+    log_message,
+    scene_update,
+)
+from sim.local import RunResult, run_local
+from sim.outputs import _step_messages, write_outputs
+from sim.recording import Recorder, read_messages
+from sim.replay import WORLD_KINDS, _id_ranges, inspect_text, load_recording, replay, republish
+from sim.scenario import load_scenario
+
+SAME_KEYS = (
+    "scenario",
+    "controller",
+    "ids",
+    "initial_positions",
+    "final_positions",
+    "steps",
+    "sim_time",
+    "t",
+    "residual",
+    "J",
+    "H_star",
+    "converged",
+    "left_region",
+    "fallbacks",
+)
+FIGURES = ("start", "final", "trajectories", "metrics")
+
+
+@cache
+def _result() -> RunResult:
+    return run_local(load_scenario("paper-uniform-20", duration=0.1))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short local run's outputs (summary.json, run.mcap, figures)."""
+    out = tmp_path_factory.mktemp("run")
+    write_outputs(_result(), out)
+    return out
+
+
+def _summary(path: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads(path.read_text())
+    return data
+
+
+# -- a minimal JSON Schema check (jsonschema is not a dependency) --------------------------
+
+_TYPES: dict[str, tuple[type, ...]] = {
+    "object": (dict,),
+    "array": (list,),
+    "string": (str,),
+    "boolean": (bool,),
+    "integer": (int,),
+    "number": (int, float),
+}
+
+
+def _errors(value: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
+    """Violations of the keywords our schemas use: type, properties, required, items,
+    oneOf/const, minimum, maximum."""
+    out: list[str] = []
+    kind = schema.get("type")
+    if kind is not None:
+        ok = isinstance(value, _TYPES[kind]) and not (
+            kind in ("integer", "number") and isinstance(value, bool)
+        )
+        if not ok:
+            return [f"{where}: {type(value).__name__} is not {kind}"]
+    if "oneOf" in schema:
+        matches = [s for s in schema["oneOf"] if not _errors(value, s, where)]
+        if len(matches) != 1:
+            out.append(f"{where}: {value!r} matches {len(matches)} of oneOf")
+    if "const" in schema and (value != schema["const"] or isinstance(value, bool)):
+        out.append(f"{where}: {value!r} != const {schema['const']!r}")
+    if "minimum" in schema and value < schema["minimum"]:
+        out.append(f"{where}: {value} < {schema['minimum']}")
+    if "maximum" in schema and value > schema["maximum"]:
+        out.append(f"{where}: {value} > {schema['maximum']}")
+    if isinstance(value, dict):
+        out += [f"{where}.{key}: missing" for key in schema.get("required", ()) if key not in value]
+        for key, sub in schema.get("properties", {}).items():
+            if key in value:
+                out += _errors(value[key], sub, f"{where}.{key}")
+    if isinstance(value, list) and "items" in schema:
+        for i, item in enumerate(value):
+            out += _errors(item, schema["items"], f"{where}[{i}]")
+    return out
+
+
+# -- replay of a local run ----------------------------------------------------------------
+
+
+def test_replay_reproduces_the_runs_summary_and_figures(run_dir: Path, tmp_path: Path) -> None:
+    """Replaying run.mcap gives the run's summary (floats exactly) and the four figures."""
+    paths = replay(run_dir / "run.mcap", tmp_path / "replay")
+    original = _summary(run_dir / "summary.json")
+    replayed = _summary(paths["summary"])
+    for key in SAME_KEYS:
+        assert replayed[key] == original[key], key
+    assert replayed["steps"] == len(_result().steps) - 1
+    for fig in FIGURES:
+        assert paths[fig].stat().st_size > 1000
+    assert not (tmp_path / "replay" / "run.mcap").exists()
+
+
+def test_loaded_steps_equal_the_runs_steps(run_dir: Path) -> None:
+    """load_recording rebuilds every StepRecord field that is recorded, exactly."""
+    result, info = load_recording(run_dir / "run.mcap")
+    original = _result()
+    assert info.complete and info.updates == len(original.steps)
+    assert result.ids == original.ids and result.controller == original.controller
+    assert result.fallbacks == original.fallbacks
+    assert result.wall_time == pytest.approx(sum(s.wall for s in original.steps))
+    for got, want in zip(result.steps, original.steps, strict=True):
+        assert (got.k, got.t, got.residual, got.J, got.H_star) == (
+            want.k,
+            want.t,
+            want.residual,
+            want.J,
+            want.H_star,
+        )
+        np.testing.assert_array_equal(got.positions, want.positions)
+        np.testing.assert_array_equal(got.centroids, want.centroids)
+        assert got.neighbours == want.neighbours
+        assert len(got.cells) == len(want.cells)
+        for a, b in zip(got.cells, want.cells, strict=True):
+            np.testing.assert_array_equal(a, b)
+        if want.plans is None:
+            assert got.plans is None
+        else:
+            assert got.plans is not None
+            np.testing.assert_array_equal(got.plans, want.plans)
+
+
+def test_truncated_recording_replays_a_prefix(run_dir: Path, tmp_path: Path) -> None:
+    """A run.mcap cut at 60% replays as a prefix of the run's updates."""
+    cut = tmp_path / "cut.mcap"
+    shutil.copy(run_dir / "run.mcap", cut)
+    size = cut.stat().st_size
+    with cut.open("r+b") as f:
+        f.truncate(int(0.6 * size))
+    paths = replay(cut, tmp_path / "replay")
+    summary = _summary(paths["summary"])
+    original = _result()
+    n = summary["steps"]
+    assert 0 <= n < len(original.steps) - 1
+    assert summary["t"] == [s.t for s in original.steps[: n + 1]]
+    assert summary["final_positions"] == original.steps[n].positions.tolist()
+    assert summary["initial_positions"] == original.steps[0].positions.tolist()
+    for fig in FIGURES:
+        assert paths[fig].is_file()
+    _, info = load_recording(cut)
+    assert not info.complete
+    assert "truncated" in inspect_text(cut)
+
+
+def test_inspect_names_every_channel_and_the_robots(run_dir: Path) -> None:
+    """inspect_text lists every world channel, the robot count and says complete."""
+    text = inspect_text(run_dir / "run.mcap")
+    for kind in WORLD_KINDS:
+        assert f"drhcc/local/world/{kind}" in text
+    assert "drhcc/local/foxglove/scene" in text
+    assert "robots      20: 0-19" in text
+    assert "complete" in text and "truncated" not in text
+    assert "0.000 .. 0.100 s" in text
+
+
+# -- Foxglove channels -------------------------------------------------------------------
+
+
+def test_scene_channel_has_the_foxglove_schema_and_validates(run_dir: Path) -> None:
+    """Every update has a foxglove.SceneUpdate (jsonschema) message valid under its schema.
+
+    Read with mcap's own reader, independent of sim.recording: what Foxglove would see.
+    """
+    from mcap.reader import make_reader
+
+    scenes = []
+    with (run_dir / "run.mcap").open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(
+            topics=["drhcc/local/foxglove/scene"]
+        ):
+            assert schema is not None
+            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
+            assert json.loads(schema.data) == SCENE_UPDATE_SCHEMA
+            assert channel.message_encoding == "json"
+            scenes.append(json.loads(message.data))
+    original = _result()
+    assert len(scenes) == len(original.steps)
+    for scene, step in zip(scenes, original.steps, strict=True):
+        assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
+        robots = [e for e in scene["entities"] if e["id"].startswith("robot/")]
+        assert [e["id"] for e in robots] == [f"robot/{i}" for i in original.ids]
+        first = robots[0]
+        assert first["frame_id"] == "world"
+        t_ns = round(step.t * 1e9)
+        assert first["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
+        x, y = step.positions[0]
+        assert first["spheres"][0]["pose"]["position"] == {"x": x, "y": y, "z": 0.0}
+        assert first["lines"][0]["type"] == LINE_LOOP
+        assert len(first["lines"][0]["points"]) == len(step.cells[0])
+        cx, cy = step.centroids[0]
+        assert first["cubes"][0]["pose"]["position"] == {"x": cx, "y": cy, "z": 0.0}
+
+
+def test_schema_check_catches_a_wrong_message() -> None:
+    """The structural check used above refuses missing fields and wrong types."""
+    scene = scene_update(_result().steps[0], _result().ids)
+    assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
+    bad = json.loads(json.dumps(scene))
+    del bad["entities"][0]["frame_id"]
+    bad["entities"][1]["lines"][0]["type"] = 7
+    bad["entities"][2]["spheres"][0]["color"]["r"] = "red"
+    errors = _errors(bad, SCENE_UPDATE_SCHEMA)
+    assert len(errors) == 3, errors
+
+
+def test_scene_skips_unknown_robots() -> None:
+    """A robot with NaN position and centroid and an empty cell has an empty entity."""
+    step = _result().steps[0]
+    positions = step.positions.copy()
+    centroids = step.centroids.copy()
+    positions[3] = np.nan
+    centroids[3] = np.nan
+    cells = list(step.cells)
+    cells[3] = np.zeros((0, 2))
+    rec = type(step)(
+        **{**vars(step), "positions": positions, "centroids": centroids, "cells": cells}
+    )
+    scene = scene_update(rec, _result().ids)
+    assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
+    entity = scene["entities"][3]
+    assert entity["id"] == "robot/3"
+    assert entity["spheres"] == entity["cubes"] == entity["lines"] == []
+    json.dumps(scene, allow_nan=False)  # writable by Recorder.write_json
+
+
+def test_log_message_validates() -> None:
+    """log_message builds a valid foxglove.Log and refuses an unknown level."""
+    msg = log_message(1.25, "robot 3 lost", level=3)
+    assert _errors(msg, LOG_SCHEMA) == []
+    assert msg["timestamp"] == {"sec": 1, "nsec": 250_000_000}
+    assert msg["message"] == "robot 3 lost" and msg["level"] == 3
+    with pytest.raises(ValueError, match="level"):
+        log_message(0.0, "x", level=9)
+
+
+# -- zenoh-shaped recordings -------------------------------------------------------------
+
+
+def _zenoh_recording(path: Path, *, missing_last: tuple[str, ...] = ()) -> RunResult:
+    """A recording shaped like a zenoh run's: swarm s1, raw samples, missed/dropped.
+
+    The last of its 5 updates lacks the world channels ``missing_last``, like an update
+    cut by a killed writer.
+    """
+    result = _result()
+    sc = result.scenario
+    meta = {
+        "scenario": {"name": sc.name, "source": sc.source, "table": json.dumps(sc.table)},
+        "run": {"controller": "drhcc", "transport": "zenoh", "schema_version": "1", "swarm": "s1"},
+    }
+    steps = result.steps[:5]
+    with Recorder(path, metadata=meta) as rec:
+        for n, step in enumerate(steps):
+            t_ns = round(step.t * 1e9)
+            for rid in result.ids[:3]:
+                rec.write(
+                    f"drhcc/s1/agent/{rid}/plan",
+                    {"k": step.k, "id": rid},
+                    log_time_ns=t_ns + rid,
+                    publish_time_ns=t_ns,
+                )
+            msgs = _step_messages(step, result.ids)
+            msgs["metrics"]["missed"] = [result.ids[n]] if n % 2 else []
+            msgs["metrics"]["dropped"] = {"stale": n, "malformed": 1}
+            for kind in WORLD_KINDS:
+                if kind not in msgs:
+                    continue
+                if n == len(steps) - 1 and kind in missing_last:
+                    continue
+                rec.write(
+                    f"drhcc/s1/world/{kind}",
+                    msgs[kind],
+                    log_time_ns=t_ns + 100,
+                    publish_time_ns=t_ns,
+                )
+    return result
+
+
+def test_zenoh_recording_counts_raw_samples_missed_and_dropped(tmp_path: Path) -> None:
+    """A zenoh-shaped recording: world channels of its swarm, raw samples only counted."""
+    path = tmp_path / "zenoh.mcap"
+    original = _zenoh_recording(path)
+    result, info = load_recording(path)
+    assert (info.swarm, info.transport) == ("s1", "zenoh")
+    assert info.updates == 5 and info.dropped_updates == 0
+    assert info.raw_samples == 15 and info.channels["drhcc/s1/agent/0/plan"] == 5
+    assert info.missed == 2  # updates 1 and 3
+    assert info.dropped == {"malformed": 5, "stale": 0 + 1 + 2 + 3 + 4}
+    assert info.dropped_total == 15
+    assert info.time_span == (0.0, original.steps[4].t)
+    np.testing.assert_array_equal(result.steps[-1].positions, original.steps[4].positions)
+    text = inspect_text(path)
+    assert "dropped     15 samples (malformed 5, stale 10)" in text
+    assert "missed      2" in text
+    assert "drhcc/s1/agent/*/plan" in text and "15  (3 keys)" in text
+
+
+@pytest.mark.parametrize("missing", [("plans",), ("plans", "metrics"), ("cells",)])
+def test_incomplete_update_is_dropped(tmp_path: Path, missing: tuple[str, ...]) -> None:
+    """An update missing some world channel is left out; the ones before it are kept."""
+    path = tmp_path / "partial.mcap"
+    original = _zenoh_recording(path, missing_last=missing)
+    result, info = load_recording(path)
+    assert info.updates == 4 and info.dropped_updates == 1
+    assert [s.k for s in result.steps] == [s.k for s in original.steps[:4]]
+    assert "1 incomplete left out" in inspect_text(path)
+
+
+def test_id_ranges_fold_runs() -> None:
+    """Robot ids print sorted with consecutive runs folded."""
+    assert _id_ranges([9, 0, 1, 2, 4, 7, 8, 12]) == "0-2, 4, 7-9, 12"
+    assert _id_ranges([5]) == "5" and _id_ranges([]) == ""
+
+
+def test_not_a_drhcc_recording_is_refused(tmp_path: Path) -> None:
+    """A valid MCAP file without scenario metadata raises a ValueError naming it."""
+    path = tmp_path / "other.mcap"
+    with Recorder(path) as rec:
+        rec.write("x", {"a": 1}, log_time_ns=0, publish_time_ns=0)
+    with pytest.raises(ValueError, match="scenario"):
+        load_recording(path)
+
+
+# -- republish -----------------------------------------------------------------------------
+
+
+class _FakeBus:
+    """Stands in for agents.net.Bus: records what is put, and whether it was closed."""
+
+    instances: list[_FakeBus] = []
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+        self.put_calls: list[tuple[str, bytes]] = []
+        self.closed = False
+        _FakeBus.instances.append(self)
+
+    def put(self, key: str, payload: bytes) -> None:
+        if key.endswith("/boom"):
+            raise RuntimeError("publish failed")
+        self.put_calls.append((key, payload))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_republish_sends_raw_samples_paced_by_log_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Raw samples go out in log-time order, bytes unchanged, spaced by dt / speed."""
+    import agents.net
+    import sim.replay
+
+    path = tmp_path / "zenoh.mcap"
+    _zenoh_recording(path)
+    messages, _ = read_messages(path)
+    raw = [m for m in messages if "/agent/" in m.topic]
+
+    clock = [0.0]
+    sleeps: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        sleeps.append(seconds)
+        clock[0] += seconds
+
+    _FakeBus.instances.clear()
+    monkeypatch.setattr(agents.net, "Bus", _FakeBus)
+    fake_time = types.SimpleNamespace(monotonic=lambda: clock[0], sleep=sleep)
+    monkeypatch.setattr(sim.replay, "time", fake_time)
+    sent = republish(path, ["tcp/127.0.0.1:7447"], speed=2.0)
+
+    (bus,) = _FakeBus.instances
+    assert bus.closed and sent == len(raw) == 15
+    assert bus.put_calls == [(m.topic, m.data) for m in raw]
+    span = (raw[-1].log_time_ns - raw[0].log_time_ns) / 1e9
+    assert sum(sleeps) == pytest.approx(span / 2.0)
+    with pytest.raises(ValueError, match="speed"):
+        republish(path, [], speed=0.0)
+
+
+def test_republish_closes_the_bus_on_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failing publish propagates and the bus is still closed."""
+    import agents.net
+
+    path = tmp_path / "boom.mcap"
+    with Recorder(path) as rec:
+        rec.write("drhcc/s/agent/1/boom", {"a": 1}, log_time_ns=0, publish_time_ns=0)
+    _FakeBus.instances.clear()
+    monkeypatch.setattr(agents.net, "Bus", _FakeBus)
+    with pytest.raises(RuntimeError, match="publish failed"):
+        republish(path, [], speed=1000.0)
+    assert _FakeBus.instances[0].closed
