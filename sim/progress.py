@@ -10,7 +10,7 @@ class Progress:
     """Redraws ``[#####.....] t = 0.12 / 3.00 s  residual 1.2e-03 m`` in place.
 
     On a terminal the line is redrawn at most every ``every`` updates; elsewhere (logs,
-    CI) only the final line is written.
+    CI) a line is written each time another tenth of the duration has passed.
     """
 
     def __init__(
@@ -23,6 +23,7 @@ class Progress:
         self.tty = self.stream.isatty()
         self._count = 0
         self._last = ""
+        self._tenths = 0
 
     def update(self, t: float, residual: float) -> None:
         """t [s] sim time, residual [m]."""
@@ -33,6 +34,10 @@ class Progress:
         self._count += 1
         if self.tty and self._count % self.every == 0:
             self.stream.write("\r" + self._last)
+            self.stream.flush()
+        elif not self.tty and int(frac * 10) > self._tenths:
+            self._tenths = int(frac * 10)
+            self.stream.write(self._last + "\n")
             self.stream.flush()
 
     def close(self) -> None:

@@ -1,0 +1,217 @@
+"""The real swarm: agent processes over a Zenoh router on loopback, the simulator, MCAP."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agents import protocol
+from agents.net import Bus, make_config
+from sim.launcher import free_port, run_zenoh
+from sim.local import RunResult, run_local
+from sim.recording import read_messages
+from sim.replay import load_recording
+from sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _same_trajectory(a: RunResult, b: RunResult) -> None:
+    """Every position of every step equal, bit for bit."""
+    assert len(a.steps) == len(b.steps)
+    for sa, sb in zip(a.steps, b.steps, strict=True):
+        assert np.array_equal(sa.positions, sb.positions), f"step {sa.k} differs"
+
+
+@pytest.fixture(scope="module")
+def gaussian_local() -> RunResult:
+    return run_local(load_scenario("paper-gaussian-20"))
+
+
+def test_gaussian_over_zenoh_converges_matches_local_and_replays(
+    tmp_path: Path, gaussian_local: RunResult
+) -> None:
+    """Fig. 2 with 20 agent processes: converges, equals the in-process run to the bit,
+    and the recording replays to the same final positions."""
+    net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path)
+    assert net.converged and net.missed == 0
+    _same_trajectory(net, gaussian_local)
+    replayed, info = load_recording(tmp_path / "run.mcap")
+    assert info.complete
+    assert np.array_equal(replayed.steps[-1].positions, net.steps[-1].positions)
+    assert len(replayed.steps) == len(net.steps)
+    msgs, _ = read_messages(tmp_path / "run.mcap")
+    plan_senders = {m.topic.split("/")[3] for m in msgs if m.topic.endswith("/plan")}
+    assert plan_senders == {str(i) for i in range(20)}
+
+
+def _malformed(k: int) -> list[tuple[str, bytes, str]]:
+    """(key suffix, payload, reason) for every kind of bad payload."""
+    good = {"v": 1, "k": k, "t": 0.0, "id": 3, "p": [0.5, 0.5]}
+    return [
+        ("agent/3/position", b"\xc1\xc1 not msgpack", "not_msgpack"),
+        ("agent/3/centroid", msgpack.packb({**good, "v": 99}), "version"),
+        ("agent/3/plan", msgpack.packb({**good, "k": "seven"}), "schema"),
+        (
+            "agent/4/position",
+            msgpack.packb({**good, "id": 4, "p": [float("nan"), 0.1]}),
+            "non_finite",
+        ),
+        ("agent/5/plan", b"\x00" * (protocol.MAX_PAYLOAD + 1), "too_large"),
+        ("agent/5/centroid", b"\x91" * 3000 + b"\xc0", "not_msgpack"),
+        ("agent/6/position", msgpack.packb({**good, "id": 7}), "id_mismatch"),
+        ("agent/x/position", msgpack.packb(good), "bad_key"),
+    ]
+
+
+def test_malformed_payloads_are_counted_and_change_nothing(
+    tmp_path: Path, gaussian_local: RunResult
+) -> None:
+    """Garbage sent into a running swarm is dropped and counted; the run is unchanged."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    injector: list[Bus] = []
+    sent: dict[str, int] = {}
+
+    def inject(rec) -> None:  # runs on the simulator's thread, between steps
+        if rec.k not in (3, 20):
+            return
+        if not injector:
+            injector.append(Bus(make_config("client", connect=[endpoint])))
+        for suffix, payload, reason in _malformed(rec.k + 1):
+            injector[0].put(protocol.key("default", suffix), payload)
+            sent[reason] = sent.get(reason, 0) + 1
+        # a bad pose for robot 2: only its agent sees it, and counts it
+        injector[0].put(protocol.key("default", "robot/2/pose"), b"\xff\xfe")
+
+    try:
+        net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path, port=port, on_step=inject)
+    finally:
+        for bus in injector:
+            bus.close()
+    _same_trajectory(net, gaussian_local)
+    assert net.converged and net.missed == 0
+    # DROP congestion control may shed part of a burst; every kind must still be counted
+    for reason in sent:
+        assert net.dropped.get(reason, 0) >= 1, (reason, net.dropped)
+    assert net.dropped.get("agents", 0) >= 1  # agents counted what they decoded
+
+
+def _pid_gone(pid: int, timeout: float) -> bool:
+    """Wait (on a pidfd, no polling) until process pid has exited."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if ready:
+            return True
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1].startswith("Z")
+    except FileNotFoundError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]]:
+    """`drhcc run` in its own session; returns it and its agents' pids (from stderr)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "run", "paper-gaussian-20", "--out", str(out), *extra],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    assert proc.stderr is not None
+    line = proc.stderr.readline()
+    assert "agent processes, pids" in line, line
+    return proc, [int(p) for p in line.split("pids")[1].split()]
+
+
+def _wait_for_progress(proc: subprocess.Popen[str]) -> None:
+    """Block until the run prints its first progress line (a tenth of the way)."""
+    assert proc.stderr is not None
+    line = proc.stderr.readline()
+    assert "residual" in line, line
+
+
+def _reap(proc: subprocess.Popen[str]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+def test_no_process_left_after_a_normal_run(tmp_path: Path) -> None:
+    """After `drhcc run` ends, every agent process it started is gone."""
+    proc, pids = _start_run(tmp_path, "--duration", "0.2")
+    try:
+        assert proc.wait(timeout=180) == 0
+        assert len(pids) == 20
+        assert all(_pid_gone(pid, 10.0) for pid in pids)
+    finally:
+        _reap(proc)
+
+
+def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
+    """SIGINT to the run's process group (Ctrl-C) ends the run and all its agents."""
+    proc, pids = _start_run(tmp_path)
+    try:
+        _wait_for_progress(proc)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=60)
+        assert all(_pid_gone(pid, 15.0) for pid in pids)
+    finally:
+        _reap(proc)
+
+
+def test_sigkilled_simulator_leaves_a_replayable_recording(
+    tmp_path: Path, gaussian_local: RunResult
+) -> None:
+    """SIGKILL mid-run: agents leave by themselves and the truncated MCAP replays a prefix
+    of the trajectory, equal to the in-process run's."""
+    proc, pids = _start_run(tmp_path)
+    try:
+        _wait_for_progress(proc)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        assert all(_pid_gone(pid, 15.0) for pid in pids)  # noticed the sim's token vanish
+    finally:
+        _reap(proc)
+    replayed, info = load_recording(tmp_path / "run.mcap")
+    assert not info.complete
+    assert len(replayed.steps) >= 10
+    for step in replayed.steps:
+        assert np.array_equal(step.positions, gaussian_local.steps[step.k].positions)
+
+
+def test_agent_refuses_bad_ids_with_exit_2() -> None:
+    """`drhcc agent --ids 5-2` is refused before connecting."""
+    out = subprocess.run(
+        [sys.executable, "-m", "agents.agent", "--ids", "5-2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert out.returncode == 2 and "--ids" in out.stderr
+
+
+def test_parse_ids_ranges() -> None:
+    """0-2,5 means robots 0, 1, 2 and 5."""
+    from agents.agent import parse_ids
+
+    assert parse_ids("0-2,5") == [0, 1, 2, 5]
+    with pytest.raises(ValueError, match="--ids"):
+        parse_ids("a-b")
