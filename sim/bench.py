@@ -10,6 +10,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -86,7 +87,7 @@ def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) ->
             pform = ControllerParams(**{**vars(params), "qp_form": form})
             solvers = {i: QPSolver(form) for i in chosen}
             t_cell, t_cen, t_build, t_solve, t_total = [], [], [], [], []
-            for r in range(reps):
+            for r in range(-len(chosen), reps):  # the first round warms up, unmeasured
                 i = chosen[r % len(chosen)]
                 others = np.delete(pos, i, axis=0)
                 oids = ids[:i] + ids[i + 1 :]
@@ -104,6 +105,8 @@ def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) ->
                 t4 = time.perf_counter()
                 if res.x is None:
                     raise RuntimeError(f"bench QP failed: {res.status}")
+                if r < 0:
+                    continue
                 t_cell.append(t1 - t0)
                 t_cen.append(t2 - t1)
                 t_build.append(t3 - t2)
@@ -280,4 +283,84 @@ def bench_core(quick: bool = False) -> None:
     print("\n## 4. H* monotonicity (DRHCC)\n")
     print(
         bench_h_star(kappas=(math.inf, 200.0) if quick else (math.inf, 1000.0, 200.0)), flush=True
+    )
+
+
+def _fixed_steps(sc: Scenario, updates: int) -> Scenario:
+    """The same scenario, run for exactly ``updates`` updates (no early stop)."""
+    return Scenario(**{**vars(sc), "duration": updates * sc.params.h_c, "residual_tol": 1e-12})
+
+
+def bench_net(
+    sizes: Sequence[tuple[int, int]] = ((20, 20), (100, 20)),
+    updates: int = 150,
+    out_root: Path | None = None,
+) -> str:
+    """Lockstep rate over Zenoh, per-step latency by phase, traffic, in-process beside it.
+
+    sizes: (robots, agent processes). Returns the two tables as text.
+    """
+    import tempfile
+
+    from sim.launcher import run_zenoh
+    from sim.recording import read_messages
+
+    rate_rows, phase_rows = [], []
+    for n, procs in sizes:
+        sc = _fixed_steps(_swarm_scenario(n), updates)
+        local = run_local(sc)
+        local_walls = np.array([s.wall for s in local.steps[1:-1]])
+        out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
+        net = run_zenoh(sc, out, max_processes=procs)
+        walls = np.array([s.wall for s in net.steps[1:-1]])
+        msgs, _ = read_messages(out / "run.mcap")
+        agent_msgs = [m for m in msgs if "/agent/" in m.topic]
+        steps = len(net.steps)
+        rate_rows.append(
+            [
+                n,
+                procs,
+                1.0 / float(np.median(walls)),
+                float(np.median(walls)) * 1e3,
+                float(np.percentile(walls, 90)) * 1e3,
+                float(np.percentile(walls, 99)) * 1e3,
+                len(agent_msgs) / steps / n,
+                sum(len(m.data) for m in agent_msgs) / steps / n,
+                net.missed,
+                1.0 / float(np.median(local_walls)),
+            ]
+        )
+        keys = sorted({k for s in net.steps[1:-1] for k in s.timings})
+        for key in keys:
+            vals = np.array([s.timings.get(key, 0.0) for s in net.steps[1:-1]])
+            per = 1 if key.startswith("sim") or key == "cells_centroids" else n
+            phase_rows.append(
+                [
+                    n,
+                    key,
+                    "sim" if per == 1 else "agent (mean over robots)",
+                    float(np.median(vals)) / per * 1e3,
+                    float(np.percentile(vals, 90)) / per * 1e3,
+                ]
+            )
+    rates = table(
+        [
+            "robots",
+            "agent processes",
+            "steps/s (median)",
+            "step med [ms]",
+            "p90 [ms]",
+            "p99 [ms]",
+            "agent msgs/step/robot",
+            "agent bytes/step/robot",
+            "missed",
+            "in-process steps/s",
+        ],
+        rate_rows,
+    )
+    phases = table(["robots", "phase", "who", "median [ms]", "p90 [ms]"], phase_rows)
+    return (
+        rates
+        + "\n\nPhase split per step (agent phases are each robot's own wall time):\n\n"
+        + phases
     )

@@ -179,12 +179,13 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from sim.bench import bench_core
+    from sim.bench import bench_core, bench_net
 
-    if args.suite != "core":
-        print(f"drhcc bench: unknown suite {args.suite!r} (known: core)", file=sys.stderr)
-        return EXIT_USAGE
-    bench_core(quick=args.quick)
+    if args.suite == "core":
+        bench_core(quick=args.quick)
+    else:
+        print("## Networked lockstep over Zenoh (loopback, this machine)\n")
+        print(bench_net(updates=40 if args.quick else 150), flush=True)
     return 0
 
 
@@ -271,7 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     ins.set_defaults(func=_cmd_inspect)
 
     bench = sub.add_parser("bench", help="performance tables")
-    bench.add_argument("suite", choices=("core",), help="core: step split, swarm step, convergence")
+    bench.add_argument(
+        "suite",
+        choices=("core", "net"),
+        help="core: step split, swarm step, convergence; net: the Zenoh swarm",
+    )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.set_defaults(func=_cmd_bench)
     return parser
