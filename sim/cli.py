@@ -13,6 +13,7 @@ before anything runs: one line on stderr naming the problem, exit code 2.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -282,14 +283,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum: int, _frame: object) -> None:
+    """SIGTERM unwinds like Ctrl-C, so every ``finally`` (agents, recorder) runs."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    from sim.world import StartupError
+
     args = build_parser().parse_args(argv)
+    if args.command != "agent":  # the agent installs its own handlers
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args))
     except ScenarioError as err:
         print(f"drhcc: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except StartupError as err:
+        print(f"drhcc: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("drhcc: interrupted", file=sys.stderr)
         return 130

@@ -152,3 +152,34 @@ def test_unknown_scenario_name_is_refused() -> None:
     """An unknown bundled name: exit 2 and the known names in the message."""
     out = drhcc("run", "no-such-scenario")
     assert out.returncode == 2 and "paper-uniform-20" in out.stderr
+
+
+def test_replay_and_inspect_a_recording(tmp_path: Path) -> None:
+    """`drhcc replay` rebuilds the same summary from run.mcap; `inspect` lists channels."""
+    run_dir = tmp_path / "run"
+    out = drhcc(
+        "run",
+        "paper-uniform-20",
+        "--transport",
+        "local",
+        "--duration",
+        "0.05",
+        "--out",
+        str(run_dir),
+    )
+    assert out.returncode == 0, out.stderr
+    rep = drhcc("replay", str(run_dir / "run.mcap"), "--out", str(tmp_path / "rep"))
+    assert rep.returncode == 0, rep.stderr
+    a = json.loads((run_dir / "summary.json").read_text())
+    b = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert a["final_positions"] == b["final_positions"] and a["residual"] == b["residual"]
+    ins = drhcc("inspect", str(run_dir / "run.mcap"))
+    assert ins.returncode == 0 and "world/positions" in ins.stdout
+
+
+def test_replay_of_a_missing_file_exits_2(tmp_path: Path) -> None:
+    """A path that is not a recording: exit 2 and a message naming it."""
+    out = drhcc("replay", str(tmp_path / "nope.mcap"))
+    assert out.returncode == 2 and "nope.mcap" in out.stderr
+    out = drhcc("inspect", str(tmp_path / "nope.mcap"))
+    assert out.returncode == 2

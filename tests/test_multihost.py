@@ -1,0 +1,149 @@
+"""Three hosts on one machine: the simulator (and router) and two agent hosts, each in its
+own network namespace, talking over TCP across a bridge.
+
+Needs root and iproute2; skips with the reason otherwise. Every address is on the
+private 10.231.7.0/24 that exists only inside the test's namespaces (sim .1, host A .2,
+host B .3); no traffic goes anywhere else.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from sim.recording import read_messages
+from tests.netns import Hosts, NetnsUnavailable, stop_processes
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = "paper-uniform-20"
+SWARM = "mh"
+PORT = 7447
+PRECHECK_PORT = 7446
+SIM_WAIT = 160.0  # [s] for the whole run, start-up included (it takes ~60-90 s)
+AGENTS_WAIT = 20.0  # [s] for the agents to leave after the sim's stop
+
+
+@pytest.fixture
+def hosts() -> Iterator[Hosts]:
+    """sim, a and b namespaces on one bridge; torn down even when the test fails."""
+    try:
+        net = Hosts.create({"sim": 1, "a": 2, "b": 3})
+    except NetnsUnavailable as err:
+        print(f"test_multihost skipped: {err}", file=sys.stderr)
+        pytest.skip(str(err))
+    try:
+        try:
+            net.check_tcp("sim", ["a", "b"], PRECHECK_PORT, timeout=5.0)
+        except NetnsUnavailable as err:
+            print(f"test_multihost skipped: {err}", file=sys.stderr)
+            pytest.skip(f"namespaces made but not connected: {err}")
+        yield net
+    finally:
+        net.destroy()
+        assert net.leftovers() == [], "namespaces left behind"
+
+
+def _tail(path: Path, lines: int = 40) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as err:
+        return f"({err})"
+    # the progress bar rewrites one line with \r; keep only its last state
+    return "\n".join(line.rsplit("\r", 1)[-1] for line in text.splitlines()[-lines:])
+
+
+@pytest.mark.timeout(180)
+def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> None:
+    """20 robots on two agent hosts converge; the sim host records every robot's plans."""
+    out = tmp_path / "run"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH")] if p),
+    )
+    endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
+    commands = {
+        "sim": (
+            "sim",
+            [
+                "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
+                "--out", str(out), "--startup-timeout", "120",
+            ],
+        ),
+        "agent-a": ("a", ["-m", "agents.agent", "--ids", "0-9", "--connect", endpoint,
+                          "--swarm", SWARM]),
+        "agent-b": ("b", ["-m", "agents.agent", "--ids", "10-19", "--connect", endpoint,
+                          "--swarm", SWARM]),
+    }  # fmt: skip
+    procs: dict[str, subprocess.Popen[str]] = {}
+    files = []
+    start = time.monotonic()
+    ok = False
+    try:
+        for name, (host, args) in commands.items():
+            stdout = (logs / f"{name}.out").open("w")
+            stderr = (logs / f"{name}.err").open("w")
+            files += [stdout, stderr]
+            procs[name] = subprocess.Popen(
+                hosts.exec_argv(host, [sys.executable, *args]),
+                cwd=ROOT,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=stdout,
+                stderr=stderr,
+                text=True,
+            )
+        try:
+            sim_rc = procs["sim"].wait(timeout=SIM_WAIT)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the simulator did not finish within {SIM_WAIT:.0f} s")
+        assert sim_rc == 0, f"sim exited with {sim_rc}"
+        for name in ("agent-a", "agent-b"):
+            try:
+                rc = procs[name].wait(timeout=AGENTS_WAIT)
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{name} still running {AGENTS_WAIT:.0f} s after the sim's stop")
+            assert rc == 0, f"{name} exited with {rc}"
+        ok = True
+    finally:
+        stop_processes(list(procs.values()))
+        for f in files:
+            f.close()
+        elapsed = time.monotonic() - start
+        print(f"\nmulti-host run: {elapsed:.1f} s, exit codes "
+              + ", ".join(f"{n}={p.returncode}" for n, p in procs.items()))  # fmt: skip
+        if not ok:
+            for name in procs:
+                print(f"--- {name} stderr ---\n{_tail(logs / f'{name}.err')}")
+                print(f"--- {name} stdout ---\n{_tail(logs / f'{name}.out')}")
+    assert all(p.poll() is not None for p in procs.values()), "a started process is alive"
+
+    summary = json.loads((out / "summary.json").read_text())
+    print(
+        f"summary: {summary['steps']} updates, sim time {summary['sim_time']:.2f} s, "
+        f"final residual {summary['final_residual']:.2e} (tol {summary['residual_tol']:.2e}), "
+        f"missed {summary['missed']}, dropped {summary['dropped']}"
+    )
+    ids = list(range(20))
+    assert summary["ids"] == ids
+    assert summary["converged"] is True
+    assert summary["final_residual"] < summary["residual_tol"]
+    assert summary["missed"] == 0
+
+    messages, complete = read_messages(out / "run.mcap")
+    assert complete, "run.mcap is not complete (no footer or a damaged chunk)"
+    topics: dict[str, int] = {}
+    for m in messages:
+        topics[m.topic] = topics.get(m.topic, 0) + 1
+    prefix = f"drhcc/{SWARM}"
+    no_plans = [rid for rid in ids if topics.get(f"{prefix}/agent/{rid}/plan", 0) == 0]
+    assert no_plans == [], f"no recorded plans from robots {no_plans}"
+    assert topics.get(f"{prefix}/world/positions") == summary["steps"] + 1
