@@ -100,6 +100,7 @@ class Robot:
     own_plan: FloatArray | None = None
     t_phase: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    stale: int = 0  # waits that hit the deadline: the step went on with older data
 
 
 def parse_ids(text: str) -> list[int]:
@@ -256,6 +257,7 @@ class AgentProcess:
             missing = [j for j in robot.world if j not in have]
             if missing and now < robot.deadline:
                 return moved
+            robot.stale += bool(missing)
             t0 = time.perf_counter()
             others = [j for j in robot.world if j != robot.id and j in have]
             pts = np.array([have[j] for j in others]).reshape(-1, 2)
@@ -298,6 +300,7 @@ class AgentProcess:
             ]
             if waiting and now < robot.deadline:
                 return moved
+            robot.stale += bool(waiting)
             self._solve(robot, now)
             robot.phase = "pose"
             moved = True
@@ -343,6 +346,7 @@ class AgentProcess:
             cost=res.cost,
             status=res.status[:64],
             dropped=w.dropped.total(),
+            stale=robot.stale,
             compute=compute,
             timings=timings,
         )

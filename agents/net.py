@@ -21,6 +21,8 @@ import zenoh
 
 LEASE_MS = 1000
 KEEP_ALIVE = 4  # keep-alives per lease
+TX_QUEUE_BATCHES = 8
+WAIT_BEFORE_DROP_US = 10_000  # [us]
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,13 @@ def make_config(
     cfg.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
     cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     cfg.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE))
+    # DROP congestion control, but not at the first scheduling hiccup: with 20 processes
+    # on 2 cores the default (2 batches, 1 ms before dropping) shed lockstep messages in
+    # bursts; 8 batches and 10 ms keep them while a frozen peer still cannot stall anyone
+    cfg.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
+    cfg.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US)
+    )
     if mode == "client":
         # retry forever at start-up: the router may come up after the agent
         cfg.insert_json5("connect/timeout_ms", "-1")

@@ -10,7 +10,7 @@ lists of floats [m] or [m/s].
 | ``agent/<id>/position``        | agent | id, p [m]                       (B1)                  |
 | ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
-|                                |       | compute [s]                     (C2, C3)              |
+|                                |       | compute [s], stale, timings     (C2, C3)              |
 | ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
 | ``sim/control``                | sim   | cmd ("start" or "stop")                               |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
@@ -158,7 +158,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
     },
 }
 #: fields a sender may add that receivers ignore unless they know them
-OPTIONAL: dict[str, dict[str, Checker]] = {"plan": {"timings": _timings}}
+OPTIONAL: dict[str, dict[str, Checker]] = {"plan": {"timings": _timings, "stale": _int}}
 
 
 def encode(kind: str, k: int, t: float, **fields: Any) -> bytes:

@@ -58,6 +58,7 @@ class RunResult:
     fallbacks: int
     missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
     dropped: dict[str, int] = field(default_factory=dict)  # malformed payloads by reason
+    stale: int = 0  # agent waits that hit their deadline (networked runs)
 
     @property
     def trajectory(self) -> FloatArray:

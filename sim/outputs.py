@@ -71,6 +71,7 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "left_region": result.left_region,
         "fallbacks": result.fallbacks,
         "missed": result.missed,
+        "stale_waits": result.stale,
         "dropped": dict(result.dropped),
     }
 

@@ -70,6 +70,7 @@ class Simulator:
     alive: set[int] = field(default_factory=set)
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     agent_dropped: dict[int, int] = field(default_factory=dict)
+    agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
     plans: dict[int, dict[str, Any]] = field(default_factory=dict)
     k: int = 0
     samples: int = 0
@@ -152,6 +153,7 @@ class Simulator:
                 self.dropped.drop(err.reason)
                 return
             self.agent_dropped[rid] = msg["dropped"]
+            self.agent_stale[rid] = msg.get("stale", 0)
             if msg["k"] == self.k:
                 self.plans[rid] = msg
 

@@ -42,7 +42,7 @@ def test_gaussian_over_zenoh_converges_matches_local_and_replays(
     """Fig. 2 with 20 agent processes: converges, equals the in-process run to the bit,
     and the recording replays to the same final positions."""
     net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path)
-    assert net.converged and net.missed == 0
+    assert net.converged and net.missed == 0 and net.stale == 0
     _same_trajectory(net, gaussian_local)
     replayed, info = load_recording(tmp_path / "run.mcap")
     assert info.complete
@@ -97,6 +97,7 @@ def test_malformed_payloads_are_counted_and_change_nothing(
     finally:
         for bus in injector:
             bus.close()
+    assert net.stale == 0, "an agent went on with old data: a lost or late message"
     _same_trajectory(net, gaussian_local)
     assert net.converged and net.missed == 0
     # DROP congestion control may shed part of a burst; every kind must still be counted
