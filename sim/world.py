@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 
 from agents import protocol
 from agents.net import Bus, Event
+from agents.voronoi import Cell, all_cells, cell_metrics
 from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
-from sim.local import RunResult, StepRecord, measure
+from sim.local import RunResult, StepRecord
 from sim.outputs import SCHEMA_VERSION
 from sim.outputs import _step_messages as step_messages
 from sim.recording import Recorder
@@ -71,7 +72,8 @@ class Simulator:
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     agent_dropped: dict[int, int] = field(default_factory=dict)
     agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
-    plans: dict[int, dict[str, Any]] = field(default_factory=dict)
+    plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
+    reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
     k: int = 0
     samples: int = 0
 
@@ -140,9 +142,12 @@ class Simulator:
             try:
                 if kind not in protocol.SCHEMAS:
                     raise protocol.ProtocolError("bad_key", ev.key)
-                protocol.decode(kind, ev.payload, rid)
+                msg = protocol.decode(kind, ev.payload, rid)
             except protocol.ProtocolError as err:
                 self.dropped.drop(err.reason)
+                return
+            if kind == "centroid" and msg["k"] == self.k:
+                self.reported[rid] = msg
             return
         if kind == "plan" and rid is not None:
             try:
@@ -194,9 +199,8 @@ class Simulator:
         for k in range(max_updates + 1):
             self.k = k
             t0 = time.perf_counter()
-            self.plans = {}
-            # poses first: the agents work while the sim measures the world (B1-B3 twice:
-            # the agents for their own cells, the sim for the record and the stop test)
+            self.plans, self.reported = {}, {}
+            # poses first; while the agents work the sim cuts the cells for the record
             for i, rid in enumerate(ids):
                 self.bus.put(
                     protocol.key(self.swarm, "robot", rid, "pose"),
@@ -205,8 +209,14 @@ class Simulator:
                     ),
                 )
             t_pub = time.perf_counter()
-            cells, metrics = measure(sc, ids, positions)
-            centroids = np.array([mt.centroid for mt in metrics])
+            cells = all_cells(region, ids, positions)
+            t_cells = time.perf_counter()
+            self._pump(
+                time.monotonic() + self.step_timeout,
+                lambda: all(rid in self.plans and rid in self.reported for rid in ids),
+            )
+            t_plans = time.perf_counter()
+            centroids, costs_j = self._centroids(cells)
             residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
             rec = StepRecord(
                 k=k,
@@ -216,8 +226,8 @@ class Simulator:
                 cells=[c.vertices for c in cells],
                 neighbours=[c.neighbours for c in cells],
                 residual=residual,
-                J=float(sum(mt.cost for mt in metrics)),
-                timings={"cells_centroids": time.perf_counter() - t_pub},
+                J=float(sum(costs_j)),
+                timings={"sim_cells": t_cells - t_pub},
             )
             if residual < tol or k == max_updates:
                 converged = residual < tol
@@ -225,10 +235,6 @@ class Simulator:
                 self._finish_step(rec, ids, [])
                 steps.append(rec)
                 break
-            self._pump(
-                time.monotonic() + self.step_timeout, lambda: all(rid in self.plans for rid in ids)
-            )
-            t_plans = time.perf_counter()
             new_plans = np.zeros((n_rob, params.horizon, 2))
             missed = [rid for rid in ids if rid not in self.plans]
             costs: list[float | None] = []
@@ -251,7 +257,7 @@ class Simulator:
                 positions = positions + params.dt * new_plans[:, step, :]
                 left += int(np.sum(region.distance_outside(positions) > 1e-9))
             rec.timings["sim_publish"] = t_pub - t0
-            rec.timings["sim_wait_plans"] = t_plans - t_pub
+            rec.timings["sim_wait_plans"] = t_plans - t_cells
             rec.wall = time.perf_counter() - t0
             self._finish_step(rec, ids, missed)
             steps.append(rec)
@@ -279,6 +285,21 @@ class Simulator:
         if agent_total:
             dropped["agents"] = agent_total
         return dropped
+
+    def _centroids(self, cells: list[Cell]) -> tuple[FloatArray, list[float]]:
+        """C_i and J_i per robot: as the agents reported them for this step (the same
+        function on the same cell, so the same numbers), computed here where missing."""
+        centroids, costs = [], []
+        for cell in cells:
+            msg = self.reported.get(cell.owner)
+            if msg is not None:
+                centroids.append(np.array(msg["c"], dtype=float))
+                costs.append(float(msg["cost"]))
+            else:
+                met = cell_metrics(cell, self.scenario.density)
+                centroids.append(met.centroid)
+                costs.append(met.cost)
+        return np.array(centroids).reshape(-1, 2), costs
 
     def _finish_step(self, rec: StepRecord, ids: list[int], missed: list[int]) -> None:
         rec.missed = missed
