@@ -98,6 +98,7 @@ class Robot:
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
     own_plan: FloatArray | None = None
+    k_plan: int = -1  # the step own_plan was made at
     t_phase: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     stale: int = 0  # waits that hit the deadline: the step went on with older data
@@ -197,6 +198,11 @@ class AgentProcess:
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
                 self.world.positions.setdefault(m["k"], {})[m["id"]] = np.array(m["p"])
+                if "u" in m:
+                    u = np.array(m["u"], dtype=float).reshape(-1, 2)
+                    if len(u) != self.setup.params.horizon:
+                        raise protocol.ProtocolError("schema", "plan length != horizon")
+                    self.world.plans.setdefault(m["id"], {})[m["uk"]] = u
             elif kind in ("centroid", "plan") and rid is not None:
                 # decoded only when a hosted robot needs it (most are not neighbours)
                 self.world.raw.setdefault(rid, []).append((kind, ev.payload))
@@ -245,7 +251,10 @@ class AgentProcess:
             robot.t = robot.k * self.setup.params.h_c
             robot.prev_world, robot.world = robot.world, list(ids)
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
-            self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist())
+            plan: dict[str, Any] = {}
+            if robot.own_plan is not None:
+                plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
+            self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist(), **plan)
             robot.phase, robot.deadline, robot.t_phase = (
                 "positions",
                 now + self.setup.step_timeout,
@@ -333,7 +342,7 @@ class AgentProcess:
         t0 = time.perf_counter()
         res = robot.controller.step(own, nbrs)
         compute = time.perf_counter() - t0
-        robot.own_plan = res.plan
+        robot.own_plan, robot.k_plan = res.plan, robot.k
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
         self._publish(
@@ -404,7 +413,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         bus = Bus(make_config("client", connect=connect))
         prefix = protocol.key(args.swarm)
-        bus.subscribe(f"{prefix}/agent/**")
+        # neighbours' plans ride on their positions: agents never subscribe to plans
+        bus.subscribe(f"{prefix}/agent/*/position")
+        bus.subscribe(f"{prefix}/agent/*/centroid")
         bus.subscribe(f"{prefix}/sim/control")
         for rid in ids:
             bus.subscribe(f"{prefix}/robot/{rid}/pose")

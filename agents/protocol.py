@@ -7,7 +7,7 @@ lists of floats [m] or [m/s].
 | key (under drhcc/<swarm>/)     | from  | fields (besides v, k, t)                              |
 |--------------------------------|-------|-------------------------------------------------------|
 | ``robot/<id>/pose``            | sim   | id, p [m], ids (robots in the world at step k)        |
-| ``agent/<id>/position``        | agent | id, p [m]                       (B1)                  |
+| ``agent/<id>/position``        | agent | id, p [m]; u, uk: its plan of step uk (B1, C3)        |
 | ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
@@ -158,7 +158,12 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
     },
 }
 #: fields a sender may add that receivers ignore unless they know them
-OPTIONAL: dict[str, dict[str, Checker]] = {"plan": {"timings": _timings, "stale": _int}}
+OPTIONAL: dict[str, dict[str, Checker]] = {
+    "plan": {"timings": _timings, "stale": _int},
+    # a position also carries the robot's latest plan (made at step uk), so neighbours
+    # need not subscribe to plans at all: one message fewer per robot and step
+    "position": {"u": _points, "uk": _int},
+}
 
 
 def encode(kind: str, k: int, t: float, **fields: Any) -> bytes:
