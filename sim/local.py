@@ -20,6 +20,7 @@ from agents.centralised import centralised_cost, solve_centralised
 from agents.controllers import Controller, RobotView, make_controller
 from agents.problem import shift_and_pad
 from agents.qp import QPSolver
+from agents.region import ConvexRegion
 from agents.voronoi import Cell, CellMetrics, all_cells, cell_metrics
 from sim.scenario import Scenario
 
@@ -66,6 +67,24 @@ class RunResult:
         return np.stack([s.positions for s in self.steps])
 
 
+def integrate(
+    region: ConvexRegion, positions: FloatArray, plans: FloatArray, dt: float, m: int
+) -> tuple[FloatArray, int]:
+    """C1, the world's dynamics: p(t + dt) = p(t) + dt u for the first m inputs of every
+    plan (n,N,2) [m/s] (zero-order hold). Returns the positions [m] and the robot-steps
+    spent outside S."""
+    outside = 0
+    for step in range(m):
+        positions = positions + dt * plans[:, step, :]
+        outside += int(np.sum(region.distance_outside(positions) > 1e-9))
+    return positions, outside
+
+
+def residual_of(positions: FloatArray, centroids: FloatArray) -> float:
+    """r(P) = max_i ||p_i - C_i|| [m]."""
+    return float(np.max(np.linalg.norm(positions - centroids, axis=1)))
+
+
 def measure(
     scenario: Scenario, ids: list[int], positions: FloatArray
 ) -> tuple[list[Cell], list[CellMetrics]]:
@@ -100,7 +119,7 @@ def run_local(
         cells, metrics = measure(scenario, ids, positions)
         t1 = time.perf_counter()
         centroids = np.array([mt.centroid for mt in metrics])
-        residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
+        residual = residual_of(positions, centroids)
         rec = StepRecord(
             k=k,
             t=k * params.h_c,
@@ -159,9 +178,8 @@ def run_local(
         fallbacks += rec.fallbacks
         rec.plans = new_plans
         plans = [new_plans[i] for i in range(n_rob)]
-        for step in range(m):  # C1: zero-order hold of the first m inputs
-            positions = positions + params.dt * new_plans[:, step, :]
-            left += int(np.sum(region.distance_outside(positions) > 1e-9))
+        positions, outside = integrate(region, positions, new_plans, params.dt, m)
+        left += outside
         rec.wall = time.perf_counter() - t0
         steps.append(rec)
         if on_step:

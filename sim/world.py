@@ -26,7 +26,7 @@ from agents import protocol
 from agents.net import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
 from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
-from sim.local import RunResult, StepRecord
+from sim.local import RunResult, StepRecord, integrate, residual_of
 from sim.outputs import SCHEMA_VERSION
 from sim.outputs import _step_messages as step_messages
 from sim.recording import Recorder
@@ -217,7 +217,7 @@ class Simulator:
             )
             t_plans = time.perf_counter()
             centroids, costs_j = self._centroids(cells)
-            residual = float(np.max(np.linalg.norm(positions - centroids, axis=1)))
+            residual = residual_of(positions, centroids)
             rec = StepRecord(
                 k=k,
                 t=k * params.h_c,
@@ -253,9 +253,8 @@ class Simulator:
                 rec.H_star = float(sum(c for c in costs if c is not None))
             rec.plans = new_plans
             fallbacks += rec.fallbacks
-            for step in range(m):
-                positions = positions + params.dt * new_plans[:, step, :]
-                left += int(np.sum(region.distance_outside(positions) > 1e-9))
+            positions, outside = integrate(region, positions, new_plans, params.dt, m)
+            left += outside
             rec.timings["sim_publish"] = t_pub - t0
             rec.timings["sim_wait_plans"] = t_plans - t_cells
             rec.wall = time.perf_counter() - t0
