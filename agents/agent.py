@@ -42,6 +42,10 @@ from agents.voronoi import cell_metrics, voronoi_cell
 FloatArray = NDArray[np.float64]
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
+#: staleness rule: a neighbour whose message for this step has not come by the deadline
+#: is used with its last one (position, centroid, plan shifted by its age) while that is
+#: at most this many steps old, and dropped from the step after that
+STALE_LIMIT = 3
 
 
 class Stop(Exception):
@@ -61,6 +65,25 @@ class World:
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     sim_gone: bool = False
+    alive: set[int] = field(default_factory=set)  # robots whose token is alive
+    latest_pos: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, p)
+    latest_cen: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, c)
+
+    def remember(
+        self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int, value: FloatArray
+    ) -> None:
+        old = table.get(rid)
+        if old is None or old[0] <= k:
+            table[rid] = (k, value)
+
+    def recent(
+        self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int
+    ) -> FloatArray | None:
+        """rid's value of step k, or its last one if at most STALE_LIMIT steps old."""
+        entry = table.get(rid)
+        if entry is None or entry[0] > k or k - entry[0] > STALE_LIMIT:
+            return None
+        return entry[1]
 
     def forget_before(self, k: int) -> None:
         """Drop step tables older than k, and plans older than needed for staleness."""
@@ -181,9 +204,14 @@ class AgentProcess:
 
     def handle(self, ev: Event) -> None:
         """Store one event in the world tables (drop and count anything malformed)."""
-        if ev.kind == "gone":
-            if "/alive/sim/" in ev.key:
-                self.world.sim_gone = True
+        if ev.kind in ("alive", "gone"):
+            parts = ev.key.split("/")
+            if len(parts) >= 5 and parts[3] == "sim":
+                self.world.sim_gone = self.world.sim_gone or ev.kind == "gone"
+            elif len(parts) >= 5 and parts[3].isdigit():
+                (self.world.alive.add if ev.kind == "alive" else self.world.alive.discard)(
+                    int(parts[3])
+                )
             return
         if ev.kind != "put":
             return
@@ -197,7 +225,9 @@ class AgentProcess:
                 self.world.poses[rid] = (m["k"], np.array(m["p"]), m["ids"])
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
-                self.world.positions.setdefault(m["k"], {})[m["id"]] = np.array(m["p"])
+                p = np.array(m["p"])
+                self.world.positions.setdefault(m["k"], {})[m["id"]] = p
+                self.world.remember(self.world.latest_pos, m["id"], m["k"], p)
                 if "u" in m:
                     u = np.array(m["u"], dtype=float).reshape(-1, 2)
                     if len(u) != self.setup.params.horizon:
@@ -222,7 +252,9 @@ class AgentProcess:
             try:
                 m = protocol.decode(kind, payload, rid)
                 if kind == "centroid":
-                    self.world.centroids.setdefault(m["k"], {})[rid] = np.array(m["c"])
+                    c = np.array(m["c"])
+                    self.world.centroids.setdefault(m["k"], {})[rid] = c
+                    self.world.remember(self.world.latest_cen, rid, m["k"], c)
                 else:
                     u = np.array(m["u"], dtype=float).reshape(-1, 2)
                     if len(u) != self.setup.params.horizon:
@@ -251,6 +283,7 @@ class AgentProcess:
             robot.t = robot.k * self.setup.params.h_c
             robot.prev_world, robot.world = robot.world, list(ids)
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
+            w.remember(w.latest_pos, robot.id, robot.k, robot.position)
             plan: dict[str, Any] = {}
             if robot.own_plan is not None:
                 plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
@@ -263,13 +296,14 @@ class AgentProcess:
             moved = True
         if robot.phase == "positions":
             have = w.positions.get(robot.k, {})
-            missing = [j for j in robot.world if j not in have]
+            missing = [j for j in robot.world if j not in have and j in w.alive]
             if missing and now < robot.deadline:
                 return moved
             robot.stale += bool(missing)
             t0 = time.perf_counter()
-            others = [j for j in robot.world if j != robot.id and j in have]
-            pts = np.array([have[j] for j in others]).reshape(-1, 2)
+            known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.world if j != robot.id}
+            others = [j for j, p in known.items() if p is not None]
+            pts = np.array([known[j] for j in others]).reshape(-1, 2)
             cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
             t1 = time.perf_counter()
             met = cell_metrics(cell, self.setup.density)
@@ -281,6 +315,7 @@ class AgentProcess:
             }
             robot.centroid, robot.neighbours = met.centroid, cell.neighbours
             w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
+            w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
             self._publish(
                 "centroid",
                 robot.id,
@@ -301,11 +336,14 @@ class AgentProcess:
             for j in robot.neighbours:
                 self._decode_pending(j)
             cens = w.centroids.get(robot.k, {})
-            waiting = [j for j in robot.neighbours if j not in cens]
+            waiting = [j for j in robot.neighbours if j not in cens and j in w.alive]
             waiting += [
                 j
                 for j in robot.neighbours
-                if j in robot.prev_world and robot.k > 0 and (robot.k - 1) not in w.plans.get(j, {})
+                if j in robot.prev_world
+                and j in w.alive
+                and robot.k > 0
+                and (robot.k - 1) not in w.plans.get(j, {})
             ]
             if waiting and now < robot.deadline:
                 return moved
@@ -321,6 +359,8 @@ class AgentProcess:
         if entry is None:
             return None
         k_plan, u = entry
+        if k - 1 - k_plan > STALE_LIMIT:
+            return None
         extra = (k - 1 - k_plan) * self.setup.params.update_every
         if extra <= 0:
             return u
@@ -331,14 +371,13 @@ class AgentProcess:
 
     def _solve(self, robot: Robot, now: float) -> None:
         w = self.world
-        have_p = w.positions.get(robot.k, {})
-        cens = w.centroids.get(robot.k, {})
         own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
-        nbrs = [
-            RobotView(j, have_p[j], cens[j], self._neighbour_plan(j, robot.k))
-            for j in robot.neighbours
-            if j in have_p and j in cens
-        ]
+        nbrs = []
+        for j in robot.neighbours:  # the staleness rule: recent data or none
+            p = w.recent(w.latest_pos, j, robot.k)
+            c = w.recent(w.latest_cen, j, robot.k)
+            if p is not None and c is not None:
+                nbrs.append(RobotView(j, p, c, self._neighbour_plan(j, robot.k)))
         t0 = time.perf_counter()
         res = robot.controller.step(own, nbrs)
         compute = time.perf_counter() - t0
@@ -419,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         bus.subscribe(f"{prefix}/sim/control")
         for rid in ids:
             bus.subscribe(f"{prefix}/robot/{rid}/pose")
-        bus.watch_liveliness(f"{prefix}/alive/sim/**")
+        bus.watch_liveliness(f"{prefix}/alive/**")
         raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
         if raw is None:
             print(
@@ -446,6 +485,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         agent.run()
         return 0
     except Stop:
+        if bus is not None:  # a graceful departure: say so before the tokens go
+            for rid in ids:
+                bus.put(
+                    protocol.key(args.swarm, "agent", rid, "bye"),
+                    protocol.encode("bye", 0, 0.0, id=rid),
+                )
         return 0
     finally:
         if bus is not None:

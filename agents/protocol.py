@@ -11,6 +11,7 @@ lists of floats [m] or [m/s].
 | ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
+| ``agent/<id>/bye``             | agent | id: a graceful departure, just before the token goes  |
 | ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
 | ``sim/control``                | sim   | cmd ("start" or "stop")                               |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
@@ -140,6 +141,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
         "compute": _num,
     },
     "control": {"cmd": _str},
+    "bye": {"id": _int},
     "scenario": {
         "swarm": _str,
         "region": _points,

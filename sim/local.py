@@ -12,6 +12,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +46,7 @@ class StepRecord:
     wall: float = 0.0  # [s] compute time of this update
     timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
     missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
+    ids: list[int] = field(default_factory=list)  # robots in the world (rows); [] = the run's
 
 
 @dataclass
@@ -60,11 +62,32 @@ class RunResult:
     missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
     dropped: dict[str, int] = field(default_factory=dict)  # malformed payloads by reason
     stale: int = 0  # agent waits that hit their deadline (networked runs)
+    removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
+    added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
+    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
+
+    def step_ids(self, step: StepRecord) -> list[int]:
+        """The robots of one step's rows (they change when robots leave or join)."""
+        return step.ids or self.ids
+
+    @property
+    def all_ids(self) -> list[int]:
+        """Every robot that was ever in the world, first appearance first."""
+        seen: dict[int, None] = {}
+        for s in self.steps:
+            seen.update(dict.fromkeys(self.step_ids(s)))
+        return list(seen)
 
     @property
     def trajectory(self) -> FloatArray:
-        """(updates, n, 2) positions [m] at each recorded update."""
-        return np.stack([s.positions for s in self.steps])
+        """(updates, robots, 2) positions [m], one column per robot of ``all_ids``; NaN
+        where a robot was not in the world."""
+        cols = {rid: n for n, rid in enumerate(self.all_ids)}
+        out = np.full((len(self.steps), len(cols), 2), np.nan)
+        for i, s in enumerate(self.steps):
+            for rid, p in zip(self.step_ids(s), s.positions, strict=True):
+                out[i, cols[rid]] = p
+        return out
 
 
 def integrate(

@@ -70,6 +70,9 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         },
         "left_region": result.left_region,
         "fallbacks": result.fallbacks,
+        "removed": list(result.removed),
+        "added": list(result.added),
+        "events": [{"t": t, "text": text} for t, text in result.events],
         "missed": result.missed,
         "stale_waits": result.stale,
         "dropped": dict(result.dropped),
@@ -158,6 +161,7 @@ def write_report(
         J=summary["J"],
         H_star=summary["H_star"],
         title=f"{result.scenario.name} ({result.controller})",
+        events=result.events,
     )
     for f in figs:
         paths[f.stem] = f

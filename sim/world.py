@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,9 @@ class StartupError(RuntimeError):
     """Not every robot of the scenario showed up in time."""
 
 
-def scenario_message(scenario: Scenario, swarm: str, step_timeout: float) -> bytes:
+def scenario_message(
+    scenario: Scenario, swarm: str, step_timeout: float, extra_ids: tuple[int, ...] = ()
+) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start."""
     params = {k: v for k, v in vars(scenario.params).items()}
     return protocol.encode(
@@ -52,7 +55,7 @@ def scenario_message(scenario: Scenario, swarm: str, step_timeout: float) -> byt
         region=scenario.region.vertices.tolist(),
         density=scenario.density_table,
         params=params,
-        ids=list(scenario.ids),
+        ids=list(scenario.ids) + [i for i in extra_ids if i not in scenario.ids],
         positions=np.asarray(scenario.positions).tolist(),
         step_timeout=step_timeout,
     )
@@ -76,6 +79,16 @@ class Simulator:
     reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
     k: int = 0
     samples: int = 0
+    world: dict[int, FloatArray] = field(default_factory=dict)  # id -> true position [m]
+    absent: dict[int, FloatArray] = field(default_factory=dict)  # removed, may return
+    pending: dict[int, FloatArray] = field(default_factory=dict)  # expected to join
+    departed: set[int] = field(default_factory=set)  # said goodbye before leaving
+    removed: list[dict[str, Any]] = field(default_factory=list)
+    added: list[dict[str, Any]] = field(default_factory=list)
+    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
+    before_step: Callable[[Simulator, float], None] | None = None  # fault injection hook
+    last_fault_time: float | None = None  # [s] no convergence stop before this
+    extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
 
     @property
     def prefix(self) -> str:
@@ -87,7 +100,7 @@ class Simulator:
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
         self.bus.serve(
             f"{self.prefix}/sim/scenario",
-            scenario_message(self.scenario, self.swarm, self.step_timeout),
+            scenario_message(self.scenario, self.swarm, self.step_timeout, self.extra_ids),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
 
@@ -137,6 +150,13 @@ class Simulator:
         if parsed is None:
             return
         kind, rid = parsed
+        if kind == "bye" and rid is not None:
+            try:
+                protocol.decode("bye", ev.payload, rid)
+                self.departed.add(rid)
+            except protocol.ProtocolError as err:
+                self.dropped.drop(err.reason)
+            return
         if kind != "plan" and rid is not None:
             # validate the rest too, so malformed traffic is counted where it is seen
             try:
@@ -184,43 +204,104 @@ class Simulator:
 
     # -- the run -----------------------------------------------------------------------
 
+    # -- who is in the world -------------------------------------------------------------
+
+    def expect_robot(self, rid: int, position: FloatArray) -> None:
+        """A robot that will join (``add``): it enters the world at ``position`` [m] once
+        its token appears."""
+        self.pending[rid] = np.asarray(position, dtype=float)
+
+    def _update_membership(self, t: float) -> None:
+        """Apply the tokens: a robot whose token vanished leaves the world at this step; a
+        returning or expected robot joins (ALGORITHM.md section 7, adaptivity)."""
+        for rid in list(self.world):
+            if rid not in self.alive:
+                cause = "departed" if rid in self.departed else "lost"
+                self.absent[rid] = self.world.pop(rid)
+                self.removed.append({"id": rid, "t": t, "cause": cause})
+                self._event(t, f"robot {rid} removed ({cause})")
+        for rid in sorted(self.alive):
+            if rid in self.world:
+                continue
+            if rid in self.pending:
+                self.world[rid] = self.pending.pop(rid)
+                cause = "added"
+            elif rid in self.absent and rid not in self.departed:
+                self.world[rid] = self.absent.pop(rid)
+                cause = "returned"
+            else:
+                continue
+            self.added.append({"id": rid, "t": t, "cause": cause})
+            self._event(t, f"robot {rid} joined ({cause})")
+
+    def _event(self, t: float, text: str, marker: bool = True) -> None:
+        """A world event in the recording (foxglove.Log and world/events); markers (faults,
+        departures, arrivals) also go on the time plots."""
+        if marker:
+            self.events.append((t, text))
+        if self.recorder is None:
+            return
+        t_ns = int(round(t * 1e9))
+        self.recorder.write_json(
+            f"{self.prefix}/foxglove/log",
+            log_message(t, text),
+            schema_name="foxglove.Log",
+            schema=LOG_SCHEMA,
+            log_time_ns=time.time_ns(),
+            publish_time_ns=t_ns,
+        )
+        self.recorder.write(
+            f"{self.prefix}/world/events",
+            {"v": SCHEMA_VERSION, "t": t, "text": text},
+            log_time_ns=time.time_ns(),
+            publish_time_ns=t_ns,
+        )
+
+    # -- the run -----------------------------------------------------------------------
+
     def run(self) -> RunResult:
         sc = self.scenario
         params, region = sc.params, sc.region
-        ids = list(sc.ids)
-        positions = np.array(sc.positions, dtype=float)
-        n_rob, m = len(ids), params.update_every
+        self.world = {
+            rid: np.array(p, dtype=float) for rid, p in zip(sc.ids, sc.positions, strict=True)
+        }
+        m = params.update_every
         max_updates = math.ceil(sc.duration / params.h_c - 1e-9)
         tol = sc.residual_tol * region.diameter
         steps: list[StepRecord] = []
         left = fallbacks = 0
         converged = False
+        previous_neighbours: dict[int, tuple[int, ...]] = {}
         start = time.perf_counter()
         for k in range(max_updates + 1):
             self.k = k
+            t = k * params.h_c
             t0 = time.perf_counter()
+            if self.before_step is not None:
+                self.before_step(self, t)
+            self._update_membership(t)
+            ids = list(self.world)
+            positions = np.array([self.world[r] for r in ids]).reshape(-1, 2)
             self.plans, self.reported = {}, {}
             # poses first; while the agents work the sim cuts the cells for the record
             for i, rid in enumerate(ids):
                 self.bus.put(
                     protocol.key(self.swarm, "robot", rid, "pose"),
-                    protocol.encode(
-                        "pose", k, k * params.h_c, id=rid, p=positions[i].tolist(), ids=ids
-                    ),
+                    protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), ids=ids),
                 )
             t_pub = time.perf_counter()
             cells = all_cells(region, ids, positions)
             t_cells = time.perf_counter()
             self._pump(
                 time.monotonic() + self.step_timeout,
-                lambda: all(rid in self.plans and rid in self.reported for rid in ids),
+                partial(self._step_complete, ids),
             )
             t_plans = time.perf_counter()
             centroids, costs_j = self._centroids(cells)
-            residual = residual_of(positions, centroids)
+            residual = residual_of(positions, centroids) if ids else 0.0
             rec = StepRecord(
                 k=k,
-                t=k * params.h_c,
+                t=t,
                 positions=positions.copy(),
                 centroids=centroids,
                 cells=[c.vertices for c in cells],
@@ -228,14 +309,22 @@ class Simulator:
                 residual=residual,
                 J=float(sum(costs_j)),
                 timings={"sim_cells": t_cells - t_pub},
+                ids=ids,
             )
-            if residual < tol or k == max_updates:
+            for cell in cells:
+                if previous_neighbours.get(cell.owner) != cell.neighbours:
+                    if cell.owner in previous_neighbours:
+                        self._event(
+                            t, f"robot {cell.owner} neighbours {list(cell.neighbours)}", False
+                        )
+                    previous_neighbours[cell.owner] = cell.neighbours
+            if (residual < tol and self.settled(t)) or k == max_updates:
                 converged = residual < tol
                 rec.wall = time.perf_counter() - t0
                 self._finish_step(rec, ids, [])
                 steps.append(rec)
                 break
-            new_plans = np.zeros((n_rob, params.horizon, 2))
+            new_plans = np.zeros((len(ids), params.horizon, 2))
             missed = [rid for rid in ids if rid not in self.plans]
             costs: list[float | None] = []
             for i, rid in enumerate(ids):
@@ -255,6 +344,8 @@ class Simulator:
             fallbacks += rec.fallbacks
             positions, outside = integrate(region, positions, new_plans, params.dt, m)
             left += outside
+            for i, rid in enumerate(ids):
+                self.world[rid] = positions[i]
             rec.timings["sim_publish"] = t_pub - t0
             rec.timings["sim_wait_plans"] = t_plans - t_cells
             rec.wall = time.perf_counter() - t0
@@ -264,10 +355,11 @@ class Simulator:
             f"{self.prefix}/sim/control",
             protocol.encode("control", self.k, self.k * params.h_c, cmd="stop"),
         )
+        final_ids = steps[-1].ids if steps else list(sc.ids)
         return RunResult(
             sc,
             params.kind,
-            ids,
+            list(final_ids),
             steps,
             converged,
             time.perf_counter() - start,
@@ -275,7 +367,19 @@ class Simulator:
             fallbacks,
             missed=sum(len(s.missed) for s in steps),
             dropped=self.dropped_counts(),
+            stale=sum(self.agent_stale.values()),
+            removed=list(self.removed),
+            added=list(self.added),
+            events=list(self.events),
         )
+
+    def _step_complete(self, ids: list[int]) -> bool:
+        """Every robot in the world has sent its centroid and plan, or is gone."""
+        return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
+
+    def settled(self, t: float) -> bool:
+        """No scheduled fault is still to come (a run does not stop before its faults)."""
+        return self.last_fault_time is None or t > self.last_fault_time
 
     def dropped_counts(self) -> dict[str, int]:
         """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
