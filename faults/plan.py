@@ -322,6 +322,7 @@ def check_against(
     gone: dict[int, str] = {}  # robot -> "killed at t=..." / "terminated at t=..."
     paused: set[int] = set()
     partitioned = False
+    added = {int(e.params["id"]) for e in plan.events if e.kind == "add"}
     for e in plan.events:
         w = e.where or f"event at t={e.t:g} ({e.kind})"
         if not (math.isfinite(e.t) and 0.0 <= e.t < duration):
@@ -381,9 +382,10 @@ def check_against(
             continue
         for r in e.robots:
             if r not in known:
+                later = "; it is added only later" if r in added else ""
                 raise FaultPlanError(
-                    f"{w}.robots: unknown robot id {r} at t={e.t:g} (known: "
-                    f"{_ids_text(known)}; an id added by a later add is not known yet)"
+                    f"{w}.robots: unknown robot id {r} at t={e.t:g} "
+                    f"(known: {_ids_text(known)}{later})"
                 )
         if e.kind not in PROCESS_KINDS:
             continue
@@ -421,9 +423,7 @@ def check_against(
 def _plan(table: Mapping[str, Any], source: str, prefix: str, default_name: str) -> FaultPlan:
     for key in table:
         if key not in _TOP_KEYS:
-            raise FaultPlanError(
-                f"{prefix}{key}: unknown key (known: {', '.join(_TOP_KEYS)})"
-            )
+            raise FaultPlanError(f"{prefix}{key}: unknown key (known: {', '.join(_TOP_KEYS)})")
     name = _string(table, "name", default_name, prefix)
     if not name:
         raise FaultPlanError(f"{prefix}name: must not be empty (give the plan a name)")
@@ -486,7 +486,9 @@ def _event(ev: Any, w: str) -> FaultEvent:
                 "(write e.g. id = 20)"
             )
         params["id"] = int(rid)
-        params["position"] = _position(ev["position"], f"{w}.position") if "position" in ev else None
+        params["position"] = (
+            _position(ev["position"], f"{w}.position") if "position" in ev else None
+        )
         robots = (int(rid),)
     elif kind == "partition":
         params["groups"] = _groups(ev["groups"], f"{w}.groups")

@@ -18,11 +18,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from agents.params import CONTROLLERS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
+    from faults.plan import FaultPlan
     from sim.local import RunResult
+    from sim.scenario import Scenario
 
 EXIT_USAGE = 2
 
@@ -47,6 +51,52 @@ def _write_run(result: RunResult, out_dir: Path, *, with_mcap: bool) -> None:
     print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
 
 
+def _fault_plan(args: argparse.Namespace, scenario: Scenario) -> FaultPlan | None:
+    """The --faults plan, or the scenario's own [faults] table; checked against the
+    scenario before anything starts (a FaultPlanError exits 2)."""
+    from faults.plan import FaultPlanError, check_against, load_plan, plan_from_scenario_table
+
+    plan = (
+        load_plan(args.faults)
+        if args.faults
+        else plan_from_scenario_table(scenario.table, scenario.source)
+    )
+    if plan is None:
+        return None
+    check_against(
+        plan,
+        ids=scenario.ids,
+        duration=scenario.duration,
+        region_contains=lambda p: bool(scenario.region.contains(np.array([p]))[0]),
+    )
+    if args.transport == "local":
+        raise FaultPlanError("--faults needs real processes: use --transport zenoh")
+    if plan.link_events():
+        kinds = sorted({e.kind for e in plan.link_events()})
+        raise FaultPlanError(
+            f"{plan.name}: link faults ({', '.join(kinds)}) are not available yet; "
+            "use a plan with process events (kill, terminate, pause, resume, add)"
+        )
+    return plan
+
+
+def _cmd_faults(args: argparse.Namespace) -> int:
+    from faults.plan import bundled_plans
+
+    if args.action == "plans":
+        items = bundled_plans()
+        width = max(len(name) for name, _ in items)
+        for name, desc in items:
+            print(f"{name:<{width}}  {desc}")
+        return 0
+    print(
+        f"drhcc faults: {args.action!r} against a running swarm is not available yet; "
+        "give the plan to drhcc run --faults",
+        file=sys.stderr,
+    )
+    return EXIT_USAGE
+
+
 def _announce_agents(pids: list[int]) -> None:
     print(
         f"drhcc run: started {len(pids)} agent processes, pids {' '.join(map(str, pids))}",
@@ -60,6 +110,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sim.progress import Progress
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
+    plan = _fault_plan(args, scenario)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     progress = Progress(scenario.duration)
     try:
@@ -83,6 +134,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 step_timeout=args.step_timeout,
                 on_step=lambda r: progress.update(r.t, r.residual),
                 on_started=_announce_agents,
+                faults=plan,
             )
     finally:
         progress.close()
@@ -220,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--out", help="output folder (default recordings/<scenario>-<UTC stamp>/)")
     run.add_argument("--duration", type=float, help="override the scenario's duration [s]")
+    run.add_argument("--faults", help="a fault plan: a bundled name (drhcc faults plans) or a path")
     _net_options(run)
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     run.add_argument(
@@ -258,6 +311,26 @@ def build_parser() -> argparse.ArgumentParser:
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
 
+    flt = sub.add_parser("faults", help="fault plans (and, later, injection into a swarm)")
+    flt.add_argument(
+        "action",
+        choices=(
+            "plans",
+            "kill",
+            "terminate",
+            "pause",
+            "resume",
+            "add",
+            "drop",
+            "delay",
+            "partition",
+            "heal",
+        ),
+        help="plans: list the bundled fault plans",
+    )
+    flt.add_argument("rest", nargs=argparse.REMAINDER)
+    flt.set_defaults(func=_cmd_faults)
+
     rep = sub.add_parser("replay", help="rebuild a run (summary, figures) from its recording")
     rep.add_argument("file", help="a run.mcap (a truncated one works too)")
     rep.add_argument("--out", help="output folder (default: replay/ next to the file)")
@@ -290,6 +363,7 @@ def _terminate(signum: int, _frame: object) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    from faults.plan import FaultPlanError
     from sim.world import StartupError
 
     args = build_parser().parse_args(argv)
@@ -298,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except ScenarioError as err:
+        print(f"drhcc: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except FaultPlanError as err:
         print(f"drhcc: {err}", file=sys.stderr)
         return EXIT_USAGE
     except StartupError as err:

@@ -17,10 +17,15 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agents.net import Bus, make_config
+from faults.plan import FaultPlan
+from faults.process import ProcessInjector, random_free_position
 from sim.local import RunResult, StepRecord
 from sim.scenario import Scenario
 from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
@@ -115,25 +120,71 @@ def run_zenoh(
     step_timeout: float = DEFAULT_STEP_TIMEOUT,
     on_step: Callable[[StepRecord], None] | None = None,
     on_started: Callable[[list[int]], None] | None = None,
+    faults: FaultPlan | None = None,
 ) -> RunResult:
-    """The whole networked job on this machine; the recording goes to out_dir/run.mcap."""
+    """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
+
+    With a fault plan every robot gets a process of its own (a signal hits one robot),
+    and the plan's process events fire between steps at their sim times.
+    """
     endpoint = f"tcp/127.0.0.1:{port or free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
     bus = Bus(make_config("router", listen=[endpoint]))
     recorder = None
+    injector: ProcessInjector | None = None
+    log_dir = out_dir / "logs"
     try:
         recorder = open_recorder(out_dir / "run.mcap", scenario, swarm)
-        sim = Simulator(bus, scenario, swarm, recorder, step_timeout=step_timeout, on_step=on_step)
-        sim.start()
-        procs = spawn_agents(
-            agent_groups(scenario.ids, max_processes), endpoint, swarm, out_dir / "logs"
+        added = (
+            tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )
+        sim = Simulator(
+            bus,
+            scenario,
+            swarm,
+            recorder,
+            step_timeout=step_timeout,
+            on_step=on_step,
+            extra_ids=added,
+        )
+        sim.start()
+        groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
+        procs = spawn_agents(groups, endpoint, swarm, log_dir)
         if on_started:
             on_started([p.pid for p in procs])
+        if faults is not None:
+
+            def spawn_one(rid: int) -> int:
+                proc = spawn_agents([[rid]], endpoint, swarm, log_dir)[0]
+                procs.append(proc)
+                return proc.pid
+
+            injector = ProcessInjector(
+                faults.process_events(),
+                {g[0]: p.pid for g, p in zip(groups, procs, strict=True)},
+                spawn_one,
+            )
+            sim.before_step = partial(_inject, injector, faults.seed)
+            sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
         sim.wait_for_robots()
         return sim.run()
     finally:
+        if injector is not None:
+            injector.resume_all()
         stop_processes(procs)
         if recorder is not None:
             recorder.close()
         bus.close()
+
+
+def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> None:
+    """The simulator's before-step hook: fire what is due, record it."""
+    for event in injector.due(t):
+        if event.kind == "add":
+            rid = int(event.params["id"])
+            pos = event.params.get("position")
+            if pos is None:
+                rng = np.random.default_rng([seed, rid])
+                pos = random_free_position(sim.scenario.region, list(sim.world.values()), rng)
+            sim.expect_robot(rid, np.asarray(pos, dtype=float))
+        sim.record_event(t, injector.fire(event))

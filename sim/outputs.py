@@ -151,7 +151,7 @@ def write_report(
         out_dir,
         region=result.scenario.region.vertices,
         density=result.scenario.density,
-        ids=result.ids,
+        ids=result.all_ids,
         trajectory=result.trajectory,
         cells_start=first.cells,
         cells_end=last.cells,

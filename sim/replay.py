@@ -147,12 +147,10 @@ def _opt_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def _step(k: int, parts: dict[str, dict[str, Any]], ids: list[int]) -> StepRecord:
-    """A StepRecord from one update's decoded world messages, rows in ``ids`` order.
-
-    Robots of ``ids`` absent from this update get NaN positions, centroids and plans,
-    an empty cell and no neighbours (the figures draw NaN as unknown).
-    """
+def _step(k: int, parts: dict[str, dict[str, Any]]) -> StepRecord:
+    """A StepRecord from one update's decoded world messages, one row per robot that
+    was in the world at that update (in the recorded order), as the run itself had."""
+    ids = [int(i) for i in parts["positions"]["ids"]]
     n = len(ids)
     metrics = parts["metrics"]
 
@@ -190,6 +188,8 @@ def _step(k: int, parts: dict[str, dict[str, Any]], ids: list[int]) -> StepRecor
         plans=plans,
         fallbacks=int(metrics.get("fallbacks", 0)),
         wall=float(metrics.get("wall", 0.0)),
+        missed=[int(i) for i in metrics.get("missed") or ()],
+        ids=ids,
     )
 
 
@@ -269,21 +269,25 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
             if int(rid) not in seen:
                 seen.add(int(rid))
                 ids.append(int(rid))
-    steps = [_step(k, parts, ids) for k, parts in kept]
+    steps = [_step(k, parts) for k, parts in kept]
 
     region = scenario.region
     left = sum(int(np.sum(region.distance_outside(s.positions) > 1e-9)) for s in steps[1:])
     tol = scenario.residual_tol * region.diameter
     controller = run_meta.get("controller") or scenario.params.kind
+    events, removed, added = _world_events(messages, swarm)
     result = RunResult(
         scenario=scenario,
         controller=controller,
-        ids=ids,
+        ids=[int(i) for i in steps[-1].ids] or ids,
         steps=steps,
         converged=steps[-1].residual < tol,
         wall_time=float(sum(s.wall for s in steps)),
         left_region=left,
         fallbacks=sum(s.fallbacks for s in steps),
+        removed=removed,
+        added=added,
+        events=events,
     )
 
     dropped: Counter[str] = Counter()
@@ -422,3 +426,25 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
     finally:
         bus.close()
     return len(samples)
+
+
+def _world_events(
+    messages: list[RecordedMessage], swarm: str
+) -> tuple[list[tuple[float, str]], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Fault markers, removals and arrivals from the ``world/events`` channel."""
+    events: list[tuple[float, str]] = []
+    removed: list[dict[str, Any]] = []
+    added: list[dict[str, Any]] = []
+    topic = f"drhcc/{swarm}/world/events"
+    for m in messages:
+        if m.topic != topic:
+            continue
+        ev = m.decode()
+        if ev.get("marker", True):
+            events.append((float(ev["t"]), str(ev["text"])))
+        entry = {"id": ev.get("id"), "t": ev.get("t"), "cause": ev.get("cause")}
+        if ev.get("kind") == "removed":
+            removed.append(entry)
+        elif ev.get("kind") == "added":
+            added.append(entry)
+    return events, removed, added

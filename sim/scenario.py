@@ -90,7 +90,17 @@ _TABLES: dict[str, tuple[str, ...]] = {
     "timing": ("dt", "horizon", "update_every", "duration"),
     "stop": ("residual_tol",),
 }
-_TOP_KEYS = ("name", "description", "region", "density", "robots", "controller", "timing", "stop")
+_TOP_KEYS = (
+    "name",
+    "description",
+    "region",
+    "density",
+    "robots",
+    "controller",
+    "timing",
+    "stop",
+    "faults",
+)
 _REQUIRED = ("region", "density", "robots")
 _POSITIVE_CONTROLLER = ("xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain")
 _MAY_BE_INF = ("kappa", "eps")

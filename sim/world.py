@@ -219,7 +219,9 @@ class Simulator:
                 cause = "departed" if rid in self.departed else "lost"
                 self.absent[rid] = self.world.pop(rid)
                 self.removed.append({"id": rid, "t": t, "cause": cause})
-                self._event(t, f"robot {rid} removed ({cause})")
+                self._event(
+                    t, f"robot {rid} removed ({cause})", kind="removed", id=rid, cause=cause
+                )
         for rid in sorted(self.alive):
             if rid in self.world:
                 continue
@@ -232,9 +234,13 @@ class Simulator:
             else:
                 continue
             self.added.append({"id": rid, "t": t, "cause": cause})
-            self._event(t, f"robot {rid} joined ({cause})")
+            self._event(t, f"robot {rid} joined ({cause})", kind="added", id=rid, cause=cause)
 
-    def _event(self, t: float, text: str, marker: bool = True) -> None:
+    def record_event(self, t: float, text: str) -> None:
+        """A fault or other world event at sim time t [s], in the recording and plots."""
+        self._event(t, text, kind="fault")
+
+    def _event(self, t: float, text: str, marker: bool = True, **fields: Any) -> None:
         """A world event in the recording (foxglove.Log and world/events); markers (faults,
         departures, arrivals) also go on the time plots."""
         if marker:
@@ -315,7 +321,12 @@ class Simulator:
                 if previous_neighbours.get(cell.owner) != cell.neighbours:
                     if cell.owner in previous_neighbours:
                         self._event(
-                            t, f"robot {cell.owner} neighbours {list(cell.neighbours)}", False
+                            t,
+                            f"robot {cell.owner} neighbours {list(cell.neighbours)}",
+                            False,
+                            kind="neighbours",
+                            id=cell.owner,
+                            neighbours=list(cell.neighbours),
                         )
                     previous_neighbours[cell.owner] = cell.neighbours
             if (residual < tol and self.settled(t)) or k == max_updates:
@@ -379,6 +390,8 @@ class Simulator:
 
     def settled(self, t: float) -> bool:
         """No scheduled fault is still to come (a run does not stop before its faults)."""
+        if self.pending:
+            return False
         return self.last_fault_time is None or t > self.last_fault_time
 
     def dropped_counts(self) -> dict[str, int]:
