@@ -46,6 +46,7 @@ PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps o
 #: is used with its last one (position, centroid, plan shifted by its age) while that is
 #: at most this many steps old, and dropped from the step after that
 STALE_LIMIT = 3
+SIM_GRACE = 3.0  # [s] the simulator's token may be missing this long (a reconnect)
 
 
 class Stop(Exception):
@@ -64,7 +65,7 @@ class World:
     raw: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)  # undecoded
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
-    sim_gone: bool = False
+    sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
     alive: set[int] = field(default_factory=set)  # robots whose token is alive
     latest_pos: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, p)
     latest_cen: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, c)
@@ -207,7 +208,9 @@ class AgentProcess:
         if ev.kind in ("alive", "gone"):
             parts = ev.key.split("/")
             if len(parts) >= 5 and parts[3] == "sim":
-                self.world.sim_gone = self.world.sim_gone or ev.kind == "gone"
+                # a cut link makes every remote token vanish and come back on reconnect:
+                # only a simulator gone for SIM_GRACE ends the agent
+                self.world.sim_gone_since = time.monotonic() if ev.kind == "gone" else None
             elif len(parts) >= 5 and parts[3].isdigit():
                 (self.world.alive.add if ev.kind == "alive" else self.world.alive.discard)(
                     int(parts[3])
@@ -399,9 +402,13 @@ class AgentProcess:
             timings=timings,
         )
 
+    def _sim_lost(self) -> bool:
+        since = self.world.sim_gone_since
+        return since is not None and time.monotonic() - since > SIM_GRACE
+
     def run(self) -> None:
         """Drain events and advance robots until the simulator says stop or vanishes."""
-        while not (self.world.stop or self.world.sim_gone):
+        while not (self.world.stop or self._sim_lost()):
             now = time.monotonic()
             progressed = any([self.advance(r, now) for r in self.robots.values()])
             if progressed:

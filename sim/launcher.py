@@ -187,4 +187,7 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
                 rng = np.random.default_rng([seed, rid])
                 pos = random_free_position(sim.scenario.region, list(sim.world.values()), rng)
             sim.expect_robot(rid, np.asarray(pos, dtype=float))
+        if event.kind == "resume":
+            for rid in event.robots:
+                sim.expect_return(rid)
         sim.record_event(t, injector.fire(event))

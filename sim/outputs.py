@@ -8,6 +8,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sim.figures import write_figures
 from sim.foxglove import write_foxglove
 from sim.local import RunResult, StepRecord
@@ -147,15 +149,18 @@ def write_report(
     paths = {"summary": out_dir / "summary.json"}
     paths["summary"].write_text(json.dumps(summary, indent=1))
     first, last = result.steps[0], result.steps[-1]
+    all_ids = result.all_ids
     figs = write_figures(
         out_dir,
         region=result.scenario.region.vertices,
         density=result.scenario.density,
-        ids=result.all_ids,
+        ids=all_ids,
         trajectory=result.trajectory,
-        cells_start=first.cells,
-        cells_end=last.cells,
-        centroids_end=last.centroids,
+        cells_start=_by_id(result, first, first.cells, all_ids, np.zeros((0, 2))),
+        cells_end=_by_id(result, last, last.cells, all_ids, np.zeros((0, 2))),
+        centroids_end=np.array(
+            _by_id(result, last, list(last.centroids), all_ids, np.full(2, np.nan))
+        ).reshape(-1, 2),
         t=summary["t"],
         residual=summary["residual"],
         J=summary["J"],
@@ -166,6 +171,14 @@ def write_report(
     for f in figs:
         paths[f.stem] = f
     return paths
+
+
+def _by_id(
+    result: RunResult, step: StepRecord, rows: list[Any], ids: list[int], missing: Any
+) -> list[Any]:
+    """One step's per-robot rows re-ordered to ``ids``; ``missing`` for absent robots."""
+    mine = dict(zip(result.step_ids(step), rows, strict=True))
+    return [mine.get(rid, missing) for rid in ids]
 
 
 def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:

@@ -83,6 +83,7 @@ class Simulator:
     absent: dict[int, FloatArray] = field(default_factory=dict)  # removed, may return
     pending: dict[int, FloatArray] = field(default_factory=dict)  # expected to join
     departed: set[int] = field(default_factory=set)  # said goodbye before leaving
+    returning: set[int] = field(default_factory=set)  # resumed, not back yet
     removed: list[dict[str, Any]] = field(default_factory=list)
     added: list[dict[str, Any]] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
@@ -230,11 +231,17 @@ class Simulator:
                 cause = "added"
             elif rid in self.absent and rid not in self.departed:
                 self.world[rid] = self.absent.pop(rid)
+                self.returning.discard(rid)
                 cause = "returned"
             else:
                 continue
             self.added.append({"id": rid, "t": t, "cause": cause})
             self._event(t, f"robot {rid} joined ({cause})", kind="added", id=rid, cause=cause)
+
+    def expect_return(self, rid: int) -> None:
+        """A resumed robot: the run does not stop before it is back in the world."""
+        if rid not in self.world:
+            self.returning.add(rid)
 
     def record_event(self, t: float, text: str) -> None:
         """A fault or other world event at sim time t [s], in the recording and plots."""
@@ -390,7 +397,7 @@ class Simulator:
 
     def settled(self, t: float) -> bool:
         """No scheduled fault is still to come (a run does not stop before its faults)."""
-        if self.pending:
+        if self.pending or self.returning:
             return False
         return self.last_fault_time is None or t > self.last_fault_time
 
