@@ -265,7 +265,7 @@ class Simulator:
         )
         self.recorder.write(
             f"{self.prefix}/world/events",
-            {"v": SCHEMA_VERSION, "t": t, "text": text},
+            {"v": SCHEMA_VERSION, "t": t, "text": text, "marker": marker, **fields},
             log_time_ns=time.time_ns(),
             publish_time_ns=t_ns,
         )

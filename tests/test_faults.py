@@ -1,0 +1,96 @@
+"""Process faults on a real swarm: kill, pause and resume, add (issue 4)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from faults.plan import load_plan
+from sim.launcher import run_zenoh
+from sim.local import RunResult
+from sim.replay import load_recording
+from sim.scenario import Scenario, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(plan: str, out: Path, duration: float = 4.0) -> RunResult:
+    sc = load_scenario("paper-uniform-20", duration=duration)
+    return run_zenoh(sc, out, faults=load_plan(plan))
+
+
+def _check_adapted(res: RunResult, sc: Scenario) -> None:
+    """Converged to tolerance with the robots alive at the end; nobody ever left S;
+    a removed robot is in no later step, nor in any later neighbour set."""
+    assert res.converged
+    assert res.steps[-1].residual < sc.residual_tol * sc.region.diameter
+    assert res.left_region == 0
+    for gone in res.removed:
+        back = [a["t"] for a in res.added if a["id"] == gone["id"] and a["t"] > gone["t"]]
+        until = back[0] if back else np.inf
+        for step in res.steps:
+            if gone["t"] <= step.t < until:
+                assert gone["id"] not in res.step_ids(step)
+                assert all(gone["id"] not in nb for nb in step.neighbours)
+
+
+@pytest.mark.parametrize("plan", ["kill-5", "kill-5-at-once"])
+def test_killed_robots_are_removed_and_the_survivors_converge(plan: str, tmp_path: Path) -> None:
+    """SIGKILL 5 of 20: they leave every neighbour set, the 15 reach the tolerance, and the
+    recording shows the removals."""
+    res = _run(plan, tmp_path)
+    killed = {3, 7, 11, 15, 19}
+    assert {r["id"] for r in res.removed} == killed
+    assert all(r["cause"] == "lost" for r in res.removed)
+    assert sorted(res.ids) == sorted(set(range(20)) - killed)
+    _check_adapted(res, load_scenario("paper-uniform-20"))
+    replayed, _ = load_recording(tmp_path / "run.mcap")
+    assert {r["id"] for r in replayed.removed} == killed
+    assert any("fault kill" in text for _, text in replayed.events)
+
+
+def test_paused_robot_is_dropped_and_taken_back(tmp_path: Path) -> None:
+    """SIGSTOP longer than the lease: robot 4 is removed, returns after SIGCONT, and the
+    20 converge again."""
+    res = _run("pause-1", tmp_path)
+    assert [(r["id"], r["cause"]) for r in res.removed] == [(4, "lost")]
+    assert [(a["id"], a["cause"]) for a in res.added] == [(4, "returned")]
+    assert res.removed[0]["t"] < res.added[0]["t"]
+    assert len(res.ids) == 20
+    _check_adapted(res, load_scenario("paper-uniform-20"))
+
+
+def test_added_robots_are_taken_in(tmp_path: Path) -> None:
+    """Three new agent processes join mid-run: 23 robots converge."""
+    res = _run("add-3", tmp_path)
+    assert sorted(a["id"] for a in res.added) == [20, 21, 22]
+    assert len(res.ids) == 23
+    _check_adapted(res, load_scenario("paper-uniform-20"))
+    last = res.steps[-1]
+    assert all(len(nb) > 0 for nb in last.neighbours)
+
+
+def _drhcc(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sim.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, check=False)
+
+
+def test_plan_naming_an_unknown_robot_is_refused(tmp_path: Path) -> None:
+    """A kill of robot 42 in a 20-robot scenario: exit 2 before anything starts."""
+    plan = tmp_path / "bad.toml"
+    plan.write_text('name = "bad"\n[[events]]\nt = 0.5\nkind = "kill"\nrobots = [42]\n')
+    out = _drhcc("run", "paper-uniform-20", "--faults", str(plan), "--out", str(tmp_path / "o"))
+    assert out.returncode == 2 and "42" in out.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_plan_past_the_end_of_the_run_is_refused(tmp_path: Path) -> None:
+    """An event after the scenario's duration: exit 2 and the event named."""
+    plan = tmp_path / "late.toml"
+    plan.write_text('name = "late"\n[[events]]\nt = 50.0\nkind = "kill"\nrobots = [1]\n')
+    out = _drhcc("run", "paper-uniform-20", "--faults", str(plan))
+    assert out.returncode == 2 and "events[0]" in out.stderr
