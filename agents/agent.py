@@ -20,13 +20,14 @@ and closes its session in ``finally`` on SIGINT / SIGTERM.
 from __future__ import annotations
 
 import argparse
+import heapq
 import math
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,7 +47,23 @@ PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps o
 #: is used with its last one (position, centroid, plan shifted by its age) while that is
 #: at most this many steps old, and dropped from the step after that
 STALE_LIMIT = 3
+#: an agent waits twice per step (positions, then centroids); each wait gets a third of
+#: the simulator's step deadline, so a robot that waited out both still meets it
+AGENT_WAITS = 3
 SIM_GRACE = 3.0  # [s] the simulator's token may be missing this long (a reconnect)
+
+
+class LinkHook(Protocol):
+    """Link and compute faults acting in this process (built by ``faults.link``)."""
+
+    decisions: dict[str, int]
+
+    def filter(self, ev: Event, swarm: str) -> list[tuple[float, Event]]: ...
+
+    def extra_compute(self, rid: int, k: int) -> float: ...
+
+
+LinkFactory = Callable[[dict[str, Any], Sequence[int], float], LinkHook]
 
 
 class Stop(Exception):
@@ -194,8 +211,18 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
 class AgentProcess:
     """Hosts robots ``ids`` of swarm ``swarm`` on one Zenoh session."""
 
-    def __init__(self, bus: Bus, swarm: str, ids: Sequence[int], setup: SwarmSetup) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        swarm: str,
+        ids: Sequence[int],
+        setup: SwarmSetup,
+        link: LinkHook | None = None,
+    ) -> None:
         self.bus = bus
+        self.link = link
+        self._held: list[tuple[float, int, Event]] = []  # delayed samples (due, seq, ev)
+        self._seq = 0
         self.swarm = swarm
         self.setup = setup
         self.world = World()
@@ -293,7 +320,7 @@ class AgentProcess:
             self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist(), **plan)
             robot.phase, robot.deadline, robot.t_phase = (
                 "positions",
-                now + self.setup.step_timeout,
+                now + self.setup.step_timeout / AGENT_WAITS,
                 now,
             )
             moved = True
@@ -331,7 +358,7 @@ class AgentProcess:
             )
             robot.phase, robot.deadline, robot.t_phase = (
                 "centroids",
-                now + self.setup.step_timeout,
+                now + self.setup.step_timeout / AGENT_WAITS,
                 now,
             )
             moved = True
@@ -383,6 +410,8 @@ class AgentProcess:
                 nbrs.append(RobotView(j, p, c, self._neighbour_plan(j, robot.k)))
         t0 = time.perf_counter()
         res = robot.controller.step(own, nbrs)
+        if self.link is not None and (extra := self.link.extra_compute(robot.id, robot.k)) > 0:
+            time.sleep(extra)  # the injected "slow" fault: this step takes longer
         compute = time.perf_counter() - t0
         robot.own_plan, robot.k_plan = res.plan, robot.k
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
@@ -398,6 +427,7 @@ class AgentProcess:
             status=res.status[:64],
             dropped=w.dropped.total(),
             stale=robot.stale,
+            **({"faults": dict(self.link.decisions)} if self.link is not None else {}),
             compute=compute,
             timings=timings,
         )
@@ -406,21 +436,40 @@ class AgentProcess:
         since = self.world.sim_gone_since
         return since is not None and time.monotonic() - since > SIM_GRACE
 
+    def _receive(self, ev: Event) -> None:
+        """One incoming sample, through the link faults if any (a held one comes later)."""
+        if self.link is None:
+            self.handle(ev)
+            return
+        now = time.monotonic()
+        for delay, out in self.link.filter(ev, self.swarm):
+            if delay <= 0:
+                self.handle(out)
+            else:
+                self._seq += 1
+                heapq.heappush(self._held, (now + delay, self._seq, out))
+
+    def _release_held(self, now: float) -> None:
+        while self._held and self._held[0][0] <= now:
+            self.handle(heapq.heappop(self._held)[2])
+
     def run(self) -> None:
         """Drain events and advance robots until the simulator says stop or vanishes."""
         while not (self.world.stop or self._sim_lost()):
             now = time.monotonic()
+            self._release_held(now)
             progressed = any([self.advance(r, now) for r in self.robots.values()])
             if progressed:
                 continue
             deadlines = [r.deadline for r in self.robots.values() if r.phase != "pose"]
+            deadlines += [self._held[0][0]] if self._held else []
             wait = max(min(deadlines) - now, 0.0) if deadlines else 0.5
             ev = self.bus.next_event(min(wait, 0.5) if wait > 0 else 0)
             if ev is not None:
-                self.handle(ev)
+                self._receive(ev)
                 # drain whatever else already arrived before stepping again
                 while (ev := self.bus.next_event(0)) is not None:
-                    self.handle(ev)
+                    self._receive(ev)
             ks = [r.k for r in self.robots.values()]
             if ks:
                 self.world.forget_before(min(ks) - 1)
@@ -430,8 +479,12 @@ def _raise_stop(signum: int, _frame: object) -> None:
     raise Stop(signal.Signals(signum).name)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``."""
+def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = None) -> int:
+    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``.
+
+    ``link_factory`` builds the link faults from the plan the simulator serves
+    (``python -m faults.agent`` passes one; a plain agent has none).
+    """
     parser = argparse.ArgumentParser(prog="drhcc agent", description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--id", type=int, help="the robot's id")
@@ -475,7 +528,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             return 1
         try:
-            setup = setup_from_message(protocol.decode("scenario", raw))
+            message = protocol.decode("scenario", raw)
+            setup = setup_from_message(message)
         except protocol.ProtocolError as err:
             print(f"drhcc agent: the simulator's scenario is malformed ({err})", file=sys.stderr)
             return 1
@@ -486,7 +540,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        agent = AgentProcess(bus, args.swarm, ids, setup)
+        link = None
+        if "faults" in message:
+            if link_factory is None:
+                print(
+                    "drhcc agent: this swarm's plan has link faults; start agents with "
+                    "python -m faults.agent to feel them",
+                    file=sys.stderr,
+                )
+            else:
+                link = link_factory(message["faults"], ids, setup.params.h_c)
+        agent = AgentProcess(bus, args.swarm, ids, setup, link)
         for rid in ids:
             bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
         agent.run()

@@ -161,7 +161,8 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 }
 #: fields a sender may add that receivers ignore unless they know them
 OPTIONAL: dict[str, dict[str, Checker]] = {
-    "plan": {"timings": _timings, "stale": _int},
+    "plan": {"timings": _timings, "stale": _int, "faults": _counts},
+    "scenario": {"faults": _map},
     # a position also carries the robot's latest plan (made at step uk), so neighbours
     # need not subscribe to plans at all: one message fewer per robot and step
     "position": {"u": _points, "uk": _int},

@@ -29,6 +29,8 @@ if TYPE_CHECKING:
     from sim.scenario import Scenario
 
 EXIT_USAGE = 2
+DEFAULT_STEP_TIMEOUT = 2.0  # [s]
+LINK_FAULT_STEP_TIMEOUT = 0.3  # [s]
 
 
 def _cmd_scenarios(_: argparse.Namespace) -> int:
@@ -71,12 +73,6 @@ def _fault_plan(args: argparse.Namespace, scenario: Scenario) -> FaultPlan | Non
     )
     if args.transport == "local":
         raise FaultPlanError("--faults needs real processes: use --transport zenoh")
-    if plan.link_events():
-        kinds = sorted({e.kind for e in plan.link_events()})
-        raise FaultPlanError(
-            f"{plan.name}: link faults ({', '.join(kinds)}) are not available yet; "
-            "use a plan with process events (kill, terminate, pause, resume, add)"
-        )
     return plan
 
 
@@ -95,6 +91,12 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return EXIT_USAGE
+
+
+def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
+    if args.step_timeout is not None:
+        return float(args.step_timeout)
+    return LINK_FAULT_STEP_TIMEOUT if plan and plan.link_events() else DEFAULT_STEP_TIMEOUT
 
 
 def _announce_agents(pids: list[int]) -> None:
@@ -131,7 +133,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 out_dir,
                 port=args.port,
                 max_processes=args.max_processes,
-                step_timeout=args.step_timeout,
+                step_timeout=_step_timeout(args, plan),
                 on_step=lambda r: progress.update(r.t, r.residual),
                 on_started=_announce_agents,
                 faults=plan,
@@ -161,7 +163,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             scenario,
             args.swarm,
             rec,
-            step_timeout=args.step_timeout,
+            step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
             on_step=lambda r: progress.update(r.t, r.residual),
         )
         sim.start()
@@ -246,8 +248,9 @@ def _net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--step-timeout",
         type=float,
-        default=2.0,
-        help="lockstep deadline per wait [s]; a late robot holds still",
+        default=None,
+        help="lockstep deadline of a step [s]; a late robot holds still "
+        "(default 2, or 0.3 with link faults, where waiting out losses is the normal case)",
     )
 
 

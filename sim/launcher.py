@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from agents.net import Bus, make_config
+from faults.link import plan_to_table
 from faults.plan import FaultPlan
 from faults.process import ProcessInjector, random_free_position
 from sim.local import RunResult, StepRecord
@@ -62,7 +63,11 @@ def agent_groups(ids: Sequence[int], max_processes: int = MAX_PROCESSES) -> list
 
 
 def spawn_agents(
-    groups: Sequence[Sequence[int]], endpoint: str, swarm: str, log_dir: Path | None = None
+    groups: Sequence[Sequence[int]],
+    endpoint: str,
+    swarm: str,
+    log_dir: Path | None = None,
+    module: str = "agents.agent",
 ) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned, same process group as this one)."""
     procs = []
@@ -71,7 +76,7 @@ def spawn_agents(
         cmd = [
             sys.executable,
             "-m",
-            "agents.agent",
+            module,
             "--ids",
             ",".join(map(str, group)),
             "--connect",
@@ -138,6 +143,8 @@ def run_zenoh(
         added = (
             tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )
+        link = plan_to_table(faults) if faults and faults.link_events() else None
+        module = "faults.agent" if link else "agents.agent"
         sim = Simulator(
             bus,
             scenario,
@@ -146,16 +153,17 @@ def run_zenoh(
             step_timeout=step_timeout,
             on_step=on_step,
             extra_ids=added,
+            link_faults=link,
         )
         sim.start()
         groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
-        procs = spawn_agents(groups, endpoint, swarm, log_dir)
+        procs = spawn_agents(groups, endpoint, swarm, log_dir, module)
         if on_started:
             on_started([p.pid for p in procs])
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
-                proc = spawn_agents([[rid]], endpoint, swarm, log_dir)[0]
+                proc = spawn_agents([[rid]], endpoint, swarm, log_dir, module)[0]
                 procs.append(proc)
                 return proc.pid
 

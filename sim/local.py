@@ -65,6 +65,7 @@ class RunResult:
     removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
+    link: dict[str, int] = field(default_factory=dict)  # link-fault decisions by kind
 
     def step_ids(self, step: StepRecord) -> list[int]:
         """The robots of one step's rows (they change when robots leave or join)."""

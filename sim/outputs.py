@@ -75,6 +75,7 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "removed": list(result.removed),
         "added": list(result.added),
         "events": [{"t": t, "text": text} for t, text in result.events],
+        "link_faults": dict(result.link),
         "missed": result.missed,
         "stale_waits": result.stale,
         "dropped": dict(result.dropped),

@@ -43,7 +43,11 @@ class StartupError(RuntimeError):
 
 
 def scenario_message(
-    scenario: Scenario, swarm: str, step_timeout: float, extra_ids: tuple[int, ...] = ()
+    scenario: Scenario,
+    swarm: str,
+    step_timeout: float,
+    extra_ids: tuple[int, ...] = (),
+    faults: dict[str, Any] | None = None,
 ) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start."""
     params = {k: v for k, v in vars(scenario.params).items()}
@@ -58,6 +62,7 @@ def scenario_message(
         ids=list(scenario.ids) + [i for i in extra_ids if i not in scenario.ids],
         positions=np.asarray(scenario.positions).tolist(),
         step_timeout=step_timeout,
+        **({"faults": faults} if faults else {}),
     )
 
 
@@ -90,6 +95,8 @@ class Simulator:
     before_step: Callable[[Simulator, float], None] | None = None  # fault injection hook
     last_fault_time: float | None = None  # [s] no convergence stop before this
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
+    link_faults: dict[str, Any] | None = None  # the plan's table, for the agents' links
+    agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # decisions
 
     @property
     def prefix(self) -> str:
@@ -101,7 +108,9 @@ class Simulator:
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
         self.bus.serve(
             f"{self.prefix}/sim/scenario",
-            scenario_message(self.scenario, self.swarm, self.step_timeout, self.extra_ids),
+            scenario_message(
+                self.scenario, self.swarm, self.step_timeout, self.extra_ids, self.link_faults
+            ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
 
@@ -180,6 +189,8 @@ class Simulator:
                 return
             self.agent_dropped[rid] = msg["dropped"]
             self.agent_stale[rid] = msg.get("stale", 0)
+            if "faults" in msg:
+                self.agent_link[rid] = msg["faults"]
             if msg["k"] == self.k:
                 self.plans[rid] = msg
 
@@ -386,6 +397,7 @@ class Simulator:
             missed=sum(len(s.missed) for s in steps),
             dropped=self.dropped_counts(),
             stale=sum(self.agent_stale.values()),
+            link=self.link_decisions(),
             removed=list(self.removed),
             added=list(self.added),
             events=list(self.events),
@@ -400,6 +412,14 @@ class Simulator:
         if self.pending or self.returning:
             return False
         return self.last_fault_time is None or t > self.last_fault_time
+
+    def link_decisions(self) -> dict[str, int]:
+        """Link-fault decisions the agents reported (kind -> count, all robots)."""
+        total: dict[str, int] = {}
+        for counts in self.agent_link.values():
+            for kind, n in counts.items():
+                total[kind] = total.get(kind, 0) + n
+        return dict(sorted(total.items()))
 
     def dropped_counts(self) -> dict[str, int]:
         """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
