@@ -355,6 +355,7 @@ class AgentProcess:
                 neighbours=list(cell.neighbours),
                 mass=met.mass,
                 cost=met.cost,
+                exact=not missing and len(others) == len(robot.world) - 1,
             )
             robot.phase, robot.deadline, robot.t_phase = (
                 "centroids",

@@ -163,6 +163,8 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 OPTIONAL: dict[str, dict[str, Checker]] = {
     "plan": {"timings": _timings, "stale": _int, "faults": _counts},
     "scenario": {"faults": _map},
+    # the cell was cut from this step's position of every robot in the world
+    "centroid": {"exact": _bool},
     # a position also carries the robot's latest plan (made at step uk), so neighbours
     # need not subscribe to plans at all: one message fewer per robot and step
     "position": {"u": _points, "uk": _int},

@@ -430,12 +430,18 @@ class Simulator:
         return dropped
 
     def _centroids(self, cells: list[Cell]) -> tuple[FloatArray, list[float]]:
-        """C_i and J_i per robot: as the agents reported them for this step (the same
-        function on the same cell, so the same numbers), computed here where missing."""
+        """The true C_i and J_i per robot: as an agent reported them when it cut its cell
+        from exact data (the same function on the same cell, so the same numbers);
+        computed here where missing or made from partial data."""
         centroids, costs = [], []
         for cell in cells:
             msg = self.reported.get(cell.owner)
-            if msg is not None:
+            # an agent that missed someone's position (loss, partition) cut another cell
+            if (
+                msg is not None
+                and msg.get("exact") is True
+                and tuple(msg["neighbours"]) == cell.neighbours
+            ):
                 centroids.append(np.array(msg["c"], dtype=float))
                 costs.append(float(msg["cost"]))
             else:

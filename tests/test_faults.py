@@ -75,8 +75,14 @@ def test_added_robots_are_taken_in(tmp_path: Path) -> None:
 
 
 def _drhcc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "sim.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "sim.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
 
 
 def test_plan_naming_an_unknown_robot_is_refused(tmp_path: Path) -> None:

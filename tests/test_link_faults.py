@@ -1,0 +1,124 @@
+"""Link faults in the message path (issue 4): decisions, partitions, and real runs."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+
+from agents import protocol
+from agents.net import Event
+from faults.link import LinkFaults, key_matches
+from faults.plan import load_plan, plan_from_table
+from sim.launcher import run_zenoh
+from sim.scenario import load_scenario
+
+H_C = 0.01  # [s]
+
+
+def _stream(steps: int = 50, robots: int = 20) -> list[Event]:
+    """Position samples of every robot for every step, as they would arrive."""
+    return [
+        Event(
+            "put",
+            protocol.key("default", "agent", r, "position"),
+            protocol.encode("position", k, k * H_C, id=r, p=[0.5, 0.5]),
+            0,
+        )
+        for k in range(steps)
+        for r in range(robots)
+    ]
+
+
+def _delivered(link: LinkFaults, events: list[Event]) -> set[tuple[str, int]]:
+    out = set()
+    for ev in events:
+        for _, got in link.filter(ev, "default"):
+            out.add((got.key, int(protocol.unpack(got.payload)["k"])))
+    return out
+
+
+def test_key_patterns_match_like_zenoh() -> None:
+    """* is one chunk, ** any number of chunks."""
+    assert key_matches("agent/**", "agent/3/position")
+    assert key_matches("agent/*/plan", "agent/3/plan")
+    assert not key_matches("agent/*/plan", "agent/3/position")
+    assert not key_matches("robot/**", "agent/3/position")
+
+
+def test_same_plan_and_seed_give_the_same_decisions_in_any_arrival_order() -> None:
+    """Decisions depend on (seed, event, receiver, key, step), not on arrival order;
+    another seed gives other decisions; the drop rate is about the plan's 20 %."""
+    plan = load_plan("drop-20")
+    events = _stream()
+    shuffled = events[:]
+    random.Random(1).shuffle(shuffled)
+    a = _delivered(LinkFaults(plan, [5], H_C), events)
+    b = _delivered(LinkFaults(plan, [5], H_C), shuffled)
+    assert a == b
+    lost = 1 - len(a) / len(events)
+    assert 0.16 < lost < 0.24
+    other = plan_from_table({**_table(plan), "seed": plan.seed + 1}, "test")
+    assert _delivered(LinkFaults(other, [5], H_C), events) != a
+
+
+def _table(plan) -> dict:
+    from faults.link import plan_to_table
+
+    return plan_to_table(plan)
+
+
+def test_partition_cuts_the_halves_until_the_heal() -> None:
+    """A receiver in 0-9 hears nobody of 10-19 between the split and the heal."""
+    plan = load_plan("partition-halves")
+    link = LinkFaults(plan, [3], H_C)
+    split = min(e.t for e in plan.events if e.kind == "partition")
+    heal = min(e.t for e in plan.events if e.kind == "heal")
+    got = _delivered(link, _stream(steps=int(heal / H_C) + 20))
+    for key, k in {
+        (e.key, int(protocol.unpack(e.payload)["k"])) for e in _stream(steps=int(heal / H_C) + 20)
+    }:
+        sender = int(key.split("/")[3])
+        cut = split <= k * H_C < heal and sender >= 10
+        assert ((key, k) in got) == (not cut)
+
+
+def test_corrupted_payloads_no_longer_decode() -> None:
+    """corrupt-1: every sample from robot 2 is garbled; the hardened decode refuses it."""
+    link = LinkFaults(load_plan("corrupt-1"), [7], H_C)
+    for ev in _stream(steps=40, robots=4):
+        for _, got in link.filter(ev, "default"):
+            sender = int(ev.key.split("/")[3])
+            k = int(protocol.unpack(ev.payload)["k"])
+            if sender == 2 and k * H_C >= 0.2:
+                with pytest.raises(protocol.ProtocolError):
+                    protocol.decode("position", got.payload, 2)
+            else:
+                assert got.payload == ev.payload
+
+
+@pytest.mark.parametrize("plan", ["drop-20", "partition-halves"])
+def test_the_swarm_still_converges_under_link_faults(plan: str, tmp_path: Path) -> None:
+    """20 % loss, or a split and a heal: the swarm converges, nobody leaves S, nobody is
+    removed (the tokens stay alive), and the agents report their link-fault decisions."""
+    sc = load_scenario("paper-uniform-20", duration=4.0)
+    res = run_zenoh(sc, tmp_path, faults=load_plan(plan), step_timeout=0.3)
+    assert res.converged and res.left_region == 0
+    assert res.steps[-1].residual < sc.residual_tol * sc.region.diameter
+    kind = {"drop-20": "drop", "partition-halves": "partition"}[plan]
+    assert res.link.get(kind, 0) > 0
+    assert len(res.ids) == 20 and not res.removed
+
+
+def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None:
+    """corrupt-1: everything robot 2 sends is garbled on the way to the other agents;
+    they drop and count it and keep stepping (no missed deadline, no fallback, nobody
+    outside S). Robot 2 is invisible to its neighbours, so the true configuration is
+    not a CVT: convergence is not expected, only that nothing else breaks."""
+    sc = load_scenario("paper-uniform-20", duration=1.0)
+    res = run_zenoh(sc, tmp_path, faults=load_plan("corrupt-1"), step_timeout=0.3)
+    assert len(res.steps) == 101 and res.missed == 0 and res.fallbacks == 0
+    assert res.left_region == 0
+    assert res.link.get("corrupt", 0) > 0 and res.dropped.get("agents", 0) > 0
+    assert len(res.ids) == 20 and not res.removed
