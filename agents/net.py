@@ -37,7 +37,11 @@ class Event:
 
 
 def make_config(
-    mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (), lease_ms: int = LEASE_MS
+    mode: str,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    lease_ms: int = LEASE_MS,
+    connect_timeout_ms: int = -1,
 ) -> zenoh.Config:
     """A zenoh.Config: mode "client", "peer" or "router"; endpoints like tcp/127.0.0.1:7447."""
     if mode not in ("client", "peer", "router"):
@@ -58,8 +62,9 @@ def make_config(
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US)
     )
     if mode == "client":
-        # retry forever at start-up: the router may come up after the agent
-        cfg.insert_json5("connect/timeout_ms", "-1")
+        # agents retry forever at start-up (the router may come up after them);
+        # one-shot tools pass a bound and fail with a clear error instead
+        cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
     return cfg
 
 

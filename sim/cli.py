@@ -78,6 +78,7 @@ def _fault_plan(args: argparse.Namespace, scenario: Scenario) -> FaultPlan | Non
 
 def _cmd_faults(args: argparse.Namespace) -> int:
     from faults.plan import bundled_plans
+    from faults.process import SIGNALS
 
     if args.action == "plans":
         items = bundled_plans()
@@ -85,12 +86,33 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         for name, desc in items:
             print(f"{name:<{width}}  {desc}")
         return 0
-    print(
-        f"drhcc faults: {args.action!r} against a running swarm is not available yet; "
-        "give the plan to drhcc run --faults",
-        file=sys.stderr,
-    )
-    return EXIT_USAGE
+    if args.action not in SIGNALS:
+        print(
+            f"drhcc faults {args.action}: against a running swarm only kill, terminate, "
+            "pause and resume are available; put link faults and add in a plan "
+            "(drhcc run --faults PLAN)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    if not args.robots:
+        print(
+            f"drhcc faults {args.action}: name the robots, e.g. drhcc faults "
+            f"{args.action} 3 7 --swarm NAME",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    from faults.remote import signal_robots
+
+    try:
+        done = signal_robots(
+            args.action, args.robots, args.swarm, args.connect or ["tcp/127.0.0.1:7447"]
+        )
+    except LookupError as err:
+        print(f"drhcc faults {args.action}: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    for rid, pid in done:
+        print(f"{args.action}: robot {rid} (pid {pid})")
+    return 0
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
@@ -314,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
 
-    flt = sub.add_parser("faults", help="fault plans (and, later, injection into a swarm)")
+    flt = sub.add_parser("faults", help="fault plans; signals to robots of a running swarm")
     flt.add_argument(
         "action",
         choices=(
@@ -329,9 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
             "partition",
             "heal",
         ),
-        help="plans: list the bundled fault plans",
+        help="plans: list the bundled plans; kill|terminate|pause|resume ID...: "
+        "signal those robots' agent processes (on this host)",
     )
-    flt.add_argument("rest", nargs=argparse.REMAINDER)
+    flt.add_argument("robots", nargs="*", type=int, help="robot ids")
+    flt.add_argument("--swarm", default="default", help="swarm name")
+    flt.add_argument("--connect", action="append", help="router endpoint")
     flt.set_defaults(func=_cmd_faults)
 
     rep = sub.add_parser("replay", help="rebuild a run (summary, figures) from its recording")

@@ -100,3 +100,59 @@ def test_plan_past_the_end_of_the_run_is_refused(tmp_path: Path) -> None:
     plan.write_text('name = "late"\n[[events]]\nt = 50.0\nkind = "kill"\nrobots = [1]\n')
     out = _drhcc("run", "paper-uniform-20", "--faults", str(plan))
     assert out.returncode == 2 and "events[0]" in out.stderr
+
+
+def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
+    """`drhcc faults kill 3` finds robot 3's process by its token and kills it; the
+    running swarm removes it and goes on."""
+    import json
+    import os
+    import signal
+
+    from sim.launcher import free_port
+
+    port = free_port()
+    # the whole 2 s with no early stop, so the kill surely lands mid-run
+    scenario = tmp_path / "long.toml"
+    scenario.write_text(
+        '[region]\nbox = [0, 0, 1, 1]\n[density]\nkind = "uniform"\n'
+        "[robots]\ncount = 20\nseed = 1\n[timing]\nduration = 2.0\n"
+        "[stop]\nresidual_tol = 1e-12\n"
+    )
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim.cli",
+            "run",
+            str(scenario),
+            "--port",
+            str(port),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert run.stderr is not None
+        assert "agent processes" in run.stderr.readline()
+        assert "residual" in run.stderr.readline()  # stepping
+        out = _drhcc("faults", "kill", "3", "--connect", f"tcp/127.0.0.1:{port}")
+        assert out.returncode == 0, out.stderr
+        assert "robot 3" in out.stdout
+        missing = _drhcc("faults", "kill", "99", "--connect", f"tcp/127.0.0.1:{port}")
+        assert missing.returncode == 2 and "99" in missing.stderr
+        stdout, stderr = run.communicate(timeout=180)
+        assert run.returncode == 0, stderr[-2000:]
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait(timeout=30)
+    assert (tmp_path / "out" / "summary.json").exists(), stdout[-2000:] + stderr[-2000:]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [r["id"] for r in summary["removed"]] == [3]
+    assert 3 not in summary["ids"]
