@@ -364,3 +364,92 @@ def bench_net(
         + "\n\nPhase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
+
+
+def _fault_run(
+    plan_table: dict[str, Any] | None, plan_name: str | None, duration: float, step_timeout: float
+) -> RunResult:
+    import tempfile
+
+    from faults.plan import load_plan, plan_from_table
+    from sim.launcher import run_zenoh
+
+    sc = load_scenario("paper-uniform-20", duration=duration)
+    plan = None
+    if plan_name:
+        plan = load_plan(plan_name)
+    elif plan_table:
+        plan = plan_from_table(plan_table, "bench")
+    return run_zenoh(
+        sc, Path(tempfile.mkdtemp(prefix="bench-faults-")), faults=plan, step_timeout=step_timeout
+    )
+
+
+def _recovery_row(label: str, res: RunResult, base: RunResult) -> list[Any]:
+    sc = res.scenario
+    tol = sc.residual_tol * sc.region.diameter
+    faults = [t for t, text in res.events if text.startswith("fault")]
+    t_fault = min(faults) if faults else 0.0
+    t_last = max(faults) if faults else 0.0
+    walls = {s.k: s.wall for s in res.steps}
+    # time to notice: fault step to the removal step, in wall time of the steps between
+    notice = [r["t"] for r in res.removed]
+    notice_ms = []
+    for t_rm in notice:
+        k0, k1 = round(t_fault / sc.params.h_c), round(t_rm / sc.params.h_c)
+        notice_ms.append(sum(walls.get(k, 0.0) for k in range(k0, k1)) * 1e3)
+    after = [s for s in res.steps if s.t >= t_last]
+    back = next((s for s in after if s.residual < tol), None)
+    rec_sim = (back.t - t_fault) if back else float("nan")
+    rec_wall = sum(s.wall for s in res.steps if t_fault <= s.t < back.t) if back else float("nan")
+    before = [s.J for s in res.steps if s.t < t_fault]
+    worst = max((s.J for s in res.steps if s.t >= t_fault), default=float("nan"))
+    return [
+        label,
+        f"{np.median(notice_ms):.0f} / {max(notice_ms):.0f}" if notice_ms else "-",
+        rec_sim,
+        rec_wall,
+        len(res.steps) - len(base.steps),
+        before[-1] if before else float("nan"),
+        worst,
+        res.steps[-1].J,
+        res.converged,
+    ]
+
+
+def bench_faults(quick: bool = False) -> str:
+    """Per fault kind: notice time, recovery time, extra steps, J before/worst/end; and
+    recovery against the fraction of robots killed at once."""
+    duration = 4.0
+    base = _fault_run(None, None, duration, 2.0)
+    rows = []
+    plans = ["kill-5", "kill-5-at-once", "pause-1", "add-3"]
+    if not quick:
+        plans += ["drop-20", "partition-halves"]
+    for name in plans:
+        link = name in ("drop-20", "partition-halves")
+        res = _fault_run(None, name, duration, 0.3 if link else 2.0)
+        rows.append(_recovery_row(name, res, base))
+    headers = [
+        "plan",
+        "notice med / worst [ms]",
+        "recovery sim [s]",
+        "recovery wall [s]",
+        "extra steps",
+        "J before",
+        "J worst",
+        "J end",
+        "converged",
+    ]
+    out = table(headers, rows)
+    frac_rows = []
+    for frac in (0.1, 0.25, 0.5):
+        victims = list(range(0, 20, round(1 / frac)))[: round(20 * frac)]
+        tab = {
+            "name": f"kill-{int(frac * 100)}pct",
+            "seed": 1,
+            "events": [{"t": 0.5, "kind": "kill", "robots": victims}],
+        }
+        res = _fault_run(tab, None, duration, 2.0)
+        frac_rows.append(_recovery_row(f"{int(frac * 100)} % ({len(victims)} robots)", res, base))
+    return out + "\n\nKilled at once at t = 0.5 s:\n\n" + table(["killed"] + headers[1:], frac_rows)

@@ -260,6 +260,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     if args.suite == "core":
         bench_core(quick=args.quick)
+    elif args.suite == "faults":
+        from sim.bench import bench_faults
+
+        print("## Faults on paper-uniform-20 over Zenoh (20 agent processes)\n")
+        print(bench_faults(quick=args.quick), flush=True)
     else:
         print("## Networked lockstep over Zenoh (loopback, this machine)\n")
         print(bench_net(updates=40 if args.quick else 150), flush=True)
@@ -376,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
-        choices=("core", "net"),
+        choices=("core", "net", "faults"),
         help="core: step split, swarm step, convergence; net: the Zenoh swarm",
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
