@@ -385,6 +385,12 @@ def _fault_run(
     )
 
 
+def _names_robot(text: str, rid: int) -> bool:
+    """Whether a 'fault kill: robots 3, 7' record names robot rid."""
+    _, _, robots = text.partition("robots ")
+    return str(rid) in [part.split()[0] for part in robots.split(", ") if part]
+
+
 def _recovery_row(label: str, res: RunResult, base: RunResult) -> list[Any]:
     sc = res.scenario
     tol = sc.residual_tol * sc.region.diameter
@@ -392,12 +398,15 @@ def _recovery_row(label: str, res: RunResult, base: RunResult) -> list[Any]:
     t_fault = min(faults) if faults else 0.0
     t_last = max(faults) if faults else 0.0
     walls = {s.k: s.wall for s in res.steps}
-    # time to notice: fault step to the removal step, in wall time of the steps between
-    notice = [r["t"] for r in res.removed]
+    # time to notice: from the fault that hit a robot to its removal, in wall time of the
+    # steps between (an upper bound: removal happens at the next step boundary)
+    fired = [(t, text) for t, text in res.events if text.startswith("fault")]
     notice_ms = []
-    for t_rm in notice:
-        k0, k1 = round(t_fault / sc.params.h_c), round(t_rm / sc.params.h_c)
-        notice_ms.append(sum(walls.get(k, 0.0) for k in range(k0, k1)) * 1e3)
+    for r in res.removed:
+        hits = [t for t, text in fired if t <= r["t"] and _names_robot(text, r["id"])]
+        if hits:
+            k0, k1 = round(max(hits) / sc.params.h_c), round(r["t"] / sc.params.h_c)
+            notice_ms.append(sum(walls.get(k, 0.0) for k in range(k0, k1)) * 1e3)
     after = [s for s in res.steps if s.t >= t_last]
     back = next((s for s in after if s.residual < tol), None)
     rec_sim = (back.t - t_fault) if back else float("nan")
