@@ -462,3 +462,39 @@ def bench_faults(quick: bool = False) -> str:
         res = _fault_run(tab, None, duration, 2.0)
         frac_rows.append(_recovery_row(f"{int(frac * 100)} % ({len(victims)} robots)", res, base))
     return out + "\n\nKilled at once at t = 0.5 s:\n\n" + table(["killed"] + headers[1:], frac_rows)
+
+
+def bench_soak(minutes: float = 10.0) -> str:
+    """A fault-free 20-robot swarm over Zenoh for ``minutes`` of wall time: any removal
+    is a false one (the lease or the staleness rule fired on a healthy robot)."""
+    import tempfile
+
+    from sim.launcher import run_zenoh
+
+    sc = load_scenario("paper-uniform-20")
+    sc = Scenario(**{**vars(sc), "duration": 1e6 * sc.params.h_c, "residual_tol": 1e-12})
+    out = Path(tempfile.mkdtemp(prefix="bench-soak-"))
+    res = run_zenoh(sc, out, wall_limit=minutes * 60.0)
+    walls = np.array([s.wall for s in res.steps[1:-1]])
+    return table(
+        [
+            "wall [min]",
+            "steps",
+            "steps/s (median)",
+            "false removals",
+            "missed",
+            "stale waits",
+            "dropped",
+        ],
+        [
+            [
+                round(res.wall_time / 60.0, 2),
+                len(res.steps) - 1,
+                1.0 / float(np.median(walls)),
+                len(res.removed),
+                res.missed,
+                res.stale,
+                sum(res.dropped.values()),
+            ]
+        ],
+    )

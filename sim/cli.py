@@ -260,6 +260,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     if args.suite == "core":
         bench_core(quick=args.quick)
+    elif args.suite == "soak":
+        from sim.bench import bench_soak
+
+        print("## Fault-free soak, paper-uniform-20 over Zenoh (20 agent processes)\n")
+        print(bench_soak(args.minutes), flush=True)
     elif args.suite == "faults":
         from sim.bench import bench_faults
 
@@ -381,10 +386,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
-        choices=("core", "net", "faults"),
+        choices=("core", "net", "faults", "soak"),
         help="core: step split, swarm step, convergence; net: the Zenoh swarm",
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -126,6 +126,7 @@ def run_zenoh(
     on_step: Callable[[StepRecord], None] | None = None,
     on_started: Callable[[list[int]], None] | None = None,
     faults: FaultPlan | None = None,
+    wall_limit: float | None = None,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
 
@@ -155,6 +156,7 @@ def run_zenoh(
             extra_ids=added,
             link_faults=link,
         )
+        sim.wall_limit = wall_limit
         sim.start()
         groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
         procs = spawn_agents(groups, endpoint, swarm, log_dir, module)

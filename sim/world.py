@@ -94,6 +94,7 @@ class Simulator:
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
     before_step: Callable[[Simulator, float], None] | None = None  # fault injection hook
     last_fault_time: float | None = None  # [s] no convergence stop before this
+    wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
     link_faults: dict[str, Any] | None = None  # the plan's table, for the agents' links
     agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # decisions
@@ -347,7 +348,10 @@ class Simulator:
                             neighbours=list(cell.neighbours),
                         )
                     previous_neighbours[cell.owner] = cell.neighbours
-            if (residual < tol and self.settled(t)) or k == max_updates:
+            out_of_wall = self.wall_limit is not None and (
+                time.perf_counter() - start > self.wall_limit
+            )
+            if (residual < tol and self.settled(t)) or k == max_updates or out_of_wall:
                 converged = residual < tol
                 rec.wall = time.perf_counter() - t0
                 self._finish_step(rec, ids, [])
