@@ -96,6 +96,10 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from agents.values import is_int as _is_int
+from agents.values import is_number as _is_number
+from agents.values import type_name as _type
+
 EVENT_KINDS = (
     "kill",
     "terminate",
@@ -617,25 +621,6 @@ def _key_pattern(value: Any, key: str) -> str:
 
 
 # --- typed getters ----------------------------------------------------------------------
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _type(v: Any) -> str:
-    return {
-        bool: "a boolean",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        list: "a list",
-        dict: "a table",
-    }.get(type(v), type(v).__name__)
 
 
 def _number(v: Any, key: str) -> float:

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from agents.params import CONTROLLERS
+from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
@@ -349,18 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     flt = sub.add_parser("faults", help="fault plans; signals to robots of a running swarm")
     flt.add_argument(
         "action",
-        choices=(
-            "plans",
-            "kill",
-            "terminate",
-            "pause",
-            "resume",
-            "add",
-            "drop",
-            "delay",
-            "partition",
-            "heal",
-        ),
+        choices=("plans", *EVENT_KINDS),
         help="plans: list the bundled plans; kill|terminate|pause|resume ID...: "
         "signal those robots' agent processes (on this host)",
     )

@@ -73,6 +73,9 @@ from scipy.spatial import cKDTree
 from agents.density import Density, DensityError, density_from_table
 from agents.params import CONTROLLERS, QP_FORMS, ControllerParams
 from agents.region import ConvexRegion, RegionError
+from agents.values import is_int as _is_int
+from agents.values import is_number as _is_number
+from agents.values import type_name as _type
 
 FloatArray = NDArray[np.float64]
 
@@ -432,25 +435,6 @@ def _check_keys(t: Mapping[str, Any], known: tuple[str, ...], prefix: str, what:
 
 
 # --- typed getters ----------------------------------------------------------------------
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _type(v: Any) -> str:
-    return {
-        bool: "a boolean",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        list: "a list",
-        dict: "a table",
-    }.get(type(v), type(v).__name__)
 
 
 def _leaf(key: str) -> str:
