@@ -50,6 +50,8 @@ STALE_LIMIT = 3
 #: an agent waits twice per step (positions, then centroids); each wait gets a third of
 #: the simulator's step deadline, so a robot that waited out both still meets it
 AGENT_WAITS = 3
+#: link-fault decisions per plan message at most (the rest ride on the next ones)
+FAULT_LOG_LIMIT = 1000
 SIM_GRACE = 3.0  # [s] the simulator's token may be missing this long (a reconnect)
 
 
@@ -57,10 +59,13 @@ class LinkHook(Protocol):
     """Link and compute faults acting in this process (built by ``faults.link``)."""
 
     decisions: dict[str, int]
+    log: list[list[Any]]
 
     def filter(self, ev: Event, swarm: str) -> list[tuple[float, Event]]: ...
 
     def extra_compute(self, rid: int, k: int) -> float: ...
+
+    def take_log(self, limit: int) -> list[list[Any]]: ...
 
 
 LinkFactory = Callable[[dict[str, Any], Sequence[int], float], LinkHook]
@@ -218,9 +223,11 @@ class AgentProcess:
         ids: Sequence[int],
         setup: SwarmSetup,
         link: LinkHook | None = None,
+        link_factory: LinkFactory | None = None,
     ) -> None:
         self.bus = bus
         self.link = link
+        self.link_factory = link_factory
         self._held: list[tuple[float, int, Event]] = []  # delayed samples (due, seq, ev)
         self._seq = 0
         self.swarm = swarm
@@ -270,8 +277,25 @@ class AgentProcess:
                 m = protocol.decode("control", ev.payload)
                 if m["cmd"] == "stop":
                     self.world.stop = True
+            elif kind == "faults":
+                self._new_link_table(protocol.decode("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
+
+    def _new_link_table(self, table: dict[str, Any]) -> None:
+        """The simulator changed the link faults (injected at runtime): rebuild the hook,
+        keeping its counts and unreported decisions."""
+        if self.link_factory is None:
+            self.world.dropped.drop("no_fault_support")  # a plain agents.agent process
+            return
+        try:
+            link = self.link_factory(table, list(self.robots), self.setup.params.h_c)
+        except ValueError as err:  # the plan's own validation (FaultPlanError)
+            raise protocol.ProtocolError("schema", f"faults table: {err}") from err
+        if self.link is not None:
+            link.decisions.update(self.link.decisions)
+            link.log[:0] = self.link.log
+        self.link = link
 
     def _decode_pending(self, rid: int) -> None:
         """Decode robot rid's queued centroid and plan payloads into the tables."""
@@ -428,7 +452,14 @@ class AgentProcess:
             status=res.status[:64],
             dropped=w.dropped.total(),
             stale=robot.stale,
-            **({"faults": dict(self.link.decisions)} if self.link is not None else {}),
+            **(
+                {
+                    "faults": dict(self.link.decisions),
+                    "fault_log": self.link.take_log(FAULT_LOG_LIMIT),
+                }
+                if self.link is not None
+                else {}
+            ),
             compute=compute,
             timings=timings,
         )
@@ -517,6 +548,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         bus.subscribe(f"{prefix}/agent/*/position")
         bus.subscribe(f"{prefix}/agent/*/centroid")
         bus.subscribe(f"{prefix}/sim/control")
+        bus.subscribe(f"{prefix}/sim/faults")
         for rid in ids:
             bus.subscribe(f"{prefix}/robot/{rid}/pose")
         bus.watch_liveliness(f"{prefix}/alive/**")
@@ -551,7 +583,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
                 )
             else:
                 link = link_factory(message["faults"], ids, setup.params.h_c)
-        agent = AgentProcess(bus, args.swarm, ids, setup, link)
+        agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory)
         for rid in ids:
             bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
         agent.run()

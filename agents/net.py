@@ -12,8 +12,10 @@ from __future__ import annotations
 import json
 import os
 import queue
+import re
+import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +36,20 @@ class Event:
     key: str
     payload: bytes
     recv_ns: int
+
+
+#: one worker thread per zenoh runtime in each agent: 20 processes share 2 cores, and
+#: the default thread pools cost more in switching than they give (measured: 13 -> 18
+#: steps/s at n = 20). A ZENOH_RUNTIME set by the user wins.
+AGENT_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (worker_threads: 1), "
+    "tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
+)
+
+
+def host_name() -> str:
+    """This host's name as it can appear in a key chunk (no ``/ * $ ? #``)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", socket.gethostname())[:64] or "host"
 
 
 def make_config(
@@ -80,7 +96,8 @@ class Bus:
         self.events: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self._declared: list[Any] = []
         self._publishers: dict[str, Any] = {}
-        self.nonce = f"{os.getpid()}-{time.monotonic_ns() % 10**9}"
+        # <pid>-<nonce>-<host>: who holds a token, so faults can be signalled to it
+        self.nonce = f"{os.getpid()}-{time.monotonic_ns() % 10**9}-{host_name()}"
 
     # -- receiving ---------------------------------------------------------------------
 
@@ -142,11 +159,12 @@ class Bus:
         self._declared.append(tok)
         return tok
 
-    def serve(self, key: str, payload: bytes) -> None:
-        """Answer every query on key with the payload (the scenario, for agents)."""
+    def serve(self, key: str, payload: bytes | Callable[[], bytes]) -> None:
+        """Answer every query on key with the payload (the scenario, for agents), or with
+        what ``payload()`` returns at the time of the query."""
 
         def on_query(query: zenoh.Query) -> None:
-            query.reply(key, payload)
+            query.reply(key, payload() if callable(payload) else payload)
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 

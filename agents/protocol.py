@@ -15,6 +15,9 @@ lists of floats [m] or [m/s].
 | ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
 | ``sim/control``                | sim   | cmd ("start" or "stop")                               |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
+| ``sim/faults``                 | sim   | faults: the link-fault table in force (runtime faults)|
+| ``fault/request``              | any   | event (a plan entry), after [s], span [s], nonce      |
+| ``fault/reply/<nonce>``        | sim   | ok, text, event (as stamped with its sim time)        |
 | ``alive/<id>/<nonce>``         | both  | liveliness tokens (no payload); the sim's id is "sim" |
 
 Everything from the network is untrusted: ``decode`` refuses payloads over
@@ -116,6 +119,17 @@ def _map(v: Any) -> dict[str, Any]:
     return v
 
 
+def _fault_log(v: Any) -> list[list[Any]]:
+    """Link-fault decisions: [kind, key relative to drhcc/<swarm>/, step k] each."""
+    if not isinstance(v, list):
+        raise ProtocolError("schema", "expected a list of decisions")
+    for d in v:
+        if not (isinstance(d, list) and len(d) == 3):
+            raise ProtocolError("schema", "a decision is [kind, key, k]")
+        _str(d[0]), _str(d[1]), _int(d[2])
+    return v
+
+
 def _counts(v: Any) -> dict[str, int]:
     return {_str(k): _int(n) for k, n in _map(v).items()}
 
@@ -151,6 +165,9 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
         "positions": _points,
         "step_timeout": _num,
     },
+    "faults": {"faults": _map},
+    "inject": {"event": _map, "after": _num, "nonce": _str},
+    "injected": {"ok": _bool, "text": _str, "event": _map},
     "metrics": {
         "residual": _num,
         "J": _num,
@@ -161,7 +178,11 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 }
 #: fields a sender may add that receivers ignore unless they know them
 OPTIONAL: dict[str, dict[str, Checker]] = {
-    "plan": {"timings": _timings, "stale": _int, "faults": _counts},
+    "plan": {"timings": _timings, "stale": _int, "faults": _counts, "fault_log": _fault_log},
+    # the window's length [s] from the stamped start (absent: to the end of the run)
+    "inject": {"span": _num},
+    # robot id -> [pid, host] of the process holding its token (process faults)
+    "injected": {"pids": _map},
     "scenario": {"faults": _map},
     # the cell was cut from this step's position of every robot in the world
     "centroid": {"exact": _bool},

@@ -84,6 +84,7 @@ class LinkFaults:
     hosts: Sequence[int]
     h_c: float  # [s] update period: sim time t = k h_c
     decisions: dict[str, int] = field(default_factory=dict)  # kind -> count
+    log: list[list[Any]] = field(default_factory=list)  # [kind, key, k] not yet reported
 
     @classmethod
     def from_message(cls, table: dict[str, Any], hosts: Sequence[int], h_c: float) -> LinkFaults:
@@ -104,8 +105,15 @@ class LinkFaults:
                 groups = None
         return groups
 
-    def _count(self, kind: str) -> None:
+    def _count(self, kind: str, rel: str, k: int) -> None:
         self.decisions[kind] = self.decisions.get(kind, 0) + 1
+        self.log.append([kind, rel, k])
+
+    def take_log(self, limit: int) -> list[list[Any]]:
+        """Up to ``limit`` of the decisions not reported yet, oldest first: [kind, key, k]
+        each (the rest wait for the next call)."""
+        out, self.log = self.log[:limit], self.log[limit:]
+        return out
 
     def filter(self, ev: Event, swarm: str) -> list[Delivery]:
         """What becomes of one incoming sample: deliveries (possibly none)."""
@@ -130,7 +138,7 @@ class LinkFaults:
             mine = next((g for g in groups if me in g), None)
             theirs = next((g for g in groups if sender in g), None)
             if mine is not None and theirs is not None and mine is not theirs:
-                self._count("partition")
+                self._count("partition", rel, k)
                 return []
 
         def applies(e: FaultEvent) -> bool:
@@ -139,11 +147,11 @@ class LinkFaults:
         out: list[Delivery] = [(0.0, ev)]
         for n, e in self._active("drop", t):
             if applies(e) and _uniform(self.plan.seed, n, me, rel, k) < e.params["rate"]:
-                self._count("drop")
+                self._count("drop", rel, k)
                 return []
         for n, e in self._active("corrupt", t):
             if applies(e) and _uniform(self.plan.seed, n, me, rel, k) < e.params["rate"]:
-                self._count("corrupt")
+                self._count("corrupt", rel, k)
                 data = bytearray(ev.payload)
                 for i in range(len(data)):
                     data[i] ^= 0xA5 ^ (i * 31 & 0xFF)
@@ -152,15 +160,15 @@ class LinkFaults:
             if applies(e):
                 u = _uniform(self.plan.seed, n, me, rel, k)
                 d = max(0.0, e.params["mean"] + (2 * u - 1) * e.params.get("jitter", 0.0))
-                self._count("delay")
+                self._count("delay", rel, k)
                 out = [(d0 + d, x) for d0, x in out]
         for n, e in self._active("reorder", t):
             if applies(e) and _uniform(self.plan.seed, n, me, rel, k) < e.params["rate"]:
-                self._count("reorder")
+                self._count("reorder", rel, k)
                 out = [(d0 + self.h_c, x) for d0, x in out]
         for n, e in self._active("duplicate", t):
             if applies(e) and _uniform(self.plan.seed, n, me, rel, k) < e.params["rate"]:
-                self._count("duplicate")
+                self._count("duplicate", rel, k)
                 out = out + out
         return out
 

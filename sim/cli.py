@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -80,6 +81,7 @@ def _fault_plan(args: argparse.Namespace, scenario: Scenario) -> FaultPlan | Non
 def _cmd_faults(args: argparse.Namespace) -> int:
     from faults.plan import bundled_plans
     from faults.process import SIGNALS
+    from faults.remote import RemoteError, request, signal_holders, spawn_agent
 
     if args.action == "plans":
         items = bundled_plans()
@@ -87,39 +89,94 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         for name, desc in items:
             print(f"{name:<{width}}  {desc}")
         return 0
-    if args.action not in SIGNALS:
-        print(
-            f"drhcc faults {args.action}: against a running swarm only kill, terminate, "
-            "pause and resume are available; put link faults and add in a plan "
-            "(drhcc run --faults PLAN)",
-            file=sys.stderr,
-        )
-        return EXIT_USAGE
-    if not args.robots:
-        print(
-            f"drhcc faults {args.action}: name the robots, e.g. drhcc faults "
-            f"{args.action} 3 7 --swarm NAME",
-            file=sys.stderr,
-        )
-        return EXIT_USAGE
-    from faults.remote import signal_robots
-
+    name = f"drhcc faults {args.action}"
     try:
-        done = signal_robots(
-            args.action, args.robots, args.swarm, args.connect or ["tcp/127.0.0.1:7447"]
-        )
-    except LookupError as err:
-        print(f"drhcc faults {args.action}: {err}", file=sys.stderr)
+        entry = _fault_entry(args)
+    except ValueError as err:
+        print(f"{name}: {err}", file=sys.stderr)
         return EXIT_USAGE
-    for rid, pid in done:
-        print(f"{args.action}: robot {rid} (pid {pid})")
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    try:
+        reply = request(args.swarm, connect, entry, after=args.after or 0.0, span=args.span)
+        stamped = reply["event"]
+        if args.action in SIGNALS:
+            for rid, pid in signal_holders(args.action, reply.get("pids", {})):
+                print(f"{args.action}: robot {rid} (pid {pid}) at t = {stamped['t']:g} s")
+        elif args.action == "add":
+            rid = int(stamped["id"])
+            log = Path(args.log) if args.log else None
+            pid = spawn_agent(rid, connect, args.swarm, log)
+            x, y = stamped["position"]
+            print(f"add: robot {rid} at ({x:.4g}, {y:.4g}), agent pid {pid}")
+        else:
+            print(f"{reply['text']} (swarm {args.swarm!r})")
+    except RemoteError as err:
+        print(f"{name}: {err}", file=sys.stderr)
+        return EXIT_USAGE if err.usage else 1
     return 0
+
+
+def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
+    """The plan entry (no time) that ``drhcc faults ACTION ...`` asks for; ValueError
+    names a missing or misplaced option."""
+    from agents.agent import parse_ids
+
+    kind = args.action
+    entry: dict[str, Any] = {"kind": kind}
+    needs = {
+        "drop": "rate", "duplicate": "rate", "reorder": "rate", "corrupt": "rate",
+        "delay": "mean", "slow": "extra",
+    }  # fmt: skip
+    if kind in ("kill", "terminate", "pause", "resume"):
+        if not args.robots:
+            raise ValueError(f"name the robots, e.g. drhcc faults {kind} 3 7 --swarm NAME")
+        entry["robots"] = list(args.robots)
+    elif kind in ("add", "partition", "heal") and args.robots:
+        raise ValueError(f"{kind} takes no robot ids (add: --id N; partition: --groups)")
+    if kind not in needs and (args.span is not None or args.after):
+        raise ValueError(f"{kind} takes effect now and has no window (--for/--after)")
+    if kind == "add":
+        if args.id is not None:
+            entry["id"] = args.id
+        if args.position is not None:
+            try:
+                x, y = (float(v) for v in args.position.split(","))
+            except ValueError as err:
+                raise ValueError(f"--position: expected X,Y [m], got {args.position!r}") from err
+            entry["position"] = [x, y]
+    elif kind == "partition":
+        if not args.groups or len(args.groups) < 2:
+            raise ValueError("give two groups or more, e.g. --groups 0-9 10-19")
+        entry["groups"] = [parse_ids(g) for g in args.groups]
+    elif kind in needs:
+        value = getattr(args, needs[kind])
+        if value is None:
+            raise ValueError(f"--{needs[kind]} is required for {kind}")
+        entry[needs[kind]] = value
+        if kind == "delay" and args.jitter is not None:
+            entry["jitter"] = args.jitter
+        if kind != "slow" and args.keys:
+            entry["keys"] = args.keys
+        if args.robots:
+            entry["robots"] = list(args.robots)
+    return entry
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
     if args.step_timeout is not None:
         return float(args.step_timeout)
-    return LINK_FAULT_STEP_TIMEOUT if plan and plan.link_events() else DEFAULT_STEP_TIMEOUT
+    # link faults (planned, or injected into a held run) make waiting out losses normal
+    faulty = bool(plan and plan.link_events()) or args.hold
+    return LINK_FAULT_STEP_TIMEOUT if faulty else DEFAULT_STEP_TIMEOUT
+
+
+def _announce_router(swarm: str, endpoint: str) -> None:
+    print(
+        f"drhcc run: swarm {swarm!r} on router {endpoint} "
+        f"(from another terminal: drhcc faults kill ID --swarm {swarm} --connect {endpoint})",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _announce_agents(pids: list[int]) -> None:
@@ -160,6 +217,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 on_step=lambda r: progress.update(r.t, r.residual),
                 on_started=_announce_agents,
                 faults=plan,
+                swarm=args.swarm,
+                hold=args.hold,
+                on_router=partial(_announce_router, args.swarm),
             )
     finally:
         progress.close()
@@ -189,6 +249,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
             on_step=lambda r: progress.update(r.t, r.residual),
         )
+        sim.hold = args.hold
         sim.start()
         print(
             f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
@@ -206,8 +267,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_agent(args: argparse.Namespace) -> int:
     from agents.agent import main as agent_main
+    from faults.agent import link_factory
 
-    return agent_main(args.agent_args)
+    return agent_main(args.agent_args, link_factory=link_factory)
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -283,7 +345,16 @@ def _net_options(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="lockstep deadline of a step [s]; a late robot holds still "
-        "(default 2, or 0.3 with link faults, where waiting out losses is the normal case)",
+        "(default 2, or 0.3 with link faults or --hold, where waiting out losses is normal)",
+    )
+
+
+def _hold_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--hold",
+        action="store_true",
+        help="keep stepping after convergence until the duration ends, so that faults "
+        "can be injected from another terminal (drhcc faults ... --swarm NAME)",
     )
 
 
@@ -311,6 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--faults", help="a fault plan: a bundled name (drhcc faults plans) or a path")
     _net_options(run)
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
+    run.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    _hold_option(run)
     run.add_argument(
         "--max-processes",
         type=int,
@@ -334,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="how long to wait for every robot's agent [s]",
     )
     _net_options(sim)
+    _hold_option(sim)
     sim.set_defaults(func=_cmd_sim)
 
     agent = sub.add_parser("agent", help="one or more robots as an agent process", add_help=False)
@@ -347,16 +421,40 @@ def build_parser() -> argparse.ArgumentParser:
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
 
-    flt = sub.add_parser("faults", help="fault plans; signals to robots of a running swarm")
-    flt.add_argument(
-        "action",
-        choices=("plans", *EVENT_KINDS),
-        help="plans: list the bundled plans; kill|terminate|pause|resume ID...: "
-        "signal those robots' agent processes (on this host)",
+    flt = sub.add_parser(
+        "faults",
+        help="fault plans; faults against a running swarm",
+        description="List the bundled plans, or inject one fault into a running swarm. The "
+        "swarm's simulator stamps it with a sim time, checks and records it. kill, "
+        "terminate, pause and resume signal the robots' agent processes (run them on the "
+        "agents' host); add starts the new robot's agent here; link faults (drop, delay, "
+        "duplicate, reorder, corrupt, partition, heal, slow) reach every agent.",
     )
-    flt.add_argument("robots", nargs="*", type=int, help="robot ids")
+    flt.add_argument("action", choices=("plans", *EVENT_KINDS), help="what to do")
+    flt.add_argument(
+        "robots",
+        nargs="*",
+        type=int,
+        help="robot ids: the targets (kill ... resume, slow) or the senders whose "
+        "traffic is hit (link faults; none: all)",
+    )
     flt.add_argument("--swarm", default="default", help="swarm name")
     flt.add_argument("--connect", action="append", help="router endpoint")
+    flt.add_argument("--rate", type=float, help="drop/duplicate/reorder/corrupt probability")
+    flt.add_argument("--mean", type=float, help="delay: mean [s]")
+    flt.add_argument("--jitter", type=float, help="delay: +- jitter [s]")
+    flt.add_argument("--extra", type=float, help="slow: extra time per step [s]")
+    flt.add_argument("--keys", help="link faults: key pattern under drhcc/<swarm>/ (agent/**)")
+    flt.add_argument(
+        "--for", dest="span", type=float, help="link faults: window length [s] of sim time"
+    )
+    flt.add_argument(
+        "--after", type=float, help="link faults: start this long [s] after the next step"
+    )
+    flt.add_argument("--groups", nargs="+", help="partition: the groups, e.g. 0-9 10-19")
+    flt.add_argument("--id", type=int, help="add: the new robot's id (default: the next free)")
+    flt.add_argument("--position", help="add: X,Y [m] (default: a random free position)")
+    flt.add_argument("--log", help="add: append the new agent's stderr to this file")
     flt.set_defaults(func=_cmd_faults)
 
     rep = sub.add_parser("replay", help="rebuild a run (summary, figures) from its recording")

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.net import Bus, make_config
+from agents.net import AGENT_RUNTIME, Bus, make_config
 from faults.link import plan_to_table
 from faults.plan import FaultPlan
 from faults.process import ProcessInjector, random_free_position
@@ -32,13 +32,6 @@ from sim.scenario import Scenario
 from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
 
 MAX_PROCESSES = 20
-#: one worker thread per zenoh runtime in each agent: 20 processes share 2 cores, and
-#: the default thread pools cost more in switching than they give (measured: 13 -> 18
-#: steps/s at n = 20). A ZENOH_RUNTIME set by the user wins.
-AGENT_RUNTIME = (
-    "(app: (worker_threads: 1), acc: (worker_threads: 1), "
-    "tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
-)
 STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
 
 
@@ -67,7 +60,7 @@ def spawn_agents(
     endpoint: str,
     swarm: str,
     log_dir: Path | None = None,
-    module: str = "agents.agent",
+    module: str = "faults.agent",
 ) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned, same process group as this one)."""
     procs = []
@@ -97,7 +90,11 @@ def spawn_agents(
 
 
 def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace: float = STOP_GRACE) -> None:
-    """Wait for each child to leave, then SIGTERM, then SIGKILL; reap them all."""
+    """Wait for each child to leave, then SIGTERM, then SIGKILL; reap them all. A paused
+    (SIGSTOP) child is continued first, so that it can see the stop and leave."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
     deadline = time.monotonic() + grace
     for p in procs:
         try:
@@ -127,6 +124,8 @@ def run_zenoh(
     on_started: Callable[[list[int]], None] | None = None,
     faults: FaultPlan | None = None,
     wall_limit: float | None = None,
+    hold: bool = False,
+    on_router: Callable[[str], None] | None = None,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
 
@@ -145,7 +144,6 @@ def run_zenoh(
             tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )
         link = plan_to_table(faults) if faults and faults.link_events() else None
-        module = "faults.agent" if link else "agents.agent"
         sim = Simulator(
             bus,
             scenario,
@@ -157,15 +155,19 @@ def run_zenoh(
             link_faults=link,
         )
         sim.wall_limit = wall_limit
+        sim.hold = hold
+        sim.seed = faults.seed if faults else 0
         sim.start()
         groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
-        procs = spawn_agents(groups, endpoint, swarm, log_dir, module)
+        procs = spawn_agents(groups, endpoint, swarm, log_dir)
         if on_started:
             on_started([p.pid for p in procs])
+        if on_router:
+            on_router(endpoint)
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
-                proc = spawn_agents([[rid]], endpoint, swarm, log_dir, module)[0]
+                proc = spawn_agents([[rid]], endpoint, swarm, log_dir)[0]
                 procs.append(proc)
                 return proc.pid
 
@@ -197,7 +199,6 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
                 rng = np.random.default_rng([seed, rid])
                 pos = random_free_position(sim.scenario.region, list(sim.world.values()), rng)
             sim.expect_robot(rid, np.asarray(pos, dtype=float))
-        if event.kind == "resume":
-            for rid in event.robots:
-                sim.expect_return(rid)
+        if event.kind in ("kill", "terminate", "pause", "resume"):
+            sim.note_signal(event.kind, event.robots)
         sim.record_event(t, injector.fire(event))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -27,6 +27,7 @@ from agents import protocol
 from agents.net import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
 from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
+from sim.injection import handle_request
 from sim.local import RunResult, StepRecord, integrate, residual_of
 from sim.outputs import SCHEMA_VERSION
 from sim.outputs import _step_messages as step_messages
@@ -98,6 +99,10 @@ class Simulator:
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
     link_faults: dict[str, Any] | None = None  # the plan's table, for the agents' links
     agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # decisions
+    token_holders: dict[int, tuple[int, str]] = field(default_factory=dict)  # (pid, host)
+    seed: int = 0  # for random choices of runtime faults (an added robot's position)
+    hold: bool = False  # run to the end of the duration even once converged
+    paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
 
     @property
     def prefix(self) -> str:
@@ -107,9 +112,9 @@ class Simulator:
         """Subscribe, serve the scenario, declare the sim's token."""
         self.bus.subscribe(f"{self.prefix}/**")
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
-        self.bus.serve(
+        self.bus.serve(  # built per query: runtime faults change ids and link faults
             f"{self.prefix}/sim/scenario",
-            scenario_message(
+            lambda: scenario_message(
                 self.scenario, self.swarm, self.step_timeout, self.extra_ids, self.link_faults
             ),
         )
@@ -132,6 +137,10 @@ class Simulator:
                     return
                 if ev.kind == "alive":
                     self.alive.add(token_id)
+                    pid, _, rest = parts[4].partition("-")  # <pid>-<nonce>-<host>
+                    host = rest.partition("-")[2]
+                    if pid.isdigit():
+                        self.token_holders[token_id] = (int(pid), host)
                 else:
                     self.alive.discard(token_id)
             if self.recorder is not None:
@@ -153,6 +162,9 @@ class Simulator:
                 log_time_ns=ev.recv_ns,
                 publish_time_ns=self._sim_time_ns(),
             )
+        if ev.key == f"{self.prefix}/fault/request":
+            handle_request(self, ev.payload)
+            return
         try:
             parsed = protocol.parse_key(self.swarm, ev.key)
         except protocol.ProtocolError as err:
@@ -249,6 +261,36 @@ class Simulator:
                 continue
             self.added.append({"id": rid, "t": t, "cause": cause})
             self._event(t, f"robot {rid} joined ({cause})", kind="added", id=rid, cause=cause)
+
+    def set_link_faults(self, table: dict[str, Any]) -> None:
+        """A new link-fault table (a runtime fault): the agents get it on ``sim/faults``
+        before the next step's poses, late joiners with the scenario."""
+        self.link_faults = table
+        self.bus.put(
+            f"{self.prefix}/sim/faults",
+            protocol.encode("faults", self.k, self.k * self.scenario.params.h_c, faults=table),
+        )
+
+    def partition_in_force(self, t: float) -> bool:
+        """Whether the link-fault table has the swarm split at sim time t [s]."""
+        split = False
+        events = (self.link_faults or {}).get("events", [])
+        for e in sorted(events, key=lambda e: float(e["t"])):
+            if float(e["t"]) <= t and e["kind"] in ("partition", "heal"):
+                split = e["kind"] == "partition"
+        return split
+
+    def note_signal(self, kind: str, robots: Iterable[int]) -> None:
+        """A process fault sent to robots (plan or runtime): track who is paused, and do
+        not end the run before a resumed robot is back."""
+        for rid in robots:
+            if kind == "pause":
+                self.paused.add(rid)
+            elif kind == "resume":
+                self.paused.discard(rid)
+                self.expect_return(rid)
+            else:
+                self.paused.discard(rid)
 
     def expect_return(self, rid: int) -> None:
         """A resumed robot: the run does not stop before it is back in the world."""
@@ -412,8 +454,9 @@ class Simulator:
         return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
 
     def settled(self, t: float) -> bool:
-        """No scheduled fault is still to come (a run does not stop before its faults)."""
-        if self.pending or self.returning:
+        """No scheduled fault is still to come (a run does not stop before its faults),
+        and the run is not held open for faults injected at runtime."""
+        if self.hold or self.pending or self.returning:
             return False
         return self.last_fault_time is None or t > self.last_fault_time
 

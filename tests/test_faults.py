@@ -139,8 +139,8 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
     )
     try:
         assert run.stderr is not None
-        assert "agent processes" in run.stderr.readline()
-        assert "residual" in run.stderr.readline()  # stepping
+        lines = [run.stderr.readline() for _ in range(3)]  # agents, router, stepping
+        assert "agent processes" in lines[0] and "residual" in lines[2], lines
         out = _drhcc("faults", "kill", "3", "--connect", f"tcp/127.0.0.1:{port}")
         assert out.returncode == 0, out.stderr
         assert "robot 3" in out.stdout

@@ -1,0 +1,111 @@
+"""The simulator's side of runtime fault requests (``faults.runtime``).
+
+``handle_request`` is called from the simulator's event loop with one sample on
+``fault/request``; it stamps and checks the event, applies what the simulator owns (the
+link-fault table the agents follow, an expected new robot, a robot that will return),
+records it as a fault marker, and replies on ``fault/reply/<nonce>``.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from agents import protocol
+from faults.plan import LINK_KINDS, FaultPlanError
+from faults.process import random_free_position
+from faults.runtime import describe, stamp, with_event
+
+if TYPE_CHECKING:
+    from sim.world import Simulator
+
+_NONCE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def handle_request(sim: Simulator, payload: bytes) -> None:
+    """One ``fault/request`` sample: dropped and counted if malformed, else answered."""
+    try:
+        msg = protocol.decode("inject", payload)
+        if not _NONCE.fullmatch(msg["nonce"]):
+            raise protocol.ProtocolError("bad_key", "nonce must be [A-Za-z0-9_-]{1,64}")
+    except protocol.ProtocolError as err:
+        sim.dropped.drop(err.reason)
+        return
+    ok, text = True, ""
+    entry: dict[str, Any] = {}
+    pids: dict[str, Any] = {}
+    try:
+        entry, pids = _apply(sim, msg)
+        text = describe(entry)
+    except (FaultPlanError, RuntimeError) as err:  # refused; or no free position left
+        ok, text = False, str(err)
+    h_c = sim.scenario.params.h_c
+    sim.bus.put(
+        protocol.key(sim.swarm, "fault", "reply", msg["nonce"]),
+        protocol.encode(
+            "injected",
+            sim.k,
+            sim.k * h_c,
+            ok=ok,
+            text=text,
+            event=entry,
+            **({"pids": pids} if pids else {}),
+        ),
+    )
+
+
+def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Stamp, check and apply one request; returns (stamped entry, robot -> [pid, host])."""
+    sc, h_c = sim.scenario, sim.scenario.params.h_c
+    request = dict(msg["event"])
+    kind = request.get("kind")
+    ever = sorted({*sc.ids, *sim.extra_ids, *sim.world, *sim.absent, *sim.pending})
+    if kind in LINK_KINDS:
+        t_start = (sim.k + 1) * h_c + max(msg["after"], 0.0)  # agents have it by then
+    else:
+        if msg["after"] != 0:
+            raise FaultPlanError(f"{kind}: takes effect now (after is only for link faults)")
+        t_start = sim.k * h_c
+    if kind == "add":
+        rid = request.setdefault("id", max(ever, default=-1) + 1)
+        if request.get("position") is None:
+            rng = np.random.default_rng([sim.seed, rid if isinstance(rid, int) and rid >= 0 else 0])
+            others = list(sim.world.values())
+            request["position"] = random_free_position(sc.region, others, rng).tolist()
+    event, entry = stamp(
+        request,
+        t_start,
+        msg.get("span"),
+        known=ever,
+        duration=sc.duration,
+        partition_in_force=sim.partition_in_force(t_start),
+        region_contains=lambda p: bool(sc.region.contains(np.array([p]), tol=1e-12)[0]),
+    )
+    pids: dict[str, Any] = {}
+    if kind in LINK_KINDS:
+        sim.set_link_faults(with_event(sim.link_faults, entry))
+    elif kind == "add":
+        rid = int(event.params["id"])
+        sim.extra_ids = (*sim.extra_ids, rid)
+        sim.expect_robot(rid, np.asarray(event.params["position"], dtype=float))
+    else:  # kill, terminate, pause, resume: the caller signals the processes
+        for rid in event.robots:
+            holder = sim.token_holders.get(rid)
+            if kind == "resume" and rid not in sim.paused:
+                raise FaultPlanError(f"robots: robot {rid} is not paused (pause it first)")
+            if kind == "pause" and rid in sim.paused:
+                raise FaultPlanError(f"robots: robot {rid} is already paused")
+            here = rid in sim.paused or rid in sim.alive  # a frozen one may have lost its token
+            if holder is None or rid in sim.departed or not here:
+                raise FaultPlanError(
+                    f"robots: robot {rid} is not in swarm {sim.swarm!r} "
+                    f"(in the world: {sorted(sim.world)})"
+                )
+            pids[str(rid)] = list(holder)
+        sim.note_signal(event.kind, event.robots)
+    end = event.until if event.until is not None else event.t
+    sim.last_fault_time = max(sim.last_fault_time or 0.0, end)
+    sim.record_event(event.t, f"fault {describe(entry)} (runtime)")
+    return entry, pids
