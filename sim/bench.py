@@ -435,10 +435,13 @@ def bench_faults(quick: bool = False) -> str:
     plans = ["kill-5", "kill-5-at-once", "pause-1", "add-3"]
     if not quick:
         plans += ["drop-20", "partition-halves"]
+    halves = ""
     for name in plans:
         link = name in ("drop-20", "partition-halves")
         res = _fault_run(None, name, duration, 0.3 if link else 2.0)
         rows.append(_recovery_row(name, res, base))
+        if name == "partition-halves":
+            halves = _halves_table(res, name)
     headers = [
         "plan",
         "notice med / worst [ms]",
@@ -461,7 +464,58 @@ def bench_faults(quick: bool = False) -> str:
         }
         res = _fault_run(tab, None, duration, 2.0)
         frac_rows.append(_recovery_row(f"{int(frac * 100)} % ({len(victims)} robots)", res, base))
-    return out + "\n\nKilled at once at t = 0.5 s:\n\n" + table(["killed"] + headers[1:], frac_rows)
+    out += "\n\nKilled at once at t = 0.5 s:\n\n" + table(["killed"] + headers[1:], frac_rows)
+    if halves:
+        out += "\n\npartition-halves, what each half does while split:\n\n" + halves
+    return out
+
+
+def _halves_table(res: RunResult, plan_name: str) -> str:
+    """Per group of the plan's partition: its own residual and J (cells of its robots
+    only) at the split and at the heal, and when its own residual fell under tolerance;
+    then the whole swarm's true residual at the same moments."""
+    from faults.plan import load_plan
+    from sim.groups import group_course
+
+    plan = load_plan(plan_name)
+    split = next(e for e in plan.events if e.kind == "partition")
+    heal = next(e for e in plan.events if e.kind == "heal")
+    tol = res.scenario.residual_tol * res.scenario.region.diameter
+    rows = []
+    for half in group_course(res, split.params["groups"], split.t, heal.t):
+        under = next((t for t, r in zip(half.t, half.residual, strict=True) if r < tol), None)
+        rows.append(
+            [
+                f"robots {half.robots[0]}-{half.robots[-1]} (own cells)",
+                half.residual[0],
+                half.residual[-1],
+                half.J[0],
+                half.J[-1],
+                "-" if under is None else round(under - split.t, 2),
+            ]
+        )
+    before = [s for s in res.steps if s.t < heal.t]
+    at_split = next(s for s in res.steps if s.t >= split.t)
+    back = next((s for s in res.steps if s.t >= heal.t and s.residual < tol), None)
+    rows.append(
+        [
+            "whole swarm (true cells)",
+            at_split.residual,
+            before[-1].residual,
+            at_split.J,
+            before[-1].J,
+            "-" if back is None else f"{back.t - heal.t:.2f} after the heal",
+        ]
+    )
+    headers = [
+        "who",
+        f"residual at split t={split.t:g} s [m]",
+        f"residual at heal t={heal.t:g} s [m]",
+        "J at split",
+        "J at heal",
+        "under tolerance after [s]",
+    ]
+    return table(headers, rows)
 
 
 def bench_soak(minutes: float = 10.0) -> str:

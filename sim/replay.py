@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from agents import protocol
 from sim.local import RunResult, StepRecord
 from sim.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.recording import RecordedMessage, read_messages, read_metadata
@@ -448,3 +449,27 @@ def _world_events(
         elif ev.get("kind") == "added":
             added.append(entry)
     return events, removed, added
+
+
+Decision = tuple[int, str, str, int]  # (receiving robot, kind, key under the swarm, step k)
+
+
+def link_decisions(path: Path) -> set[Decision]:
+    """Every link-fault decision the agents of a recorded run reported on their plans
+    (``fault_log``): which sample (key, step k) met which fault (drop, corrupt, delay,
+    duplicate, reorder, partition) on the way to which robot's process. A process that
+    hosts several robots reports its decisions on whichever robot plans next."""
+    messages, _ = read_messages(Path(path))
+    swarm = _swarm(read_metadata(Path(path)), messages)
+    out: set[Decision] = set()
+    for m in messages:
+        parts = m.topic.split("/")
+        if len(parts) != 5 or parts[:3] != ["drhcc", swarm, "agent"] or parts[4] != "plan":
+            continue
+        try:
+            msg = protocol.decode("plan", m.data, int(parts[3]))
+        except (protocol.ProtocolError, ValueError):
+            continue  # a garbled plan was dropped in the run too
+        for kind, key, k in msg.get("fault_log", ()):
+            out.add((msg["id"], kind, key, k))
+    return out

@@ -12,7 +12,7 @@ from agents.net import Event
 from faults.link import LinkFaults, key_matches
 from faults.plan import load_plan, plan_from_table
 from sim.launcher import run_zenoh
-from sim.scenario import load_scenario
+from sim.scenario import load_scenario, scenario_from_table
 
 H_C = 0.01  # [s]
 
@@ -109,6 +109,26 @@ def test_the_swarm_still_converges_under_link_faults(plan: str, tmp_path: Path) 
     kind = {"drop-20": "drop", "partition-halves": "partition"}[plan]
     assert res.link.get(kind, 0) > 0
     assert len(res.ids) == 20 and not res.removed
+    if plan == "partition-halves":
+        _check_halves(res)
+
+
+def _check_halves(res) -> None:
+    """While split, each half converges to the CVT of its own robots over all of S (its
+    own residual falls below the tolerance), so the halves overlap and the true residual
+    grows; after the heal the whole swarm converges (checked by the caller)."""
+    from sim.groups import group_course
+
+    plan = load_plan("partition-halves")
+    split = next(e for e in plan.events if e.kind == "partition")
+    heal = next(e for e in plan.events if e.kind == "heal")
+    tol = res.scenario.residual_tol * res.scenario.region.diameter
+    halves = group_course(res, split.params["groups"], split.t, heal.t)
+    true_at_heal = [s.residual for s in res.steps if s.t < heal.t][-1]
+    for half in halves:
+        assert half.residual[-1] < tol < half.residual[0]
+        assert half.residual[-1] < 0.1 * true_at_heal
+    assert true_at_heal > 10 * tol
 
 
 def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None:
@@ -122,3 +142,50 @@ def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None
     assert res.left_region == 0
     assert res.link.get("corrupt", 0) > 0 and res.dropped.get("agents", 0) > 0
     assert len(res.ids) == 20 and not res.removed
+
+
+def _lossy_run(out: Path, seed: int) -> tuple[set, int]:
+    """8 robots over Zenoh with drops, duplicates and corruption on all agent traffic
+    from 0.1 to 0.6 s; returns the recorded decisions and the last step."""
+    from faults.plan import plan_from_table
+    from sim.replay import link_decisions
+
+    events = [
+        {"t": 0.1, "kind": "drop", "rate": 0.3, "until": 0.6},
+        {"t": 0.1, "kind": "duplicate", "rate": 0.2, "until": 0.6},
+        {"t": 0.1, "kind": "corrupt", "rate": 0.1, "until": 0.6, "robots": [1, 2]},
+    ]
+    plan = plan_from_table({"name": "lossy", "seed": seed, "events": events}, "test")
+    sc = scenario_from_table(
+        {
+            "region": {"box": [0, 0, 1, 1]},
+            "density": {"kind": "uniform"},
+            "robots": {"count": 8, "seed": 1},
+            "timing": {"duration": 0.8},
+            "stop": {"residual_tol": 1e-12},  # no early stop: both runs end at 0.8 s
+        },
+        "lossy-8",
+    )
+    res = run_zenoh(sc, out, faults=plan, step_timeout=0.3)
+    return link_decisions(out / "run.mcap"), res.steps[-1].k
+
+
+def test_same_plan_and_seed_record_the_same_decisions_in_two_runs(tmp_path: Path) -> None:
+    """Two whole runs with the same plan and seed record the same link-fault decisions
+    (receiver, kind, key, step), every one of them; a third run with another seed
+    records others. Decisions up to two steps before the end are compared: the last
+    plans of a run carry the decisions made after them."""
+    a, last_a = _lossy_run(tmp_path / "a", seed=5)
+    b, last_b = _lossy_run(tmp_path / "b", seed=5)
+    c, last_c = _lossy_run(tmp_path / "c", seed=6)
+    end = min(last_a, last_b, last_c) - 2
+
+    def upto(d: set) -> set:
+        return {x for x in d if x[3] < end}
+
+    assert len(upto(a)) > 500
+    assert {x[1] for x in a} == {"drop", "duplicate", "corrupt"}
+    assert all(10 <= x[3] < 60 for x in a)  # only inside the window [0.1, 0.6) s
+    assert upto(a) == upto(b)
+    overlap = len(upto(a) & upto(c)) / len(upto(a))
+    assert overlap < 0.5, overlap
