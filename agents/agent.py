@@ -45,7 +45,9 @@ STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
 #: staleness rule: a neighbour whose message for this step has not come by the deadline
 #: is used with its last one (position, centroid, plan shifted by its age) while that is
-#: at most this many steps old, and dropped from the step after that
+#: at most this many steps old, and dropped from the step after that; nor is it waited
+#: for any more, until a message of it arrives again (a robot whose traffic is all lost
+#: must not cost everyone a wait per step)
 STALE_LIMIT = 3
 #: an agent waits twice per step (positions, then centroids); each wait gets a third of
 #: the simulator's step deadline, so a robot that waited out both still meets it
@@ -108,6 +110,15 @@ class World:
             return None
         return entry[1]
 
+    def written_off(
+        self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int, since: int
+    ) -> bool:
+        """Whether nothing of rid's in ``table`` is newer than STALE_LIMIT steps before k,
+        counting from ``since`` (the step rid came into view): not worth waiting for."""
+        entry = table.get(rid)
+        last = max(entry[0], since) if entry is not None else since
+        return k - last > STALE_LIMIT
+
     def forget_before(self, k: int) -> None:
         """Drop step tables older than k, and plans older than needed for staleness."""
         for table in (self.positions, self.centroids):
@@ -140,6 +151,7 @@ class Robot:
     position: FloatArray = field(default_factory=lambda: np.zeros(2))
     world: list[int] = field(default_factory=list)
     prev_world: list[int] = field(default_factory=list)
+    in_view: dict[int, int] = field(default_factory=dict)  # id -> step it entered world
     deadline: float = 0.0
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
@@ -336,6 +348,7 @@ class AgentProcess:
             robot.k, robot.position, ids = pose[0], pose[1], pose[2]
             robot.t = robot.k * self.setup.params.h_c
             robot.prev_world, robot.world = robot.world, list(ids)
+            robot.in_view = {j: robot.in_view.get(j, robot.k) for j in ids}
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
             w.remember(w.latest_pos, robot.id, robot.k, robot.position)
             plan: dict[str, Any] = {}
@@ -350,7 +363,13 @@ class AgentProcess:
             moved = True
         if robot.phase == "positions":
             have = w.positions.get(robot.k, {})
-            missing = [j for j in robot.world if j not in have and j in w.alive]
+            missing = [
+                j
+                for j in robot.world
+                if j not in have
+                and j in w.alive
+                and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
+            ]
             if missing and now < robot.deadline:
                 return moved
             robot.stale += bool(missing)
@@ -391,7 +410,13 @@ class AgentProcess:
             for j in robot.neighbours:
                 self._decode_pending(j)
             cens = w.centroids.get(robot.k, {})
-            waiting = [j for j in robot.neighbours if j not in cens and j in w.alive]
+            waiting = [
+                j
+                for j in robot.neighbours
+                if j not in cens
+                and j in w.alive
+                and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
+            ]
             waiting += [
                 j
                 for j in robot.neighbours

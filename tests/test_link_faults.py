@@ -132,16 +132,27 @@ def _check_halves(res) -> None:
 
 
 def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None:
-    """corrupt-1: everything robot 2 sends is garbled on the way to the other agents;
-    they drop and count it and keep stepping (no missed deadline, no fallback, nobody
-    outside S). Robot 2 is invisible to its neighbours, so the true configuration is
-    not a CVT: convergence is not expected, only that nothing else breaks."""
-    sc = load_scenario("paper-uniform-20", duration=1.0)
+    """corrupt-1: everything robot 2 sends is garbled on the way to the other agents from
+    0.2 s on. They drop and count it, stop waiting for robot 2 once its last data is
+    older than the staleness limit, and carry on as the swarm of the 19 they can hear:
+    their own residual (cells of the 19) falls below the tolerance. Nobody misses a
+    deadline or leaves S. (Robot 2 itself hears everyone, so the true configuration is
+    not a CVT.)"""
+    from agents.agent import STALE_LIMIT
+    from sim.groups import group_course
+
+    sc = load_scenario("paper-uniform-20", duration=2.0)
     res = run_zenoh(sc, tmp_path, faults=load_plan("corrupt-1"), step_timeout=0.3)
-    assert len(res.steps) == 101 and res.missed == 0 and res.fallbacks == 0
+    assert len(res.steps) == 201 and res.missed == 0 and res.fallbacks == 0
     assert res.left_region == 0
     assert res.link.get("corrupt", 0) > 0 and res.dropped.get("agents", 0) > 0
     assert len(res.ids) == 20 and not res.removed
+    # at most a position and a centroid wait per step while robot 2 is still recent
+    assert res.stale <= 19 * 2 * (STALE_LIMIT + 1)
+    others = [r for r in range(20) if r != 2]
+    (course,) = group_course(res, [others], 0.0, sc.duration + 1.0)
+    assert course.residual[-1] < sc.residual_tol * sc.region.diameter
+    assert res.steps[-1].residual > 10 * course.residual[-1]
 
 
 def _lossy_run(out: Path, seed: int) -> tuple[set, int]:

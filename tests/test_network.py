@@ -143,8 +143,10 @@ def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]
 def _wait_for_progress(proc: subprocess.Popen[str]) -> None:
     """Block until the run prints its first progress line (a tenth of the way)."""
     assert proc.stderr is not None
-    line = proc.stderr.readline()
-    assert "residual" in line, line
+    lines = []
+    while "residual" not in (line := proc.stderr.readline()):  # after the router line
+        assert line, lines  # EOF: the run ended without stepping
+        lines.append(line)
 
 
 def _reap(proc: subprocess.Popen[str]) -> None:
