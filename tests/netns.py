@@ -119,6 +119,10 @@ class Hosts:
         """argv run inside host's namespace (ip netns exec execs it: same PID)."""
         return ["ip", "netns", "exec", self.ns[host], *argv]
 
+    def set_link(self, host: str, up: bool) -> None:
+        """Cut (down) or restore (up) host's only link, as a pulled cable would."""
+        _ip("-n", self.ns[host], "link", "set", "eth0", "up" if up else "down")
+
     def destroy(self) -> None:
         """Delete the bridge and every namespace made; ignores what is already gone."""
         if self.bridge_ns in self._created:

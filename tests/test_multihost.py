@@ -147,3 +147,92 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
     no_plans = [rid for rid in ids if topics.get(f"{prefix}/agent/{rid}/plan", 0) == 0]
     assert no_plans == [], f"no recorded plans from robots {no_plans}"
     assert topics.get(f"{prefix}/world/positions") == summary["steps"] + 1
+
+
+CUT = 1.5  # [s] of wall time host B's link is down: past the 1 s lease, within SIM_GRACE
+
+
+@pytest.mark.timeout(180)
+def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Path) -> None:
+    """Host B's link goes down for 1.5 s mid-run: its 10 robots are noticed by the lease
+    and removed (cause lost) and are in no neighbour set while gone; when the link is
+    back B reconnects, its robots return, and the 20 converge again."""
+    out = tmp_path / "run"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH")] if p),
+    )
+    endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
+    sim_cmd = [
+        "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
+        "--out", str(out), "--startup-timeout", "120", "--hold", "--duration", "4",
+    ]  # fmt: skip
+    procs: dict[str, subprocess.Popen[str]] = {}
+    files = []
+    try:
+        procs["sim"] = subprocess.Popen(
+            hosts.exec_argv("sim", [sys.executable, *sim_cmd]),
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, host, ids in (("agent-a", "a", "0-9"), ("agent-b", "b", "10-19")):
+            stderr = (logs / f"{name}.err").open("w")
+            files.append(stderr)
+            argv = [sys.executable, "-m", "agents.agent", "--ids", ids]
+            procs[name] = subprocess.Popen(
+                hosts.exec_argv(host, [*argv, "--connect", endpoint, "--swarm", SWARM]),
+                cwd=ROOT,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=stderr,
+                text=True,
+            )
+        sim_err = procs["sim"].stderr
+        assert sim_err is not None
+        lines: list[str] = []
+        while "residual" not in (line := sim_err.readline()):  # the first tenth is done
+            assert line, "".join(lines)
+            lines.append(line)
+        hosts.set_link("b", up=False)
+        time.sleep(CUT)  # the fault itself lasts this long; nothing is awaited here
+        hosts.set_link("b", up=True)
+        try:
+            rest = procs["sim"].communicate(timeout=SIM_WAIT)[1]
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the simulator did not finish within {SIM_WAIT:.0f} s")
+        assert procs["sim"].returncode == 0, rest[-2000:]
+        for name in ("agent-a", "agent-b"):
+            assert procs[name].wait(timeout=AGENTS_WAIT) == 0, _tail(logs / f"{name}.err")
+    finally:
+        stop_processes(list(procs.values()))
+        for f in files:
+            f.close()
+
+    summary = json.loads((out / "summary.json").read_text())
+    host_b = set(range(10, 20))
+    removed = {r["id"]: r for r in summary["removed"]}
+    returned = {a["id"]: a for a in summary["added"]}
+    assert set(removed) == host_b and all(r["cause"] == "lost" for r in removed.values())
+    assert set(returned) == host_b and all(a["cause"] == "returned" for a in returned.values())
+    assert summary["ids"] == list(range(20))
+    assert summary["final_residual"] < summary["residual_tol"]
+    assert summary["left_region"] == 0
+
+    from sim.replay import load_recording
+
+    res, _ = load_recording(out / "run.mcap")
+    for step in res.steps:
+        gone = {r for r in host_b if removed[r]["t"] <= step.t < returned[r]["t"]}
+        assert not gone & set(res.step_ids(step))
+        assert all(not gone & set(nb) for nb in step.neighbours)
+    print(
+        f"cut host B for {CUT} s: removed at t = {min(r['t'] for r in removed.values()):.2f} s, "
+        f"back at t = {min(a['t'] for a in returned.values()):.2f} s"
+    )
