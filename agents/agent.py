@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from agents import protocol
 from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
-from agents.net import Bus, Event, make_config
+from agents.net import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS, Bus, Event, make_config
 from agents.params import ControllerParams
 from agents.region import ConvexRegion, RegionError
 from agents.voronoi import cell_metrics, voronoi_cell
@@ -93,6 +93,7 @@ class World:
     alive: set[int] = field(default_factory=set)  # robots whose token is alive
     latest_pos: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, p)
     latest_cen: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, c)
+    stale_limit: int = STALE_LIMIT  # [steps] the staleness rule's limit, from the sim
 
     def remember(
         self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int, value: FloatArray
@@ -104,20 +105,20 @@ class World:
     def recent(
         self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int
     ) -> FloatArray | None:
-        """rid's value of step k, or its last one if at most STALE_LIMIT steps old."""
+        """rid's value of step k, or its last one if at most ``stale_limit`` steps old."""
         entry = table.get(rid)
-        if entry is None or entry[0] > k or k - entry[0] > STALE_LIMIT:
+        if entry is None or entry[0] > k or k - entry[0] > self.stale_limit:
             return None
         return entry[1]
 
     def written_off(
         self, table: dict[int, tuple[int, FloatArray]], rid: int, k: int, since: int
     ) -> bool:
-        """Whether nothing of rid's in ``table`` is newer than STALE_LIMIT steps before k,
-        counting from ``since`` (the step rid came into view): not worth waiting for."""
+        """Whether nothing of rid's in ``table`` is newer than ``stale_limit`` steps before
+        k, counting from ``since`` (the step rid came into view): not worth waiting for."""
         entry = table.get(rid)
         last = max(entry[0], since) if entry is not None else since
-        return k - last > STALE_LIMIT
+        return k - last > self.stale_limit
 
     def forget_before(self, k: int) -> None:
         """Drop step tables older than k, and plans older than needed for staleness."""
@@ -192,6 +193,7 @@ class SwarmSetup:
     params: ControllerParams
     ids: list[int]
     step_timeout: float  # [s]
+    stale_limit: int = STALE_LIMIT  # [steps]
 
 
 def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
@@ -220,8 +222,16 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
             raise protocol.ProtocolError("schema", f"params.{name} = {v!r}")
         else:
             values[name] = float(v)
+    stale_limit = msg.get("stale_limit", STALE_LIMIT)
+    if stale_limit < 0:
+        raise protocol.ProtocolError("schema", f"stale_limit = {stale_limit} < 0")
     return SwarmSetup(
-        region, density, ControllerParams(**values), list(msg["ids"]), float(msg["step_timeout"])
+        region,
+        density,
+        ControllerParams(**values),
+        list(msg["ids"]),
+        float(msg["step_timeout"]),
+        int(stale_limit),
     )
 
 
@@ -244,7 +254,7 @@ class AgentProcess:
         self._seq = 0
         self.swarm = swarm
         self.setup = setup
-        self.world = World()
+        self.world = World(stale_limit=setup.stale_limit)
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
 
     # -- receiving -----------------------------------------------------------------------
@@ -439,7 +449,7 @@ class AgentProcess:
         if entry is None:
             return None
         k_plan, u = entry
-        if k - 1 - k_plan > STALE_LIMIT:
+        if k - 1 - k_plan > self.world.stale_limit:
             return None
         extra = (k - 1 - k_plan) * self.setup.params.update_every
         if extra <= 0:
@@ -553,6 +563,12 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         help="Zenoh endpoint of the router (default tcp/127.0.0.1:7447)",
     )
     parser.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    parser.add_argument(
+        "--lease",
+        type=int,
+        default=LEASE_MS,
+        help=f"Zenoh lease [ms]: a freeze or cut link is noticed after it (default {LEASE_MS})",
+    )
     args = parser.parse_args(argv)
     try:
         ids = [args.id] if args.id is not None else parse_ids(args.ids)
@@ -562,12 +578,19 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     if args.id is not None and args.id < 0:
         print("drhcc agent: --id must be non-negative", file=sys.stderr)
         return 2
+    if not MIN_LEASE_MS <= args.lease <= MAX_LEASE_MS:
+        print(
+            f"drhcc agent: --lease must be in [{MIN_LEASE_MS}, {MAX_LEASE_MS}] ms, "
+            f"got {args.lease}",
+            file=sys.stderr,
+        )
+        return 2
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
     try:
-        bus = Bus(make_config("client", connect=connect))
+        bus = Bus(make_config("client", connect=connect, lease_ms=args.lease))
         prefix = protocol.key(args.swarm)
         # neighbours' plans ride on their positions: agents never subscribe to plans
         bus.subscribe(f"{prefix}/agent/*/position")

@@ -22,6 +22,7 @@ from typing import Any
 import zenoh
 
 LEASE_MS = 1000
+MIN_LEASE_MS, MAX_LEASE_MS = 100, 600_000  # below 100 ms a busy machine gives false alarms
 KEEP_ALIVE = 4  # keep-alives per lease
 TX_QUEUE_BATCHES = 8
 WAIT_BEFORE_DROP_US = 10_000  # [us]

@@ -183,7 +183,7 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     "inject": {"span": _num},
     # robot id -> [pid, host] of the process holding its token (process faults)
     "injected": {"pids": _map},
-    "scenario": {"faults": _map},
+    "scenario": {"faults": _map, "stale_limit": _int},
     # the cell was cut from this step's position of every robot in the world
     "centroid": {"exact": _bool},
     # a position also carries the robot's latest plan (made at step uk), so neighbours

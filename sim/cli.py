@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agents.agent import STALE_LIMIT
+from agents.net import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
 from agents.params import CONTROLLERS
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
@@ -219,6 +221,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 faults=plan,
                 swarm=args.swarm,
                 hold=args.hold,
+                lease_ms=args.lease,
+                stale_limit=args.stale_limit,
                 on_router=partial(_announce_router, args.swarm),
             )
     finally:
@@ -236,9 +240,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     if args.connect:
-        config = make_config("client", connect=args.connect)
+        config = make_config("client", connect=args.connect, lease_ms=args.lease)
     else:
-        config = make_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"])
+        listen = args.listen or ["tcp/127.0.0.1:7447"]
+        config = make_config("router", listen=listen, lease_ms=args.lease)
     progress = Progress(scenario.duration)
     with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
         sim = Simulator(
@@ -250,6 +255,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             on_step=lambda r: progress.update(r.t, r.residual),
         )
         sim.hold = args.hold
+        sim.stale_limit = args.stale_limit
         sim.start()
         print(
             f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
@@ -341,12 +347,40 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
+        "--lease",
+        type=_lease,
+        default=LEASE_MS,
+        help=f"Zenoh lease [ms] of every session: a freeze or cut link is noticed after it "
+        f"(default {LEASE_MS}, at least {MIN_LEASE_MS})",
+    )
+    p.add_argument(
+        "--stale-limit",
+        type=_stale_limit,
+        default=STALE_LIMIT,
+        help="staleness rule [steps]: a neighbour whose data is older is dropped from a "
+        f"robot's step and no longer waited for (default {STALE_LIMIT})",
+    )
+    p.add_argument(
         "--step-timeout",
         type=float,
         default=None,
         help="lockstep deadline of a step [s]; a late robot holds still "
         "(default 2, or 0.3 with link faults or --hold, where waiting out losses is normal)",
     )
+
+
+def _lease(text: str) -> int:
+    value = int(text)
+    if not MIN_LEASE_MS <= value <= MAX_LEASE_MS:
+        raise argparse.ArgumentTypeError(f"must be in [{MIN_LEASE_MS}, {MAX_LEASE_MS}] ms")
+    return value
+
+
+def _stale_limit(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 1000:
+        raise argparse.ArgumentTypeError("must be in [0, 1000] steps")
+    return value
 
 
 def _hold_option(p: argparse.ArgumentParser) -> None:

@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.net import AGENT_RUNTIME, Bus, make_config
+from agents.agent import STALE_LIMIT
+from agents.net import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from faults.link import plan_to_table
 from faults.plan import FaultPlan
 from faults.process import ProcessInjector, random_free_position
@@ -61,6 +62,7 @@ def spawn_agents(
     swarm: str,
     log_dir: Path | None = None,
     module: str = "faults.agent",
+    lease_ms: int = LEASE_MS,
 ) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned, same process group as this one)."""
     procs = []
@@ -76,6 +78,8 @@ def spawn_agents(
             endpoint,
             "--swarm",
             swarm,
+            "--lease",
+            str(lease_ms),
         ]
         err: Any = subprocess.DEVNULL
         if log_dir is not None:
@@ -126,6 +130,8 @@ def run_zenoh(
     wall_limit: float | None = None,
     hold: bool = False,
     on_router: Callable[[str], None] | None = None,
+    lease_ms: int = LEASE_MS,
+    stale_limit: int = STALE_LIMIT,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
 
@@ -134,7 +140,7 @@ def run_zenoh(
     """
     endpoint = f"tcp/127.0.0.1:{port or free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
-    bus = Bus(make_config("router", listen=[endpoint]))
+    bus = Bus(make_config("router", listen=[endpoint], lease_ms=lease_ms))
     recorder = None
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
@@ -156,10 +162,11 @@ def run_zenoh(
         )
         sim.wall_limit = wall_limit
         sim.hold = hold
+        sim.stale_limit = stale_limit
         sim.seed = faults.seed if faults else 0
         sim.start()
         groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
-        procs = spawn_agents(groups, endpoint, swarm, log_dir)
+        procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms)
         if on_started:
             on_started([p.pid for p in procs])
         if on_router:
@@ -167,7 +174,7 @@ def run_zenoh(
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
-                proc = spawn_agents([[rid]], endpoint, swarm, log_dir)[0]
+                proc = spawn_agents([[rid]], endpoint, swarm, log_dir, lease_ms=lease_ms)[0]
                 procs.append(proc)
                 return proc.pid
 

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents import protocol
+from agents.agent import STALE_LIMIT
 from agents.net import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
 from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
@@ -49,6 +50,7 @@ def scenario_message(
     step_timeout: float,
     extra_ids: tuple[int, ...] = (),
     faults: dict[str, Any] | None = None,
+    stale_limit: int = STALE_LIMIT,
 ) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start."""
     params = {k: v for k, v in vars(scenario.params).items()}
@@ -63,6 +65,7 @@ def scenario_message(
         ids=list(scenario.ids) + [i for i in extra_ids if i not in scenario.ids],
         positions=np.asarray(scenario.positions).tolist(),
         step_timeout=step_timeout,
+        stale_limit=stale_limit,
         **({"faults": faults} if faults else {}),
     )
 
@@ -103,6 +106,7 @@ class Simulator:
     seed: int = 0  # for random choices of runtime faults (an added robot's position)
     hold: bool = False  # run to the end of the duration even once converged
     paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
+    stale_limit: int = STALE_LIMIT  # [steps] the agents' staleness rule (served to them)
 
     @property
     def prefix(self) -> str:
@@ -115,7 +119,12 @@ class Simulator:
         self.bus.serve(  # built per query: runtime faults change ids and link faults
             f"{self.prefix}/sim/scenario",
             lambda: scenario_message(
-                self.scenario, self.swarm, self.step_timeout, self.extra_ids, self.link_faults
+                self.scenario,
+                self.swarm,
+                self.step_timeout,
+                self.extra_ids,
+                self.link_faults,
+                self.stale_limit,
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")

@@ -198,17 +198,21 @@ def test_sigkilled_simulator_leaves_a_replayable_recording(
         assert np.array_equal(step.positions, gaussian_local.steps[step.k].positions)
 
 
-def test_agent_refuses_bad_ids_with_exit_2() -> None:
-    """`drhcc agent --ids 5-2` is refused before connecting."""
+@pytest.mark.parametrize(
+    ("args", "says"), [(("--ids", "5-2"), "--ids"), (("--id", "1", "--lease", "50"), "--lease")]
+)
+def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str) -> None:
+    """`drhcc agent --ids 5-2`, or a lease too short to be safe, is refused before
+    connecting."""
     out = subprocess.run(
-        [sys.executable, "-m", "agents.agent", "--ids", "5-2"],
+        [sys.executable, "-m", "agents.agent", *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=60,
         check=False,
     )
-    assert out.returncode == 2 and "--ids" in out.stderr
+    assert out.returncode == 2 and says in out.stderr
 
 
 def test_parse_ids_ranges() -> None:
@@ -218,3 +222,27 @@ def test_parse_ids_ranges() -> None:
     assert parse_ids("0-2,5") == [0, 1, 2, 5]
     with pytest.raises(ValueError, match="--ids"):
         parse_ids("a-b")
+
+
+def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() -> None:
+    """--stale-limit reaches every agent in the scenario message; with a limit of L a
+    neighbour's data is used for L steps after its last message and then dropped (and
+    not waited for); a scenario message with a negative limit is refused."""
+    from agents.agent import World, setup_from_message
+    from sim.world import scenario_message
+
+    sc = load_scenario("paper-uniform-20")
+    raw = scenario_message(sc, "default", 0.3, stale_limit=5)
+    setup = setup_from_message(protocol.decode("scenario", raw))
+    assert setup.stale_limit == 5
+    for limit in (0, 1, 5):
+        w = World(stale_limit=limit)
+        w.remember(w.latest_pos, 7, 10, np.array([0.5, 0.5]))
+        used = [k for k in range(10, 20) if w.recent(w.latest_pos, 7, k) is not None]
+        assert used == list(range(10, 11 + limit))
+        waited = [k for k in range(10, 20) if not w.written_off(w.latest_pos, 7, k, 0)]
+        assert waited == used
+    bad = msgpack.unpackb(raw)
+    bad["stale_limit"] = -1
+    with pytest.raises(protocol.ProtocolError, match="stale_limit"):
+        setup_from_message(protocol.decode("scenario", msgpack.packb(bad)))
