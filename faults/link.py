@@ -16,8 +16,8 @@ whatever order the samples arrive in.
 - partition: a receiver in one group hears nobody of another group until ``heal``.
 - slow: the robot's step takes ``extra`` [s] more (compute fault, not a link fault).
 
-``robots`` on a link event are the senders whose traffic is affected (empty: all); the
-key pattern is matched against the key relative to ``drhcc/<swarm>/``.
+``robots`` on a link event are the senders whose traffic is affected, ``to`` the
+receivers (empty: all); the key pattern is matched against the key relative to ``drhcc/<swarm>/``.
 """
 
 from __future__ import annotations
@@ -65,7 +65,9 @@ def plan_to_table(plan: FaultPlan) -> dict[str, Any]:
         else:
             if e.kind not in ("heal",):
                 entry["robots"] = list(e.robots)
-            entry.update({k: v for k, v in e.params.items() if v is not None})
+            for name, value in e.params.items():
+                if value is not None:
+                    entry[name] = list(value) if isinstance(value, tuple) else value
         events.append(entry)
     return {"name": plan.name, "description": plan.description, "seed": plan.seed, "events": events}
 
@@ -142,7 +144,12 @@ class LinkFaults:
                 return []
 
         def applies(e: FaultEvent) -> bool:
-            return (not e.robots or sender in e.robots) and key_matches(e.params["keys"], rel)
+            to = e.params.get("to", ())
+            return (
+                (not e.robots or sender in e.robots)
+                and (not to or any(h in to for h in self.hosts))
+                and key_matches(e.params["keys"], rel)
+            )
 
         out: list[Delivery] = [(0.0, ev)]
         for n, e in self._active("drop", t):

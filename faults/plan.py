@@ -27,6 +27,7 @@ Format (times in [s] of sim time, positions in [m])::
     keys = "agent/*/*"             # optional key pattern under drhcc/<swarm>/
                                    #   (default "agent/**": all agent traffic)
     robots = []                    # optional: only traffic sent by these robots (empty: all)
+    to = [5, 6]                    # optional: only traffic received by these (empty: all)
 
     [[events]]
     t = 0.2
@@ -48,13 +49,13 @@ Event kinds and the keys each takes (besides ``t`` and ``kind``; required ones f
 | ``pause``   | robots                                 | SIGSTOP                                  |
 | ``resume``  | robots                                 | SIGCONT (each robot must be paused)      |
 | ``add``     | id, position                           | start a new agent process for robot id   |
-| ``drop``    | rate; until, keys, robots              | each message lost with probability rate  |
-| ``delay``   | mean; jitter, until, keys, robots      | each message delivered after             |
+| ``drop``    | rate; until, keys, robots, to          | each message lost with probability rate  |
+| ``delay``   | mean; jitter, until, keys, robots, to  | each message delivered after             |
 |             |                                        | max(0, mean + U(-jitter, jitter)) [s]    |
-| ``duplicate`` | rate; until, keys, robots            | each message delivered twice w.p. rate   |
-| ``reorder`` | rate; until, keys, robots              | w.p. rate a message is held back and     |
+| ``duplicate`` | rate; until, keys, robots, to        | each message delivered twice w.p. rate   |
+| ``reorder`` | rate; until, keys, robots, to          | w.p. rate a message is held back and     |
 |             |                                        | delivered after the next one on its key  |
-| ``corrupt`` | rate; until, keys, robots              | w.p. rate the payload's bytes are garbled|
+| ``corrupt`` | rate; until, keys, robots, to          | w.p. rate the payload's bytes are garbled|
 | ``partition`` | groups                               | robots in different groups cannot hear   |
 |             |                                        | each other (both directions)             |
 | ``heal``    | (none)                                 | ends the partition                       |
@@ -64,10 +65,12 @@ Event kinds and the keys each takes (besides ``t`` and ``kind``; required ones f
 Semantics: a link or compute fault is active for ``t <= sim time < until`` (to the end of
 the run without ``until``); faults that overlap act independently, in plan order. Link
 faults draw from one random source seeded with ``seed``, so the same plan and seed give
-the same run. ``robots`` of a link fault selects messages by their sender; an empty list
-means all senders. ``jitter`` defaults to 0. A robot in no partition group is not cut off
-from anyone; a later ``partition`` replaces the current one; ``heal`` ends only the
-partition, not other link faults. Events are ordered by ``t``; events with the same ``t``
+the same run. ``robots`` of a link fault selects messages by their sender, ``to`` by
+their receiver (the process hosting one of those robots); an empty list means all. So
+``robots = [3], to = [5]`` is the link from robot 3 to robot 5, one way. ``jitter``
+defaults to 0. A robot in no partition group is not cut off from anyone; a later
+``partition`` replaces the current one; ``heal`` ends only the partition, not other
+link faults. Events are ordered by ``t``; events with the same ``t``
 keep the file's order.
 
 Rules: integers are accepted where a number is expected, booleans never; ``seed``,
@@ -124,7 +127,7 @@ DEFAULT_KEYS = "agent/**"
 DEFAULT_SEED = 0
 
 _TOP_KEYS = ("name", "description", "seed", "events")
-_WINDOW = ("until", "keys", "robots")
+_WINDOW = ("until", "keys", "robots", "to")
 #: per kind: the keys it takes besides t and kind, required ones first
 _KIND_KEYS: dict[str, tuple[str, ...]] = {
     "kill": ("robots",),
@@ -176,8 +179,9 @@ class FaultEvent:
     add; ``()`` for partition and heal. ``params`` (read-only) by kind:
 
     - add: ``{"id": int, "position": (x, y) [m] | None}`` (None: random free position)
-    - drop, duplicate, reorder, corrupt: ``{"rate": p, "until": t_end | None, "keys": str}``
-    - delay: ``{"mean": s, "jitter": s, "until": t_end | None, "keys": str}``
+    - drop, duplicate, reorder, corrupt: ``{"rate": p, "until": t_end | None, "keys": str,
+      "to": (receiving robots...)}``
+    - delay: ``{"mean": s, "jitter": s, "until": t_end | None, "keys": str, "to": (...)}``
     - partition: ``{"groups": ((ids...), (ids...), ...)}``
     - heal, kill, terminate, pause, resume: ``{}``
     - slow: ``{"extra": s, "until": t_end | None}``
@@ -384,13 +388,14 @@ def check_against(
                 )
             partitioned = False
             continue
-        for r in e.robots:
-            if r not in known:
-                later = "; it is added only later" if r in added else ""
-                raise FaultPlanError(
-                    f"{w}.robots: unknown robot id {r} at t={e.t:g} "
-                    f"(known: {_ids_text(known)}{later})"
-                )
+        for field_name, targets in (("robots", e.robots), ("to", e.params.get("to", ()))):
+            for r in targets:
+                if r not in known:
+                    later = "; it is added only later" if r in added else ""
+                    raise FaultPlanError(
+                        f"{w}.{field_name}: unknown robot id {r} at t={e.t:g} "
+                        f"(known: {_ids_text(known)}{later})"
+                    )
         if e.kind not in PROCESS_KINDS:
             continue
         for r in e.robots:
@@ -522,6 +527,8 @@ def _event(ev: Any, w: str) -> FaultEvent:
             params["until"] = until
         if kind != "slow":
             params["keys"] = _key_pattern(ev.get("keys", DEFAULT_KEYS), f"{w}.keys")
+            if "to" in ev:
+                params["to"] = _robot_list(ev["to"], f"{w}.to")
         robots = _robot_list(ev.get("robots", []), f"{w}.robots")
     return FaultEvent(t=t, kind=kind, robots=robots, params=MappingProxyType(params), where=w)
 

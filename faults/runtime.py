@@ -93,4 +93,5 @@ def describe(entry: Mapping[str, Any]) -> str:
         if kind == "delay"
         else f"rate {entry['rate']:g}"
     )
-    return f"{kind} {what} on {entry.get('keys', 'agent/**')} from {robots}, {window}"
+    to = ",".join(map(str, entry.get("to", []))) or "all"
+    return f"{kind} {what} on {entry.get('keys', 'agent/**')} from {robots} to {to}, {window}"

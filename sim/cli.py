@@ -135,6 +135,8 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
         entry["robots"] = list(args.robots)
     elif kind in ("add", "partition", "heal") and args.robots:
         raise ValueError(f"{kind} takes no robot ids (add: --id N; partition: --groups)")
+    if args.to and kind not in ("drop", "delay", "duplicate", "reorder", "corrupt"):
+        raise ValueError(f"{kind} takes no --to (only drop, delay, duplicate, reorder, corrupt)")
     if kind not in needs and (args.span is not None or args.after):
         raise ValueError(f"{kind} takes effect now and has no window (--for/--after)")
     if kind == "add":
@@ -161,6 +163,8 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
             entry["keys"] = args.keys
         if args.robots:
             entry["robots"] = list(args.robots)
+        if args.to:
+            entry["to"] = parse_ids(args.to)
     return entry
 
 
@@ -479,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     flt.add_argument("--jitter", type=float, help="delay: +- jitter [s]")
     flt.add_argument("--extra", type=float, help="slow: extra time per step [s]")
     flt.add_argument("--keys", help="link faults: key pattern under drhcc/<swarm>/ (agent/**)")
+    flt.add_argument("--to", help="link faults: only traffic received by these robots, e.g. 5,6")
     flt.add_argument(
         "--for", dest="span", type=float, help="link faults: window length [s] of sim time"
     )

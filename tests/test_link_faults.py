@@ -69,6 +69,27 @@ def _table(plan) -> dict:
     return plan_to_table(plan)
 
 
+def test_a_one_way_link_fault_hits_only_that_sender_and_receiver() -> None:
+    """robots = [3], to = [5]: robot 5 loses everything robot 3 sends, and nothing else;
+    robot 6 hears robot 3; a `to` naming an unknown robot is refused by the plan check."""
+    from faults.plan import FaultPlanError, check_against
+
+    table = {
+        "name": "one-way",
+        "events": [{"t": 0.0, "kind": "drop", "rate": 1.0, "robots": [3], "to": [5]}],
+    }
+    plan = plan_from_table(table, "test")
+    events = _stream(steps=10, robots=8)
+    at5 = _delivered(LinkFaults(plan, [5], H_C), events)
+    at6 = _delivered(LinkFaults(plan, [6], H_C), events)
+    everything = {(e.key, int(protocol.unpack(e.payload)["k"])) for e in events}
+    assert at6 == everything
+    assert at5 == {(key, k) for key, k in everything if key.split("/")[3] != "3"}
+    bad = plan_from_table({**table, "events": [{**table["events"][0], "to": [42]}]}, "test")
+    with pytest.raises(FaultPlanError, match=r"events\[0\]\.to: unknown robot id 42"):
+        check_against(bad, ids=range(8), duration=1.0)
+
+
 def test_partition_cuts_the_halves_until_the_heal() -> None:
     """A receiver in 0-9 hears nobody of 10-19 between the split and the heal."""
     plan = load_plan("partition-halves")

@@ -54,7 +54,7 @@ def test_stamp_sets_the_sim_time_and_refuses_what_a_plan_would() -> None:
     kw = {"known": range(8), "duration": 5.0, "partition_in_force": False}
     event, entry = stamp({"kind": "drop", "rate": 0.2}, 1.25, 0.5, **kw)
     assert (event.t, event.until, entry["keys"]) == (1.25, 1.75, "agent/**")
-    assert describe(entry) == "drop rate 0.2 on agent/** from all, 1.25-1.75 s"
+    assert describe(entry) == "drop rate 0.2 on agent/** from all to all, 1.25-1.75 s"
     with pytest.raises(FaultPlanError, match=r"^rate: must be in \[0, 1\]"):
         stamp({"kind": "drop", "rate": 2.0}, 1.0, None, **kw)
     with pytest.raises(FaultPlanError, match="unknown robot id 42"):
@@ -78,6 +78,7 @@ def test_stamp_sets_the_sim_time_and_refuses_what_a_plan_would() -> None:
         (("kill",), "name the robots"),
         (("heal", "--for", "1"), "no window"),
         (("add", "--position", "half,way"), "--position"),
+        (("kill", "3", "--to", "5"), "takes no --to"),
     ],
 )
 def test_bad_fault_options_are_refused_before_anything_is_sent(
