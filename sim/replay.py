@@ -394,7 +394,8 @@ def _channel_groups(channels: dict[str, int]) -> dict[str, tuple[int, int]]:
 def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
     """Publish every recorded network sample again on Zenoh, paced like the recording.
 
-    Raw samples only (topics outside ``/world/`` and ``/foxglove/``), each on its own
+    Raw samples only (topics outside ``/world/``, ``/foxglove/`` and ``/fault/``: a
+    fault request republished would be injected again), each on its own
     key with its recorded bytes, in log-time order; sample i goes out
     ``(log_time_i - log_time_0) / speed`` after the first. A truncated file
     re-publishes its prefix.
@@ -408,7 +409,9 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
         raise ValueError(f"speed must be finite and > 0, got {speed}")
     messages, _ = read_messages(Path(path))
     # stable: a truncated file is in file order, equal log times keep it
-    samples = sorted((m for m in messages if _is_raw(m.topic)), key=lambda m: m.log_time_ns)
+    # fault requests and replies are not republished: that would inject the faults again
+    wanted = (m for m in messages if _is_raw(m.topic) and "/fault/" not in m.topic)
+    samples = sorted(wanted, key=lambda m: m.log_time_ns)
     if not samples:
         _log.info("%s: no network samples to re-publish", path)
         return 0

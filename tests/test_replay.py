@@ -290,6 +290,13 @@ def _zenoh_recording(path: Path, *, missing_last: tuple[str, ...] = ()) -> RunRe
                     log_time_ns=t_ns + rid,
                     publish_time_ns=t_ns,
                 )
+            if n == 1:  # a runtime fault request: recorded, never republished
+                rec.write(
+                    "drhcc/s1/fault/request",
+                    {"event": {"kind": "heal"}, "after": 0.0, "nonce": "x"},
+                    log_time_ns=t_ns + 7,
+                    publish_time_ns=t_ns,
+                )
             msgs = _step_messages(step, result.ids)
             msgs["metrics"]["missed"] = [result.ids[n]] if n % 2 else []
             msgs["metrics"]["dropped"] = {"stale": n, "malformed": 1}
@@ -314,7 +321,8 @@ def test_zenoh_recording_counts_raw_samples_missed_and_dropped(tmp_path: Path) -
     result, info = load_recording(path)
     assert (info.swarm, info.transport) == ("s1", "zenoh")
     assert info.updates == 5 and info.dropped_updates == 0
-    assert info.raw_samples == 15 and info.channels["drhcc/s1/agent/0/plan"] == 5
+    assert info.raw_samples == 16 and info.channels["drhcc/s1/agent/0/plan"] == 5
+    assert info.channels["drhcc/s1/fault/request"] == 1  # 15 plans and a fault request
     assert info.missed == 2  # updates 1 and 3
     assert info.dropped == {"malformed": 5, "stale": 0 + 1 + 2 + 3 + 4}
     assert info.dropped_total == 15
@@ -378,7 +386,8 @@ class _FakeBus:
 def test_republish_sends_raw_samples_paced_by_log_time(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Raw samples go out in log-time order, bytes unchanged, spaced by dt / speed."""
+    """Raw samples go out in log-time order, bytes unchanged, spaced by dt / speed; the
+    recorded fault requests do not (republishing must not inject faults again)."""
     import agents.net
     import sim.replay
 
