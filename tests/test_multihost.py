@@ -149,6 +149,14 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
     assert topics.get(f"{prefix}/world/positions") == summary["steps"] + 1
 
 
+def _gone_robot(text: str) -> int | None:
+    """The robot of a recorded token loss ``gone drhcc/<swarm>/alive/<id>/...``."""
+    parts = text.split("/")
+    if text.startswith("gone ") and len(parts) >= 4 and parts[3].isdigit():
+        return int(parts[3])
+    return None
+
+
 CUT = 1.5  # [s] of wall time host B's link is down: past the 1 s lease, within SIM_GRACE
 
 
@@ -200,6 +208,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
         while "residual" not in (line := sim_err.readline()):  # the first tenth is done
             assert line, "".join(lines)
             lines.append(line)
+        cut_ns = time.time_ns()
         hosts.set_link("b", up=False)
         time.sleep(CUT)  # the fault itself lasts this long; nothing is awaited here
         hosts.set_link("b", up=True)
@@ -232,7 +241,18 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
         gone = {r for r in host_b if removed[r]["t"] <= step.t < returned[r]["t"]}
         assert not gone & set(res.step_ids(step))
         assert all(not gone & set(nb) for nb in step.neighbours)
+    # how soon the cut was noticed [ms of wall time]: the recorded token losses (the log
+    # time of a foxglove/log record is when the sim saw it); a figure, not an assertion
+    gone_ms = [
+        (m.log_time_ns - cut_ns) / 1e6
+        for m in read_messages(out / "run.mcap")[0]
+        if m.topic == f"drhcc/{SWARM}/foxglove/log"
+        and m.log_time_ns > cut_ns
+        and _gone_robot(m.decode()["message"]) in host_b
+    ]
+    assert len(gone_ms) >= 10
     print(
-        f"cut host B for {CUT} s: removed at t = {min(r['t'] for r in removed.values()):.2f} s, "
+        f"cut host B for {CUT} s: tokens gone after {min(gone_ms):.0f}-{max(gone_ms):.0f} ms, "
+        f"removed at t = {min(r['t'] for r in removed.values()):.2f} s, "
         f"back at t = {min(a['t'] for a in returned.values()):.2f} s"
     )
