@@ -22,7 +22,7 @@ from matplotlib.patches import Polygon
 from matplotlib.path import Path as MplPath
 from numpy.typing import NDArray
 
-__all__ = ["DPI", "MAP_SIZE", "METRICS_SIZE", "write_figures"]
+__all__ = ["DPI", "MAP_SIZE", "METRICS_SIZE", "metrics_size", "write_figures"]
 
 FloatArray = NDArray[np.float64]
 DensityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -272,9 +272,21 @@ def _metrics_figure(
     events: Sequence[tuple[float, str]],
     path: Path,
 ) -> None:
-    fig = Figure(figsize=METRICS_SIZE, dpi=DPI, layout="constrained")
+    lines = _event_key(events)
+    width, height = metrics_size(len(events))
+    key_height = height - METRICS_SIZE[1]
+    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(3, 1, sharex=True)
+    if lines:
+        grid = fig.add_gridspec(4, 1, height_ratios=[1, 1, 1, key_height / (METRICS_SIZE[1] / 3)])
+        axes = [fig.add_subplot(grid[0])]
+        axes += [fig.add_subplot(grid[i], sharex=axes[0]) for i in (1, 2)]
+        note = fig.add_subplot(grid[3])
+        note.axis("off")
+        note.text(0, 1, "\n".join(lines), va="top", ha="left", fontsize=7, color="darkred",
+                  family="monospace", transform=note.transAxes)  # fmt: skip
+    else:
+        axes = list(fig.subplots(3, 1, sharex=True))
     panels = (("residual", "residual [m]", True), ("J", "J", False), ("H_star", "H*", True))
     for ax, (key, label, log) in zip(axes, panels, strict=True):
         values = np.asarray(series.get(key, []), dtype=float)
@@ -294,18 +306,19 @@ def _metrics_figure(
         ax.grid(True, which="major", alpha=0.3)
         for when, _ in events:
             ax.axvline(when, color="red", ls="--", lw=0.8, alpha=0.7)
-    for when, text in events:
+    for n, (when, _) in enumerate(events):  # numbers on the plot, the texts in the key
         axes[0].annotate(
-            text,
+            str(n + 1),
             (when, 1.0),
             xycoords=("data", "axes fraction"),
-            xytext=(2, -2),
+            xytext=(2, -2 - 8 * (n % 3)),  # staggered: close markers stay readable
             textcoords="offset points",
-            rotation=90,
             va="top",
             fontsize=7,
             color="red",
         )
+    for ax in axes[:2]:
+        ax.tick_params(labelbottom=False)
     span = np.concatenate([t, [when for when, _ in events]])
     span = span[np.isfinite(span)]
     if span.size and span.max() > span.min():
@@ -313,6 +326,29 @@ def _metrics_figure(
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"{title}: metrics")
     _save(fig, path)
+
+
+MAX_KEY_LINES = 16
+KEY_WIDTH = 88  # [characters] per line of the marker key
+KEY_LINE = 0.16  # [in] per line of 7 pt text
+
+
+def metrics_size(n_events: int) -> tuple[float, float]:
+    """The metrics figure's size [in]: METRICS_SIZE plus the key of its markers."""
+    n_lines = min(n_events, MAX_KEY_LINES) + (n_events > MAX_KEY_LINES)
+    extra = KEY_LINE * n_lines + 0.2 if n_lines else 0.0
+    return METRICS_SIZE[0], METRICS_SIZE[1] + extra
+
+
+def _event_key(events: Sequence[tuple[float, str]]) -> list[str]:
+    """One line per marker, ``n  t = ... s  text``, at most MAX_KEY_LINES (then a count)."""
+    lines = [
+        f"{n + 1:>2}  t = {when:7.3f} s  {text}"[:KEY_WIDTH]
+        for n, (when, text) in enumerate(events[:MAX_KEY_LINES])
+    ]
+    if len(events) > MAX_KEY_LINES:
+        lines.append(f"    ... and {len(events) - MAX_KEY_LINES} more (summary.json: events)")
+    return lines
 
 
 def _save(fig: Figure, path: Path) -> None:

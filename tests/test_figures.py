@@ -7,7 +7,7 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 
-from sim.figures import DPI, MAP_SIZE, METRICS_SIZE, write_figures
+from sim.figures import DPI, MAP_SIZE, METRICS_SIZE, metrics_size, write_figures
 
 SQUARE = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
 
@@ -30,13 +30,13 @@ def expected_shape(size: tuple[float, float]) -> tuple[int, int, int]:
     return round(size[1] * DPI), round(size[0] * DPI), 4
 
 
-def check_images(paths: list[Path], out: Path) -> None:
+def check_images(paths: list[Path], out: Path, n_events: int = 0) -> None:
     names = ["start.png", "final.png", "trajectories.png", "metrics.png"]
     assert paths == [out / name for name in names]
     for path in paths:
         assert path.stat().st_size > 1000
         image = matplotlib.image.imread(path)
-        size = METRICS_SIZE if path.name == "metrics.png" else MAP_SIZE
+        size = metrics_size(n_events) if path.name == "metrics.png" else MAP_SIZE
         assert image.shape == expected_shape(size)
         assert image[..., :3].std() > 0  # something was drawn
 
@@ -68,7 +68,9 @@ def test_four_panels_are_written(tmp_path: Path) -> None:
         title="two robots",
         events=[(0.5, "kill 3"), (1.5, "add 9")],
     )
-    check_images(paths, out)
+    check_images(paths, out, n_events=2)
+    # the markers' key makes the figure taller, a line per marker
+    assert metrics_size(2)[1] > metrics_size(0)[1] == METRICS_SIZE[1]
 
 
 def test_no_h_star_robot_outside_and_empty_cell(tmp_path: Path) -> None:
