@@ -386,10 +386,12 @@ class _FakeBus:
 def test_republish_sends_raw_samples_paced_by_log_time(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Raw samples go out in log-time order, bytes unchanged, spaced by dt / speed; the
-    recorded fault requests do not (republishing must not inject faults again)."""
-    import agents.net
+    """Through a real Zenoh router on loopback: the raw samples arrive in log-time order
+    with their bytes unchanged, spaced by dt / speed (a fake clock, so the test does not
+    wait); the recorded fault request does not go out (that would inject it again)."""
     import sim.replay
+    from agents.net import Bus, make_config
+    from sim.launcher import free_port
 
     path = tmp_path / "zenoh.mcap"
     _zenoh_recording(path)
@@ -403,15 +405,17 @@ def test_republish_sends_raw_samples_paced_by_log_time(
         sleeps.append(seconds)
         clock[0] += seconds
 
-    _FakeBus.instances.clear()
-    monkeypatch.setattr(agents.net, "Bus", _FakeBus)
     fake_time = types.SimpleNamespace(monotonic=lambda: clock[0], sleep=sleep)
     monkeypatch.setattr(sim.replay, "time", fake_time)
-    sent = republish(path, ["tcp/127.0.0.1:7447"], speed=2.0)
-
-    (bus,) = _FakeBus.instances
-    assert bus.closed and sent == len(raw) == 15
-    assert bus.put_calls == [(m.topic, m.data) for m in raw]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Bus(make_config("router", listen=[endpoint])) as router:
+        router.subscribe("drhcc/**")
+        sent = republish(path, [endpoint], speed=2.0)
+        got = []
+        while len(got) < sent and (ev := router.next_event(10.0)) is not None:
+            got.append((ev.key, ev.payload))
+    assert sent == len(raw) == 15
+    assert got == [(m.topic, m.data) for m in raw]
     span = (raw[-1].log_time_ns - raw[0].log_time_ns) / 1e9
     assert sum(sleeps) == pytest.approx(span / 2.0)
     with pytest.raises(ValueError, match="speed"):
