@@ -30,6 +30,14 @@ SIGNALS = {
 }
 
 
+def send(pid: int, action: str) -> None:
+    """The action's signal to process pid. A terminate is followed by SIGCONT: a paused
+    process would otherwise hold the SIGTERM and never leave."""
+    os.kill(pid, SIGNALS[action])
+    if action == "terminate":
+        os.kill(pid, signal.SIGCONT)
+
+
 @dataclass
 class ProcessInjector:
     """Fires the plan's process events whose time has come.
@@ -59,14 +67,13 @@ class ProcessInjector:
             self.pids[rid] = self.spawn(rid)
             text = f"fault add: robot {rid} (pid {self.pids[rid]})"
         else:
-            sig = SIGNALS[event.kind]
             done = []
             for rid in event.robots:
                 pid = self.pids.get(rid)
                 if pid is None:
                     continue
                 try:
-                    os.kill(pid, sig)
+                    send(pid, event.kind)
                     done.append(str(rid))
                 except ProcessLookupError:
                     done.append(f"{rid} (already gone)")

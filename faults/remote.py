@@ -20,7 +20,7 @@ from typing import Any
 
 from agents import protocol
 from agents.net import AGENT_RUNTIME, Bus, host_name, make_config
-from faults.process import SIGNALS
+from faults.process import send
 
 REPLY_TIMEOUT = 5.0  # [s] for the simulator to answer a request
 
@@ -102,7 +102,7 @@ def signal_holders(action: str, pids: Mapping[str, Any]) -> list[tuple[int, int]
     done = []
     for rid, pid in targets:
         try:
-            os.kill(pid, SIGNALS[action])
+            send(pid, action)
         except ProcessLookupError:
             continue
         done.append((rid, pid))

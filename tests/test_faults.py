@@ -156,3 +156,34 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert [r["id"] for r in summary["removed"]] == [3]
     assert 3 not in summary["ids"]
+
+
+def test_terminate_reaches_a_paused_process() -> None:
+    """A graceful departure of a paused agent: its SIGTERM handler must get to run, so
+    terminate sends SIGCONT after SIGTERM and the process leaves (exit 0)."""
+    import os
+    import signal
+
+    from faults.process import send
+
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import signal, sys, time\n"
+            "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(60)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert child.stdout is not None and child.stdout.readline() == "ready\n"
+        send(child.pid, "pause")
+        send(child.pid, "terminate")
+        assert child.wait(timeout=10) == 0
+    finally:
+        if child.poll() is None:
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait()
