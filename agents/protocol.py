@@ -180,7 +180,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 OPTIONAL: dict[str, dict[str, Checker]] = {
     "plan": {"timings": _timings, "stale": _int, "faults": _counts, "fault_log": _fault_log},
     # the window's length [s] from the stamped start (absent: to the end of the run)
-    "inject": {"span": _num},
+    "inject": {"span": _num, "host": _str},  # host: the requester's (signals need it)
     # robot id -> [pid, host] of the process holding its token (process faults)
     "injected": {"pids": _map},
     "scenario": {"faults": _map, "stale_limit": _int},

@@ -52,7 +52,12 @@ def request(
     with bus:
         reply_key = protocol.key(swarm, "fault", "reply", nonce)
         bus.subscribe(reply_key)  # declared before the request goes out on this link
-        fields: dict[str, Any] = {"event": dict(entry), "after": float(after), "nonce": nonce}
+        fields: dict[str, Any] = {
+            "event": dict(entry),
+            "after": float(after),
+            "nonce": nonce,
+            "host": host_name(),
+        }
         if span is not None:
             fields["span"] = float(span)
         bus.put(protocol.key(swarm, "fault", "request"), protocol.encode("inject", 0, 0, **fields))

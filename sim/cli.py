@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import threading
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -214,6 +215,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 )
             from sim.launcher import run_zenoh
 
+            finish = _finish_on_ctrl_c() if args.hold else None
             result = run_zenoh(
                 scenario,
                 out_dir,
@@ -227,6 +229,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 hold=args.hold,
                 lease_ms=args.lease,
                 stale_limit=args.stale_limit,
+                finish=finish,
                 on_router=partial(_announce_router, args.swarm),
             )
     finally:
@@ -520,6 +523,25 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
     bench.set_defaults(func=_cmd_bench)
     return parser
+
+
+def _finish_on_ctrl_c() -> threading.Event:
+    """For a held run: the first Ctrl-C ends it at the next step, with every output
+    written; a second one aborts as usual."""
+    finish = threading.Event()
+
+    def handler(_signum: int, _frame: object) -> None:
+        if finish.is_set():
+            raise KeyboardInterrupt("SIGINT")
+        finish.set()
+        print(
+            "\ndrhcc run: finishing at the next step (Ctrl-C again to abort)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    signal.signal(signal.SIGINT, handler)
+    return finish
 
 
 def _terminate(signum: int, _frame: object) -> None:

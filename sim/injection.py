@@ -103,6 +103,11 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
                     f"robots: robot {rid} is not in swarm {sim.swarm!r} "
                     f"(in the world: {sorted(sim.world)})"
                 )
+            if "host" in msg and holder[1] != msg["host"]:  # refused before any record
+                raise FaultPlanError(
+                    f"robots: robot {rid} runs on host {holder[1]!r}, not {msg['host']!r}: "
+                    f"run drhcc faults {kind} on that host"
+                )
             pids[str(rid)] = list(holder)
         sim.note_signal(event.kind, event.robots)
     end = event.until if event.until is not None else event.t

@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from agents import protocol
 from agents.agent import STALE_LIMIT
 from agents.net import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from faults.link import plan_to_table
@@ -64,7 +66,9 @@ def spawn_agents(
     module: str = "faults.agent",
     lease_ms: int = LEASE_MS,
 ) -> list[subprocess.Popen[bytes]]:
-    """Start one agent process per group (spawned, same process group as this one)."""
+    """Start one agent process per group (spawned). Each is its own process group, so a
+    Ctrl-C at the terminal reaches only this process, which then stops them: a held run
+    can finish its last step with every robot still there."""
     procs = []
     env = {"ZENOH_RUNTIME": AGENT_RUNTIME, **os.environ, "PYTHONUNBUFFERED": "1"}
     for group in groups:
@@ -87,7 +91,12 @@ def spawn_agents(
             err = open(log_dir / f"agent-{group[0]}.log", "wb")  # noqa: SIM115
         procs.append(
             subprocess.Popen(
-                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                env=env,
+                process_group=0,
             )
         )
     return procs
@@ -132,6 +141,7 @@ def run_zenoh(
     on_router: Callable[[str], None] | None = None,
     lease_ms: int = LEASE_MS,
     stale_limit: int = STALE_LIMIT,
+    finish: threading.Event | None = None,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
 
@@ -161,6 +171,8 @@ def run_zenoh(
             link_faults=link,
         )
         sim.wall_limit = wall_limit
+        if finish is not None:  # set from outside (a signal handler): end at the next step
+            sim.finish = finish
         sim.hold = hold
         sim.stale_limit = stale_limit
         sim.seed = faults.seed if faults else 0
@@ -190,6 +202,10 @@ def run_zenoh(
     finally:
         if injector is not None:
             injector.resume_all()
+        try:  # interrupted: tell the agents, so they leave at once (stop_processes waits)
+            bus.put(f"drhcc/{swarm}/sim/control", protocol.encode("control", 0, 0.0, cmd="stop"))
+        except Exception:  # noqa: BLE001 - the session may be gone already
+            pass
         stop_processes(procs)
         if recorder is not None:
             recorder.close()

@@ -101,6 +101,8 @@ def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]
     }
     if rec.plans is not None:
         msgs["plans"] = {**base, "plans": rec.plans.tolist()}
+    else:  # the last update of a run (converged, out of time, or ended early)
+        msgs["metrics"]["final"] = True
     return msgs
 
 

@@ -195,7 +195,11 @@ def _step(k: int, parts: dict[str, dict[str, Any]]) -> StepRecord:
 
 
 def _is_final(parts: dict[str, dict[str, Any]], scenario: Scenario) -> bool:
-    """True if nothing is planned after this update: converged or out of time."""
+    """True if nothing is planned after this update: marked final by the writer (also a
+    run ended early: Ctrl-C of a held run, a wall-time limit), or, in a recording from
+    before that mark, converged or out of time."""
+    if parts["metrics"].get("final") is True:
+        return True
     params = scenario.params
     max_updates = math.ceil(scenario.duration / params.h_c - 1e-9)
     tol = scenario.residual_tol * scenario.region.diameter

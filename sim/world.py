@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -99,6 +100,7 @@ class Simulator:
     before_step: Callable[[Simulator, float], None] | None = None  # fault injection hook
     last_fault_time: float | None = None  # [s] no convergence stop before this
     wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
+    finish: threading.Event = field(default_factory=threading.Event)  # end at next step
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
     link_faults: dict[str, Any] | None = None  # the plan's table, for the agents' links
     agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # decisions
@@ -226,6 +228,11 @@ class Simulator:
             if ev is not None:
                 self.handle(ev)
 
+    def _drain(self) -> None:
+        """Handle every event already queued, without waiting."""
+        while (ev := self.bus.next_event(0)) is not None:
+            self.handle(ev)
+
     def wait_for_robots(self, timeout: float = STARTUP_TIMEOUT) -> None:
         """Block until every scenario robot's token is alive (event-driven)."""
         want = set(self.scenario.ids)
@@ -348,6 +355,7 @@ class Simulator:
         left = fallbacks = 0
         converged = False
         previous_neighbours: dict[int, tuple[int, ...]] = {}
+        finish_at: int | None = None  # the step the run ends at, once finish is set
         start = time.perf_counter()
         for k in range(max_updates + 1):
             self.k = k
@@ -355,6 +363,7 @@ class Simulator:
             t0 = time.perf_counter()
             if self.before_step is not None:
                 self.before_step(self, t)
+            self._drain()  # what came in since the last step, tokens too
             self._update_membership(t)
             ids = list(self.world)
             positions = np.array([self.world[r] for r in ids]).reshape(-1, 2)
@@ -399,8 +408,10 @@ class Simulator:
                             neighbours=list(cell.neighbours),
                         )
                     previous_neighbours[cell.owner] = cell.neighbours
-            out_of_wall = self.wall_limit is not None and (
-                time.perf_counter() - start > self.wall_limit
+            if self.finish.is_set() and finish_at is None:
+                finish_at = k + 1  # one more step: it takes in what was noticed until now
+            out_of_wall = (finish_at is not None and k >= finish_at) or (
+                self.wall_limit is not None and time.perf_counter() - start > self.wall_limit
             )
             if (residual < tol and self.settled(t)) or k == max_updates or out_of_wall:
                 converged = residual < tol

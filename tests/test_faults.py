@@ -112,12 +112,11 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
     from sim.launcher import free_port
 
     port = free_port()
-    # the whole 2 s with no early stop, so the kill surely lands mid-run
+    # held open (no early stop, 60 s at most) until its Ctrl-C, however slow the machine
     scenario = tmp_path / "long.toml"
     scenario.write_text(
         '[region]\nbox = [0, 0, 1, 1]\n[density]\nkind = "uniform"\n'
-        "[robots]\ncount = 20\nseed = 1\n[timing]\nduration = 2.0\n"
-        "[stop]\nresidual_tol = 1e-12\n"
+        "[robots]\ncount = 20\nseed = 1\n[timing]\nduration = 60.0\n"
     )
     run = subprocess.Popen(
         [
@@ -126,6 +125,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
             "sim.cli",
             "run",
             str(scenario),
+            "--hold",
             "--port",
             str(port),
             "--out",
@@ -146,6 +146,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
         assert "robot 3" in out.stdout
         missing = _drhcc("faults", "kill", "99", "--connect", f"tcp/127.0.0.1:{port}")
         assert missing.returncode == 2 and "99" in missing.stderr
+        run.send_signal(signal.SIGINT)  # ends the held run at the next step
         stdout, stderr = run.communicate(timeout=180)
         assert run.returncode == 0, stderr[-2000:]
     finally:

@@ -98,13 +98,15 @@ def test_no_swarm_to_inject_into_is_a_clear_error() -> None:
 def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: Path) -> None:
     """A held 8-robot swarm over Zenoh: link faults, a partition and its heal, an added
     robot and a kill from other processes; refused requests exit 2 and change nothing;
-    a malformed request is dropped and counted; everything lands in the recording."""
+    a malformed request is dropped and counted; everything lands in the recording. The
+    held run lasts until its Ctrl-C (60 s of sim time at most), however slow the
+    machine is, and still writes every output."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     scenario = tmp_path / "held.toml"
     scenario.write_text(
         '[region]\nbox = [0, 0, 1, 1]\n[density]\nkind = "uniform"\n'
-        "[robots]\ncount = 8\nseed = 1\n[timing]\nduration = 5.0\n"
+        "[robots]\ncount = 8\nseed = 1\n[timing]\nduration = 60.0\n"
     )
     out_dir = tmp_path / "out"
     run = subprocess.Popen(
@@ -142,12 +144,30 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
         add = inject("add", "--position", "0.5,0.5", "--log", str(tmp_path / "added.log"))
         assert add.returncode == 0 and "robot 8" in add.stdout, add.stderr
         added_pid = int(add.stdout.split("agent pid")[1].split()[0])
-        kill = inject("kill", "3")
-        assert kill.returncode == 0 and "robot 3" in kill.stdout, kill.stderr
         with Bus(make_config("client", connect=[ep])) as bus:
+            bus.watch_liveliness(protocol.key(SWARM, "alive", 3, "**"))
+            kill = inject("kill", "3")
+            assert kill.returncode == 0 and "robot 3" in kill.stdout, kill.stderr
+            while (ev := bus.next_event(10.0)) is not None and ev.kind != "gone":
+                pass  # robot 3's token: alive first (history), then gone when it dies
+            assert ev is not None, "robot 3's token did not go"
             bus.put(protocol.key(SWARM, "fault", "request"), b"\xc1 not msgpack")
+            # a signal asked for from another host is refused before anything happens
+            reply_key = protocol.key(SWARM, "fault", "reply", "elsewhere")
+            bus.subscribe(reply_key)
+            request = {"event": {"kind": "kill", "robots": [1]}, "after": 0.0}
+            bus.put(
+                protocol.key(SWARM, "fault", "request"),
+                protocol.encode("inject", 0, 0, **request, nonce="elsewhere", host="elsewhere"),
+            )
+            ev = bus.next_event(10.0)
+            assert ev is not None and ev.key == reply_key
+            reply = protocol.decode("injected", ev.payload)
+            assert not reply["ok"] and "robot 1 runs on host" in reply["text"]
+        run.send_signal(signal.SIGINT)  # a held run: Ctrl-C ends it at the next step
         stdout, stderr = run.communicate(timeout=240)
         assert run.returncode == 0, stderr[-2000:]
+        assert "finishing at the next step" in stderr
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
@@ -156,6 +176,7 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
             os.kill(added_pid, signal.SIGKILL)
             pytest.fail(f"the added agent (pid {added_pid}) outlived the swarm")
     summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["sim_time"] < 60.0 and summary["converged"] is False  # cut short
     assert summary["link_faults"].get("drop", 0) > 0
     assert summary["link_faults"].get("partition", 0) > 0
     assert [(a["id"], a["cause"]) for a in summary["added"]] == [(8, "added")]
