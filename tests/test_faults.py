@@ -14,6 +14,7 @@ from sim.launcher import run_zenoh
 from sim.local import RunResult
 from sim.replay import load_recording
 from sim.scenario import Scenario, load_scenario
+from tests.processes import drhcc
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,22 +75,11 @@ def test_added_robots_are_taken_in(tmp_path: Path) -> None:
     assert all(len(nb) > 0 for nb in last.neighbours)
 
 
-def _drhcc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "sim.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-
-
 def test_plan_naming_an_unknown_robot_is_refused(tmp_path: Path) -> None:
     """A kill of robot 42 in a 20-robot scenario: exit 2 before anything starts."""
     plan = tmp_path / "bad.toml"
     plan.write_text('name = "bad"\n[[events]]\nt = 0.5\nkind = "kill"\nrobots = [42]\n')
-    out = _drhcc("run", "paper-uniform-20", "--faults", str(plan), "--out", str(tmp_path / "o"))
+    out = drhcc("run", "paper-uniform-20", "--faults", str(plan), "--out", str(tmp_path / "o"))
     assert out.returncode == 2 and "42" in out.stderr
     assert not (tmp_path / "o").exists()
 
@@ -98,7 +88,7 @@ def test_plan_past_the_end_of_the_run_is_refused(tmp_path: Path) -> None:
     """An event after the scenario's duration: exit 2 and the event named."""
     plan = tmp_path / "late.toml"
     plan.write_text('name = "late"\n[[events]]\nt = 50.0\nkind = "kill"\nrobots = [1]\n')
-    out = _drhcc("run", "paper-uniform-20", "--faults", str(plan))
+    out = drhcc("run", "paper-uniform-20", "--faults", str(plan))
     assert out.returncode == 2 and "events[0]" in out.stderr
 
 
@@ -141,10 +131,10 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
         assert run.stderr is not None
         lines = [run.stderr.readline() for _ in range(3)]  # agents, router, stepping
         assert "agent processes" in lines[0] and "residual" in lines[2], lines
-        out = _drhcc("faults", "kill", "3", "--connect", f"tcp/127.0.0.1:{port}")
+        out = drhcc("faults", "kill", "3", "--connect", f"tcp/127.0.0.1:{port}")
         assert out.returncode == 0, out.stderr
         assert "robot 3" in out.stdout
-        missing = _drhcc("faults", "kill", "99", "--connect", f"tcp/127.0.0.1:{port}")
+        missing = drhcc("faults", "kill", "99", "--connect", f"tcp/127.0.0.1:{port}")
         assert missing.returncode == 2 and "99" in missing.stderr
         run.send_signal(signal.SIGINT)  # ends the held run at the next step
         stdout, stderr = run.communicate(timeout=180)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -20,6 +19,7 @@ from sim.local import RunResult, run_local
 from sim.recording import read_messages
 from sim.replay import load_recording
 from sim.scenario import load_scenario
+from tests.processes import pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,24 +106,6 @@ def test_malformed_payloads_are_counted_and_change_nothing(
     assert net.dropped.get("agents", 0) >= 1  # agents counted what they decoded
 
 
-def _pid_gone(pid: int, timeout: float) -> bool:
-    """Wait (on a pidfd, no polling) until process pid has exited."""
-    try:
-        fd = os.pidfd_open(pid)
-    except ProcessLookupError:
-        return True
-    try:
-        ready, _, _ = select.select([fd], [], [], timeout)
-        if ready:
-            return True
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ")[1].startswith("Z")
-    except FileNotFoundError:
-        return True
-    finally:
-        os.close(fd)
-
-
 def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]]:
     """`drhcc run` in its own session; returns it and its agents' pids (from stderr)."""
     proc = subprocess.Popen(
@@ -161,7 +143,7 @@ def test_no_process_left_after_a_normal_run(tmp_path: Path) -> None:
     try:
         assert proc.wait(timeout=180) == 0
         assert len(pids) == 20
-        assert all(_pid_gone(pid, 10.0) for pid in pids)
+        assert all(pid_gone(pid, 10.0) for pid in pids)
     finally:
         _reap(proc)
 
@@ -173,7 +155,7 @@ def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
         _wait_for_progress(proc)
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=60)
-        assert all(_pid_gone(pid, 15.0) for pid in pids)
+        assert all(pid_gone(pid, 15.0) for pid in pids)
     finally:
         _reap(proc)
 
@@ -188,7 +170,7 @@ def test_sigkilled_simulator_leaves_a_replayable_recording(
         _wait_for_progress(proc)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        assert all(_pid_gone(pid, 15.0) for pid in pids)  # noticed the sim's token vanish
+        assert all(pid_gone(pid, 15.0) for pid in pids)  # noticed the sim's token vanish
     finally:
         _reap(proc)
     replayed, info = load_recording(tmp_path / "run.mcap")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -19,33 +18,10 @@ from faults.plan import FaultPlanError
 from faults.runtime import describe, stamp
 from sim.launcher import free_port
 from sim.replay import load_recording
+from tests.processes import drhcc, pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = "rt"
-
-
-def _drhcc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "sim.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-
-
-def _wait_gone(pid: int, timeout: float) -> bool:
-    """Whether process pid (not our child) has exited within timeout [s] (a pidfd)."""
-    try:
-        fd = os.pidfd_open(pid)
-    except ProcessLookupError:
-        return True
-    try:
-        ready, _, _ = select.select([fd], [], [], timeout)
-        return bool(ready)
-    finally:
-        os.close(fd)
 
 
 def test_stamp_sets_the_sim_time_and_refuses_what_a_plan_would() -> None:
@@ -84,14 +60,14 @@ def test_stamp_sets_the_sim_time_and_refuses_what_a_plan_would() -> None:
 def test_bad_fault_options_are_refused_before_anything_is_sent(
     args: tuple[str, ...], says: str
 ) -> None:
-    out = _drhcc("faults", *args, "--connect", "tcp/127.0.0.1:9")
+    out = drhcc("faults", *args, "--connect", "tcp/127.0.0.1:9")
     assert out.returncode == 2 and says in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
 
 
 def test_no_swarm_to_inject_into_is_a_clear_error() -> None:
     port = free_port()  # nothing listens there
-    out = _drhcc("faults", "drop", "--rate", "0.5", "--connect", f"tcp/127.0.0.1:{port}")
+    out = drhcc("faults", "drop", "--rate", "0.5", "--connect", f"tcp/127.0.0.1:{port}")
     assert out.returncode == 1 and "no router answered" in out.stderr
 
 
@@ -125,7 +101,7 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
         assert ep in lines[1] and "residual" in lines[2], lines
 
         def inject(*args: str) -> subprocess.CompletedProcess[str]:
-            return _drhcc("faults", *args, "--swarm", SWARM, "--connect", ep)
+            return drhcc("faults", *args, "--swarm", SWARM, "--connect", ep)
 
         drop = inject("drop", "--rate", "0.3", "--for", "0.3")
         assert drop.returncode == 0 and "drop rate 0.3" in drop.stdout, drop.stderr
@@ -172,7 +148,7 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
             run.wait(timeout=30)
-        if added_pid is not None and not _wait_gone(added_pid, 15.0):
+        if added_pid is not None and not pid_gone(added_pid, 15.0):
             os.kill(added_pid, signal.SIGKILL)
             pytest.fail(f"the added agent (pid {added_pid}) outlived the swarm")
     summary = json.loads((out_dir / "summary.json").read_text())

@@ -1,0 +1,42 @@
+"""Running ``drhcc`` commands and awaiting processes, for the tests that start them."""
+
+from __future__ import annotations
+
+import os
+import select
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def drhcc(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """``drhcc ARGS`` from the project root, output captured, bounded by timeout [s]."""
+    return subprocess.run(
+        [sys.executable, "-m", "sim.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def pid_gone(pid: int, timeout: float) -> bool:
+    """Wait (on a pidfd, no polling) until process pid has exited, at most timeout [s];
+    a zombie (exited, not reaped yet) counts as gone."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if ready:
+            return True
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1].startswith("Z")
+    except FileNotFoundError:
+        return True
+    finally:
+        os.close(fd)
