@@ -91,14 +91,13 @@ one; ``heal`` needs an earlier ``partition``; partition groups name known robots
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from agents.tomlfiles import bundled_descriptions, load_toml
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
 from agents.values import type_name as _type
@@ -235,14 +234,7 @@ class FaultPlan:
 
 def bundled_plans() -> list[tuple[str, str]]:
     """(name, one-line description) of every bundled fault plan, sorted by name."""
-    out = []
-    for name, text in _bundled_files().items():
-        try:
-            description = tomllib.loads(text).get("description", "")
-        except tomllib.TOMLDecodeError:
-            description = "(unreadable: TOML syntax error)"
-        out.append((name, str(description)))
-    return sorted(out)
+    return bundled_descriptions("faults.plans")
 
 
 def load_plan(name_or_path: str) -> FaultPlan:
@@ -251,30 +243,7 @@ def load_plan(name_or_path: str) -> FaultPlan:
     The file is a plan (see the module docstring) or a scenario file whose ``[faults]``
     table is the plan.
     """
-    bundled = _bundled_files()
-    path = Path(name_or_path)
-    if name_or_path in bundled:
-        text, source = bundled[name_or_path], name_or_path
-    elif name_or_path.endswith(".toml") or path.is_file() or len(path.parts) > 1:
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise FaultPlanError(
-                f"fault plan file {name_or_path!r}: cannot read it ({exc}) "
-                "(give an existing .toml file or a bundled plan name)"
-            ) from None
-        source = name_or_path
-    else:
-        raise FaultPlanError(
-            f"fault plan {name_or_path!r}: not a bundled plan nor a .toml file "
-            f"(bundled: {', '.join(sorted(bundled))})"
-        )
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise FaultPlanError(
-            f"fault plan file {source!r}: TOML syntax error: {exc} (fix the file's syntax)"
-        ) from None
+    table, source = load_toml(name_or_path, "faults.plans", "fault plan", "plan", FaultPlanError)
     return plan_from_table(table, source)
 
 
@@ -665,13 +634,3 @@ def _ids_text(ids: set[int]) -> str:
         else:
             out.append(str(r))
     return ", ".join(out) or "none"
-
-
-def _bundled_files() -> dict[str, str]:
-    """Bundled plan name (file stem) -> file text."""
-    files = resources.files("faults.plans")
-    return {
-        f.name[: -len(".toml")]: f.read_text(encoding="utf-8")
-        for f in files.iterdir()
-        if f.name.endswith(".toml")
-    }

@@ -59,10 +59,8 @@ lie in the region and no two may be closer than 1e-9 * diam(S).
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +71,7 @@ from scipy.spatial import cKDTree
 from agents.density import Density, DensityError, density_from_table
 from agents.params import CONTROLLERS, QP_FORMS, ControllerParams
 from agents.region import ConvexRegion, RegionError
+from agents.tomlfiles import bundled_descriptions, load_toml
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
 from agents.values import type_name as _type
@@ -149,14 +148,7 @@ class Scenario:
 
 def bundled_scenarios() -> list[tuple[str, str]]:
     """(name, one-line description) of every bundled scenario, sorted by name."""
-    out = []
-    for name, text in _bundled_files().items():
-        try:
-            description = tomllib.loads(text).get("description", "")
-        except tomllib.TOMLDecodeError:
-            description = "(unreadable: TOML syntax error)"
-        out.append((name, str(description)))
-    return sorted(out)
+    return bundled_descriptions("sim.scenarios")
 
 
 def load_scenario(
@@ -167,30 +159,7 @@ def load_scenario(
     ``controller`` overrides ``controller.kind``; ``duration`` [s] overrides
     ``timing.duration``. Both are validated like the file's own values.
     """
-    bundled = _bundled_files()
-    path = Path(name_or_path)
-    if name_or_path in bundled:
-        text, source = bundled[name_or_path], name_or_path
-    elif name_or_path.endswith(".toml") or path.is_file() or len(path.parts) > 1:
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ScenarioError(
-                f"scenario file {name_or_path!r}: cannot read it ({exc}) "
-                "(give an existing .toml file or a bundled name)"
-            ) from None
-        source = name_or_path
-    else:
-        raise ScenarioError(
-            f"scenario {name_or_path!r}: not a bundled scenario nor a .toml file "
-            f"(bundled: {', '.join(sorted(bundled))})"
-        )
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(
-            f"scenario file {source!r}: TOML syntax error: {exc} (fix the file's syntax)"
-        ) from None
+    table, source = load_toml(name_or_path, "sim.scenarios", "scenario", "scenario", ScenarioError)
     if controller is not None:
         table = _with(table, "controller", "kind", controller)
     if duration is not None:
@@ -501,13 +470,3 @@ def _with(table: dict[str, Any], section: str, key: str, value: Any) -> dict[str
     sub = out.get(section, {})
     out[section] = {**sub, key: value} if isinstance(sub, dict) else sub
     return out
-
-
-def _bundled_files() -> dict[str, str]:
-    """Bundled scenario name (file stem) -> file text."""
-    files = resources.files("sim.scenarios")
-    return {
-        f.name[: -len(".toml")]: f.read_text(encoding="utf-8")
-        for f in files.iterdir()
-        if f.name.endswith(".toml")
-    }
