@@ -72,6 +72,20 @@ def plan_to_table(plan: FaultPlan) -> dict[str, Any]:
     return {"name": plan.name, "description": plan.description, "seed": plan.seed, "events": events}
 
 
+def partition_at(plan: FaultPlan, t: float) -> tuple[tuple[int, ...], ...] | None:
+    """The groups of the partition in force at sim time t [s], or None (healed or never
+    split); the plan's events are sorted by time."""
+    groups = None
+    for e in plan.events:
+        if e.t > t:
+            break
+        if e.kind == "partition":
+            groups = e.params["groups"]
+        elif e.kind == "heal":
+            groups = None
+    return groups
+
+
 def _uniform(*parts: object) -> float:
     """A deterministic uniform number in [0, 1) from the parts (blake2b)."""
     digest = hashlib.blake2b(repr(parts).encode(), digest_size=8).digest()
@@ -94,18 +108,6 @@ class LinkFaults:
 
     def _active(self, kind: str, t: float) -> list[tuple[int, FaultEvent]]:
         return [(n, e) for n, e in enumerate(self.plan.events) if e.kind == kind and e.active(t)]
-
-    def _groups_at(self, t: float) -> tuple[tuple[int, ...], ...] | None:
-        """The partition in force at t, or None (healed or never split)."""
-        groups = None
-        for e in self.plan.events:
-            if e.t > t:
-                break
-            if e.kind == "partition":
-                groups = e.params["groups"]
-            elif e.kind == "heal":
-                groups = None
-        return groups
 
     def _count(self, kind: str, rel: str, k: int) -> None:
         self.decisions[kind] = self.decisions.get(kind, 0) + 1
@@ -135,7 +137,7 @@ class LinkFaults:
         t = k * self.h_c
         rel = ev.key.split("/", 2)[2]
         me = min(self.hosts)
-        groups = self._groups_at(t)
+        groups = partition_at(self.plan, t)
         if groups is not None:
             mine = next((g for g in groups if me in g), None)
             theirs = next((g for g in groups if sender in g), None)

@@ -118,9 +118,12 @@ EVENT_KINDS = (
     "slow",
 )
 #: events the launcher carries out on agent processes
-PROCESS_KINDS = ("kill", "terminate", "pause", "resume", "add")
+SIGNAL_KINDS = ("kill", "terminate", "pause", "resume")  # a signal to the robot's process
+PROCESS_KINDS = (*SIGNAL_KINDS, "add")
 #: events that act in the message path (and ``slow``, in the agent's step)
-LINK_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "partition", "heal", "slow")
+#: link faults on single messages: they take keys, robots (senders) and to (receivers)
+MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt")
+LINK_KINDS = (*MESSAGE_KINDS, "partition", "heal", "slow")
 #: key pattern of link faults without ``keys``, under drhcc/<swarm>/: all agent traffic
 DEFAULT_KEYS = "agent/**"
 DEFAULT_SEED = 0
@@ -452,7 +455,7 @@ def _event(ev: Any, w: str) -> FaultEvent:
 
     params: dict[str, Any] = {}
     robots: tuple[int, ...] = ()
-    if kind in ("kill", "terminate", "pause", "resume"):
+    if kind in SIGNAL_KINDS:
         robots = _robot_list(ev["robots"], f"{w}.robots")
         if not robots:
             raise FaultPlanError(f"{w}.robots: must not be empty (list the robots to {kind})")

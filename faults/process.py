@@ -21,7 +21,6 @@ from faults.plan import FaultEvent
 
 FloatArray = NDArray[np.float64]
 
-PROCESS_KINDS = ("kill", "terminate", "pause", "resume", "add")
 SIGNALS = {
     "kill": signal.SIGKILL,
     "terminate": signal.SIGTERM,

@@ -3,7 +3,8 @@
 The request goes to the swarm's simulator over Zenoh (``faults.runtime``), which stamps,
 checks and records it. What needs a process on the robots' host is then done here:
 kill, terminate, pause and resume send the signal to the pid that holds the robot's
-liveliness token (``alive/<id>/<pid>-<nonce>-<host>``), so they must run on that host;
+liveliness token (``alive/<id>/<pid>-<nonce>-<host>``), so they must run on that host
+(the simulator refuses them from another);
 add starts the new robot's agent process here, on any host that reaches the router.
 """
 
@@ -82,9 +83,9 @@ def request(
 def signal_holders(action: str, pids: Mapping[str, Any]) -> list[tuple[int, int]]:
     """Send the action's signal to each robot's process; returns (robot, pid) pairs.
 
-    ``pids`` maps robot id -> [pid, host] as the simulator saw them in the tokens. A
-    process on another host cannot be signalled from here: RemoteError names the host."""
-    here = host_name()
+    ``pids`` maps robot id -> [pid, host] as the simulator saw them in the tokens; it
+    has refused the request already if a host is not this one (``request`` says which
+    host asks)."""
     targets: list[tuple[int, int]] = []
     for robot, holder in pids.items():
         # a pid of 0 or -1 would signal a whole group or every process: never trust it
@@ -96,14 +97,7 @@ def signal_holders(action: str, pids: Mapping[str, Any]) -> list[tuple[int, int]
             and holder[0] > 1
         ):
             raise RemoteError(f"the simulator's reply has a malformed holder for robot {robot}")
-        rid, (pid, host) = int(robot), holder
-        if host != here:
-            raise RemoteError(
-                f"robot {rid} runs on host {host!r} (pid {pid}), not here ({here!r}): "
-                f"run drhcc faults {action} on that host",
-                usage=True,
-            )
-        targets.append((rid, pid))
+        targets.append((int(robot), holder[0]))
     done = []
     for rid, pid in targets:
         try:

@@ -16,13 +16,13 @@ from typing import Any
 
 from faults.link import plan_to_table
 from faults.plan import (
+    SIGNAL_KINDS,
     FaultEvent,
     FaultPlanError,
     check_against,
     plan_from_table,
 )
 
-SIGNAL_KINDS = ("kill", "terminate", "pause", "resume")
 RUNTIME_PLAN = {"name": "runtime", "description": "faults injected at runtime", "seed": 0}
 
 
@@ -84,7 +84,7 @@ def describe(entry: Mapping[str, Any]) -> str:
     if kind == "heal":
         return "heal"
     robots = ",".join(map(str, entry.get("robots", []))) or "all"
-    if kind in ("kill", "terminate", "pause", "resume"):
+    if kind in SIGNAL_KINDS:
         return f"{kind} robots {robots}"
     if kind == "slow":
         return f"slow +{entry['extra']:g} s per step, robots {robots}, {window}"

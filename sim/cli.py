@@ -123,6 +123,7 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
     """The plan entry (no time) that ``drhcc faults ACTION ...`` asks for; ValueError
     names a missing or misplaced option."""
     from agents.agent import parse_ids
+    from faults.plan import MESSAGE_KINDS, SIGNAL_KINDS
 
     kind = args.action
     entry: dict[str, Any] = {"kind": kind}
@@ -130,14 +131,14 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
         "drop": "rate", "duplicate": "rate", "reorder": "rate", "corrupt": "rate",
         "delay": "mean", "slow": "extra",
     }  # fmt: skip
-    if kind in ("kill", "terminate", "pause", "resume"):
+    if kind in SIGNAL_KINDS:
         if not args.robots:
             raise ValueError(f"name the robots, e.g. drhcc faults {kind} 3 7 --swarm NAME")
         entry["robots"] = list(args.robots)
     elif kind in ("add", "partition", "heal") and args.robots:
         raise ValueError(f"{kind} takes no robot ids (add: --id N; partition: --groups)")
-    if args.to and kind not in ("drop", "delay", "duplicate", "reorder", "corrupt"):
-        raise ValueError(f"{kind} takes no --to (only drop, delay, duplicate, reorder, corrupt)")
+    if args.to and kind not in MESSAGE_KINDS:
+        raise ValueError(f"{kind} takes no --to (only {', '.join(MESSAGE_KINDS)})")
     if kind not in needs and (args.span is not None or args.after):
         raise ValueError(f"{kind} takes effect now and has no window (--for/--after)")
     if kind == "add":

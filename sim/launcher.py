@@ -28,7 +28,7 @@ from agents import protocol
 from agents.agent import STALE_LIMIT
 from agents.net import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from faults.link import plan_to_table
-from faults.plan import FaultPlan
+from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position
 from sim.local import RunResult, StepRecord
 from sim.scenario import Scenario
@@ -222,6 +222,6 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
                 rng = np.random.default_rng([seed, rid])
                 pos = random_free_position(sim.scenario.region, list(sim.world.values()), rng)
             sim.expect_robot(rid, np.asarray(pos, dtype=float))
-        if event.kind in ("kill", "terminate", "pause", "resume"):
+        if event.kind in SIGNAL_KINDS:
             sim.note_signal(event.kind, event.robots)
         sim.record_event(t, injector.fire(event))

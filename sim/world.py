@@ -17,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from functools import partial
+from functools import cached_property, partial
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,8 @@ from agents import protocol
 from agents.agent import STALE_LIMIT
 from agents.net import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
+from faults.link import partition_at
+from faults.plan import plan_from_table
 from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
 from sim.injection import handle_request
 from sim.local import RunResult, StepRecord, integrate, residual_of
@@ -114,6 +116,11 @@ class Simulator:
     def prefix(self) -> str:
         return protocol.key(self.swarm)
 
+    @cached_property
+    def request_key(self) -> str:
+        """Where ``drhcc faults`` sends its requests (checked on every sample: built once)."""
+        return protocol.key(self.swarm, "fault", "request")
+
     def start(self) -> None:
         """Subscribe, serve the scenario, declare the sim's token."""
         self.bus.subscribe(f"{self.prefix}/**")
@@ -173,7 +180,7 @@ class Simulator:
                 log_time_ns=ev.recv_ns,
                 publish_time_ns=self._sim_time_ns(),
             )
-        if ev.key == f"{self.prefix}/fault/request":
+        if ev.key == self.request_key:
             handle_request(self, ev.payload)
             return
         try:
@@ -289,12 +296,9 @@ class Simulator:
 
     def partition_in_force(self, t: float) -> bool:
         """Whether the link-fault table has the swarm split at sim time t [s]."""
-        split = False
-        events = (self.link_faults or {}).get("events", [])
-        for e in sorted(events, key=lambda e: float(e["t"])):
-            if float(e["t"]) <= t and e["kind"] in ("partition", "heal"):
-                split = e["kind"] == "partition"
-        return split
+        if not self.link_faults:
+            return False
+        return partition_at(plan_from_table(self.link_faults, "link faults"), t) is not None
 
     def note_signal(self, kind: str, robots: Iterable[int]) -> None:
         """A process fault sent to robots (plan or runtime): track who is paused, and do

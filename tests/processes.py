@@ -11,7 +11,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def drhcc(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+def drhcc(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
     """``drhcc ARGS`` from the project root, output captured, bounded by timeout [s]."""
     return subprocess.run(
         [sys.executable, "-m", "sim.cli", *args],

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from sim.recording import read_messages, read_metadata
+from tests.processes import drhcc
 
 REQUIRED = [
     "scenario",
@@ -41,16 +40,6 @@ positions = [[0.2, 0.2], [0.8, 0.3], [0.5, 0.8]]
 [timing]
 duration = 0.05
 """
-
-
-def drhcc(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "sim.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 def test_scenarios_lists_every_paper_scenario() -> None:

@@ -50,6 +50,12 @@ def hosts() -> Iterator[Hosts]:
         assert net.leftovers() == [], "namespaces left behind"
 
 
+def _env() -> dict[str, str]:
+    """This environment, with the project importable in every namespace's processes."""
+    path = [str(ROOT), os.environ.get("PYTHONPATH")]
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in path if p))
+
+
 def _tail(path: Path, lines: int = 40) -> str:
     try:
         text = path.read_text(errors="replace")
@@ -65,10 +71,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
-    env = dict(
-        os.environ,
-        PYTHONPATH=os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH")] if p),
-    )
+    env = _env()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     commands = {
         "sim": (
@@ -168,10 +171,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
-    env = dict(
-        os.environ,
-        PYTHONPATH=os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH")] if p),
-    )
+    env = _env()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     sim_cmd = [
         "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
