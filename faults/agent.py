@@ -1,6 +1,6 @@
 """``python -m faults.agent``: an agent process that feels the plan's link faults.
 
-The same agent as ``python -m agents.agent`` (which knows nothing of faults), with the
+The same agent as ``python -m agents.node.agent`` (which knows nothing of faults), with the
 link and compute faults of the simulator's plan acting on its incoming samples.
 """
 
@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from agents.agent import main as agent_main
+from agents.node.agent import main as agent_main
 from faults.link import LinkFaults
 
 

@@ -28,8 +28,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents import protocol
-from agents.net import Event
+from agents.node import protocol
+from agents.node.bus import Event
 from faults.plan import FaultEvent, FaultPlan, plan_from_table
 
 Delivery = tuple[float, Event]  # (delay [s] wall time, the sample to deliver)

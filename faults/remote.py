@@ -19,8 +19,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from agents import protocol
-from agents.net import AGENT_RUNTIME, Bus, host_name, make_config
+from agents.node import protocol
+from agents.node.bus import AGENT_RUNTIME, Bus, host_name, make_config
 from faults.process import send
 
 REPLY_TIMEOUT = 5.0  # [s] for the simulator to answer a request

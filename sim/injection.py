@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents import protocol
+from agents.node import protocol
 from faults.plan import LINK_KINDS, FaultPlanError
 from faults.process import random_free_position
 from faults.runtime import describe, stamp, with_event

@@ -1,7 +1,7 @@
 """``drhcc run --transport zenoh``: embedded router + simulator here, agents as processes.
 
 The simulator's session is the Zenoh router (``tcp/127.0.0.1:<free port>``); agents are
-spawned (never forked: RELIABILITY.md) as ``python -m agents.agent`` clients of it. Up to
+spawned (never forked: RELIABILITY.md) as ``python -m agents.node.agent`` clients of it. Up to
 ``max_processes`` robots get a process each; a larger swarm is split into that many
 host processes of consecutive robots (``--ids``), since each Python process with the
 numeric stack and zenoh costs about 76 MB. Every child is stopped by PID on the way out:
@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from agents import protocol
-from agents.agent import STALE_LIMIT
-from agents.net import AGENT_RUNTIME, LEASE_MS, Bus, make_config
+from agents.node import protocol
+from agents.node.agent import STALE_LIMIT
+from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position

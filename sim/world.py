@@ -24,18 +24,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import protocol
-from agents.agent import STALE_LIMIT
-from agents.net import Bus, Event
+from agents.node import protocol
+from agents.node.agent import STALE_LIMIT
+from agents.node.bus import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
-from sim.foxglove import LOG_SCHEMA, log_message, write_foxglove
 from sim.injection import handle_request
 from sim.local import RunResult, StepRecord, integrate, residual_of
-from sim.outputs import SCHEMA_VERSION
-from sim.outputs import _step_messages as step_messages
-from sim.recording import Recorder
+from sim.record.foxglove import LOG_SCHEMA, log_message, write_foxglove
+from sim.record.outputs import SCHEMA_VERSION
+from sim.record.outputs import _step_messages as step_messages
+from sim.record.recording import Recorder
 from sim.scenario import Scenario
 
 FloatArray = NDArray[np.float64]

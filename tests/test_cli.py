@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.recording import read_messages, read_metadata
+from sim.record.recording import read_messages, read_metadata
 from tests.processes import drhcc
 
 REQUIRED = [

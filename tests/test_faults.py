@@ -12,7 +12,7 @@ import pytest
 from faults.plan import load_plan
 from sim.launcher import run_zenoh
 from sim.local import RunResult
-from sim.replay import load_recording
+from sim.record.replay import load_recording
 from sim.scenario import Scenario, load_scenario
 from tests.processes import drhcc
 
@@ -112,7 +112,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "sim.cli",
+            "sim.cli.main",
             "run",
             str(scenario),
             "--hold",

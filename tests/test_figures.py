@@ -1,4 +1,4 @@
-"""Tests of sim.figures: the four panels are written and are readable images."""
+"""Tests of sim.record.figures: the four panels are written and are readable images."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 
-from sim.figures import DPI, MAP_SIZE, METRICS_SIZE, metrics_size, write_figures
+from sim.record.figures import DPI, MAP_SIZE, METRICS_SIZE, metrics_size, write_figures
 
 SQUARE = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
 

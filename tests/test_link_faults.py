@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from agents import protocol
-from agents.net import Event
+from agents.node import protocol
+from agents.node.bus import Event
 from faults.link import LinkFaults, key_matches
 from faults.plan import load_plan, plan_from_table
 from sim.launcher import run_zenoh
@@ -159,7 +159,7 @@ def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None
     their own residual (cells of the 19) falls below the tolerance. Nobody misses a
     deadline or leaves S. (Robot 2 itself hears everyone, so the true configuration is
     not a CVT.)"""
-    from agents.agent import STALE_LIMIT
+    from agents.node.agent import STALE_LIMIT
     from sim.groups import group_course
 
     sc = load_scenario("paper-uniform-20", duration=2.0)
@@ -180,7 +180,7 @@ def _lossy_run(out: Path, seed: int) -> tuple[set, int]:
     """8 robots over Zenoh with drops, duplicates and corruption on all agent traffic
     from 0.1 to 0.6 s; returns the recorded decisions and the last step."""
     from faults.plan import plan_from_table
-    from sim.replay import link_decisions
+    from sim.record.replay import link_decisions
 
     events = [
         {"t": 0.1, "kind": "drop", "rate": 0.3, "until": 0.6},

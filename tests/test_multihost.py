@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.recording import read_messages
+from sim.record.recording import read_messages
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,9 +81,9 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
                 "--out", str(out), "--startup-timeout", "120",
             ],
         ),
-        "agent-a": ("a", ["-m", "agents.agent", "--ids", "0-9", "--connect", endpoint,
+        "agent-a": ("a", ["-m", "agents.node.agent", "--ids", "0-9", "--connect", endpoint,
                           "--swarm", SWARM]),
-        "agent-b": ("b", ["-m", "agents.agent", "--ids", "10-19", "--connect", endpoint,
+        "agent-b": ("b", ["-m", "agents.node.agent", "--ids", "10-19", "--connect", endpoint,
                           "--swarm", SWARM]),
     }  # fmt: skip
     procs: dict[str, subprocess.Popen[str]] = {}
@@ -192,7 +192,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
         for name, host, ids in (("agent-a", "a", "0-9"), ("agent-b", "b", "10-19")):
             stderr = (logs / f"{name}.err").open("w")
             files.append(stderr)
-            argv = [sys.executable, "-m", "agents.agent", "--ids", ids]
+            argv = [sys.executable, "-m", "agents.node.agent", "--ids", ids]
             procs[name] = subprocess.Popen(
                 hosts.exec_argv(host, [*argv, "--connect", endpoint, "--swarm", SWARM]),
                 cwd=ROOT,
@@ -234,7 +234,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     assert summary["final_residual"] < summary["residual_tol"]
     assert summary["left_region"] == 0
 
-    from sim.replay import load_recording
+    from sim.record.replay import load_recording
 
     res, _ = load_recording(out / "run.mcap")
     for step in res.steps:

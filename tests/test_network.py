@@ -12,12 +12,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents import protocol
-from agents.net import Bus, make_config
+from agents.node import protocol
+from agents.node.bus import Bus, make_config
 from sim.launcher import free_port, run_zenoh
 from sim.local import RunResult, run_local
-from sim.recording import read_messages
-from sim.replay import load_recording
+from sim.record.recording import read_messages
+from sim.record.replay import load_recording
 from sim.scenario import load_scenario
 from tests.processes import pid_gone
 
@@ -187,7 +187,7 @@ def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str)
     """`drhcc agent --ids 5-2`, or a lease too short to be safe, is refused before
     connecting."""
     out = subprocess.run(
-        [sys.executable, "-m", "agents.agent", *args],
+        [sys.executable, "-m", "agents.node.agent", *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -199,7 +199,7 @@ def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str)
 
 def test_parse_ids_ranges() -> None:
     """0-2,5 means robots 0, 1, 2 and 5."""
-    from agents.agent import parse_ids
+    from agents.node.agent import parse_ids
 
     assert parse_ids("0-2,5") == [0, 1, 2, 5]
     with pytest.raises(ValueError, match="--ids"):
@@ -210,7 +210,7 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     """--stale-limit reaches every agent in the scenario message; with a limit of L a
     neighbour's data is used for L steps after its last message and then dropped (and
     not waited for); a scenario message with a negative limit is refused."""
-    from agents.agent import World, setup_from_message
+    from agents.node.agent import World, setup_from_message
     from sim.world import scenario_message
 
     sc = load_scenario("paper-uniform-20")

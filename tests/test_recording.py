@@ -1,4 +1,4 @@
-"""Tests of sim.recording: round trip, a writer killed with SIGKILL, cut files."""
+"""Tests of sim.record.recording: round trip, a writer killed with SIGKILL, cut files."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.recording import RecordedMessage, Recorder, read_messages, read_metadata
+from sim.record.recording import RecordedMessage, Recorder, read_messages, read_metadata
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -178,7 +178,7 @@ def test_damaged_chunk_keeps_messages_before_it(tmp_path: Path) -> None:
 CHILD = """
 import sys
 from pathlib import Path
-from sim.recording import Recorder
+from sim.record.recording import Recorder
 
 rec = Recorder(Path(sys.argv[1]), metadata={"scenario": {"name": "crash"}}, flush_interval=0.1)
 reported = -1

@@ -1,4 +1,4 @@
-"""Tests of sim.replay and sim.foxglove: a run rebuilt from its recording alone."""
+"""Tests of sim.record.replay and sim.record.foxglove: a run rebuilt from its recording alone."""
 
 from __future__ import annotations
 
@@ -12,17 +12,24 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sim.foxglove import (
+from sim.local import RunResult, run_local
+from sim.record.foxglove import (
     LINE_LOOP,
     LOG_SCHEMA,
     SCENE_UPDATE_SCHEMA,
     log_message,
     scene_update,
 )
-from sim.local import RunResult, run_local
-from sim.outputs import _step_messages, write_outputs
-from sim.recording import Recorder, read_messages
-from sim.replay import WORLD_KINDS, _id_ranges, inspect_text, load_recording, replay, republish
+from sim.record.outputs import _step_messages, write_outputs
+from sim.record.recording import Recorder, read_messages
+from sim.record.replay import (
+    WORLD_KINDS,
+    _id_ranges,
+    inspect_text,
+    load_recording,
+    replay,
+    republish,
+)
 from sim.scenario import load_scenario
 
 SAME_KEYS = (
@@ -190,7 +197,7 @@ def test_inspect_names_every_channel_and_the_robots(run_dir: Path) -> None:
 def test_scene_channel_has_the_foxglove_schema_and_validates(run_dir: Path) -> None:
     """Every update has a foxglove.SceneUpdate (jsonschema) message valid under its schema.
 
-    Read with mcap's own reader, independent of sim.recording: what Foxglove would see.
+    Read with mcap's own reader, independent of sim.record.recording: what Foxglove would see.
     """
     from mcap.reader import make_reader
 
@@ -364,7 +371,7 @@ def test_not_a_drhcc_recording_is_refused(tmp_path: Path) -> None:
 
 
 class _FakeBus:
-    """Stands in for agents.net.Bus: records what is put, and whether it was closed."""
+    """Stands in for agents.node.bus.Bus: records what is put, and whether it was closed."""
 
     instances: list[_FakeBus] = []
 
@@ -389,8 +396,8 @@ def test_republish_sends_raw_samples_paced_by_log_time(
     """Through a real Zenoh router on loopback: the raw samples arrive in log-time order
     with their bytes unchanged, spaced by dt / speed (a fake clock, so the test does not
     wait); the recorded fault request does not go out (that would inject it again)."""
-    import sim.replay
-    from agents.net import Bus, make_config
+    import sim.record.replay
+    from agents.node.bus import Bus, make_config
     from sim.launcher import free_port
 
     path = tmp_path / "zenoh.mcap"
@@ -406,7 +413,7 @@ def test_republish_sends_raw_samples_paced_by_log_time(
         clock[0] += seconds
 
     fake_time = types.SimpleNamespace(monotonic=lambda: clock[0], sleep=sleep)
-    monkeypatch.setattr(sim.replay, "time", fake_time)
+    monkeypatch.setattr(sim.record.replay, "time", fake_time)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Bus(make_config("router", listen=[endpoint])) as router:
         router.subscribe("drhcc/**")
@@ -424,13 +431,13 @@ def test_republish_sends_raw_samples_paced_by_log_time(
 
 def test_republish_closes_the_bus_on_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A failing publish propagates and the bus is still closed."""
-    import agents.net
+    import agents.node.bus
 
     path = tmp_path / "boom.mcap"
     with Recorder(path) as rec:
         rec.write("drhcc/s/agent/1/boom", {"a": 1}, log_time_ns=0, publish_time_ns=0)
     _FakeBus.instances.clear()
-    monkeypatch.setattr(agents.net, "Bus", _FakeBus)
+    monkeypatch.setattr(agents.node.bus, "Bus", _FakeBus)
     with pytest.raises(RuntimeError, match="publish failed"):
         republish(path, [], speed=1000.0)
     assert _FakeBus.instances[0].closed

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from agents import protocol
-from agents.net import Bus, make_config
+from agents.node import protocol
+from agents.node.bus import Bus, make_config
 from faults.plan import FaultPlanError
 from faults.runtime import describe, stamp
 from sim.launcher import free_port
-from sim.replay import load_recording
+from sim.record.replay import load_recording
 from tests.processes import drhcc, pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from sim.local import StepRecord
-from sim.recording import Recorder
+from sim.record.recording import Recorder
 
 __all__ = [
     "LOG_SCHEMA",

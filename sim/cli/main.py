@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents.agent import STALE_LIMIT
-from agents.net import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
+from agents.node.agent import STALE_LIMIT
+from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
 from agents.params import CONTROLLERS
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
@@ -48,7 +48,7 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 def _write_run(result: RunResult, out_dir: Path, *, with_mcap: bool) -> None:
     """Summary and figures; the recording too unless a networked recorder wrote it."""
-    from sim.outputs import summary_dict, summary_table, write_outputs, write_report
+    from sim.record.outputs import summary_dict, summary_table, write_outputs, write_report
 
     if with_mcap:
         paths = write_outputs(result, out_dir)
@@ -122,7 +122,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
 def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
     """The plan entry (no time) that ``drhcc faults ACTION ...`` asks for; ValueError
     names a missing or misplaced option."""
-    from agents.agent import parse_ids
+    from agents.node.agent import parse_ids
     from faults.plan import MESSAGE_KINDS, SIGNAL_KINDS
 
     kind = args.action
@@ -196,8 +196,8 @@ def _announce_agents(pids: list[int]) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from sim.outputs import default_out_dir
-    from sim.progress import Progress
+    from sim.cli.progress import Progress
+    from sim.record.outputs import default_out_dir
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     plan = _fault_plan(args, scenario)
@@ -240,9 +240,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from agents.net import Bus, make_config
-    from sim.outputs import default_out_dir
-    from sim.progress import Progress
+    from agents.node.bus import Bus, make_config
+    from sim.cli.progress import Progress
+    from sim.record.outputs import default_out_dir
     from sim.world import Simulator, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
@@ -280,15 +280,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_agent(args: argparse.Namespace) -> int:
-    from agents.agent import main as agent_main
+    from agents.node.agent import main as agent_main
     from faults.agent import link_factory
 
     return agent_main(args.agent_args, link_factory=link_factory)
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from sim.outputs import summary_table
-    from sim.replay import load_recording, replay, republish
+    from sim.record.outputs import summary_table
+    from sim.record.replay import load_recording, replay, republish
 
     path = Path(args.file)
     if not path.is_file():
@@ -308,7 +308,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"drhcc replay: {err}", file=sys.stderr)
         return EXIT_USAGE
-    from sim.outputs import summary_dict
+    from sim.record.outputs import summary_dict
 
     print(summary_table(summary_dict(result)))
     if not info.complete:
@@ -318,7 +318,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from sim.replay import inspect_text
+    from sim.record.replay import inspect_text
 
     path = Path(args.file)
     if not path.is_file():
@@ -333,17 +333,17 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from sim.bench import bench_core, bench_net
+    from sim.cli.bench import bench_core, bench_net
 
     if args.suite == "core":
         bench_core(quick=args.quick)
     elif args.suite == "soak":
-        from sim.bench import bench_soak
+        from sim.cli.bench import bench_soak
 
         print("## Fault-free soak, paper-uniform-20 over Zenoh (20 agent processes)\n")
         print(bench_soak(args.minutes), flush=True)
     elif args.suite == "faults":
-        from sim.bench import bench_faults
+        from sim.cli.bench import bench_faults
 
         print("## Faults on paper-uniform-20 over Zenoh (20 agent processes)\n")
         print(bench_faults(quick=args.quick), flush=True)

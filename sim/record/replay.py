@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from agents import protocol
+from agents.node import protocol
 from sim.local import RunResult, StepRecord
-from sim.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
-from sim.recording import RecordedMessage, read_messages, read_metadata
+from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
+from sim.record.recording import RecordedMessage, read_messages, read_metadata
 from sim.scenario import Scenario, ScenarioError, scenario_from_table
 
 __all__ = [
@@ -419,7 +419,7 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
     if not samples:
         _log.info("%s: no network samples to re-publish", path)
         return 0
-    from agents.net import Bus, make_config  # the only module importing zenoh
+    from agents.node.bus import Bus, make_config  # the only module importing zenoh
 
     bus = Bus(make_config("client", connect=list(swarm_connect)))
     try:

@@ -303,7 +303,7 @@ def bench_net(
     import tempfile
 
     from sim.launcher import run_zenoh
-    from sim.recording import read_messages
+    from sim.record.recording import read_messages
 
     rate_rows, phase_rows = [], []
     for n, procs in sizes:

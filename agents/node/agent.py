@@ -11,7 +11,7 @@ Per update k, for each hosted robot (lockstep with the simulator):
    ``agent/<id>/plan`` (C1-C3): the simulator applies it, neighbours estimate from it.
 
 A robot whose message misses the deadline is used with its last known data (a plan is
-shifted by its age); payloads that fail ``agents.protocol.decode`` are dropped and
+shifted by its age); payloads that fail ``agents.node.protocol.decode`` are dropped and
 counted, and the count travels in every plan. The process holds one liveliness token
 per robot, exits on the simulator's ``stop`` or when the simulator's token disappears,
 and closes its session in ``finally`` on SIGINT / SIGTERM.
@@ -32,10 +32,10 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import protocol
 from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
-from agents.net import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS, Bus, Event, make_config
+from agents.node import protocol
+from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS, Bus, Event, make_config
 from agents.params import ControllerParams
 from agents.region import ConvexRegion, RegionError
 from agents.voronoi import cell_metrics, voronoi_cell
@@ -308,7 +308,7 @@ class AgentProcess:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
         keeping its counts and unreported decisions."""
         if self.link_factory is None:
-            self.world.dropped.drop("no_fault_support")  # a plain agents.agent process
+            self.world.dropped.drop("no_fault_support")  # a plain agents.node.agent process
             return
         try:
             link = self.link_factory(table, list(self.robots), self.setup.params.h_c)

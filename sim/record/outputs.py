@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from sim.figures import write_figures
-from sim.foxglove import write_foxglove
 from sim.local import RunResult, StepRecord
-from sim.recording import Recorder
+from sim.record.figures import write_figures
+from sim.record.foxglove import write_foxglove
+from sim.record.recording import Recorder
 
 SCHEMA_VERSION = 1
 LOCAL_SWARM = "local"
@@ -108,7 +108,7 @@ def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]
 
 def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
     """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics,
-    then the update's ``foxglove.SceneUpdate`` (sim/foxglove.py)."""
+    then the update's ``foxglove.SceneUpdate`` (sim/record/foxglove.py)."""
     sc = result.scenario
     meta = {
         "scenario": {
@@ -139,7 +139,7 @@ def write_report(
 ) -> dict[str, Path]:
     """Write summary.json and the four figures into out_dir (not the recording).
 
-    Shared by a run (:func:`write_outputs`) and by ``sim.replay.replay``, so a replayed
+    Shared by a run (:func:`write_outputs`) and by ``sim.record.replay.replay``, so a replayed
     recording yields the same files as the run did.
 
     :param summary: the summary to write; default :func:`summary_dict` of ``result``.
