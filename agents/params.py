@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from agents.values import choice, integer, positive
 
 CONTROLLERS = ("drhcc", "crhcc", "lloyd", "lqr")
 QP_FORMS = ("sparse", "dense")
+#: the only parameters that may be inf (inf drops their constraint)
+MAY_BE_INF = ("kappa", "eps")
+
+
+class ParamsError(ValueError):
+    """Controller parameters that cannot be used; the one-line message names the key."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +49,52 @@ class ControllerParams:
     update_every: int = 1
     lloyd_gain: float = 10.0
     qp_form: str = "sparse"
+
+    @classmethod
+    def from_mapping(
+        cls, raw: Mapping[str, Any], where: str | Mapping[str, str] = ""
+    ) -> ControllerParams:
+        """Validated parameters from plain values (a TOML table, a wire message); a key
+        left out keeps its default.
+
+        The rules, all of them: kind in CONTROLLERS, qp_form in QP_FORMS; every other
+        value a positive number (int or float, never a bool), not nan, finite but for
+        kappa and eps; horizon and update_every integers with horizon >= 2 and
+        1 <= update_every < horizon; no unknown keys. ``where`` is the prefix of a key's
+        name in messages (``"params."``), or a prefix per key (``{"dt": "timing.", ...}``).
+        Raises ParamsError naming the key.
+        """
+
+        def name(key: str) -> str:
+            return (where if isinstance(where, str) else where.get(key, "")) + key
+
+        known = [f.name for f in fields(cls)]
+        for key in raw:
+            if key not in known:
+                raise ParamsError(f"{name(key)}: unknown key (known: {', '.join(sorted(known))})")
+        d = cls()
+        v = {key: raw.get(key, getattr(d, key)) for key in known}
+        inf_hint = f"only {name('kappa')} and {name('eps')} may be inf"
+        kind = choice(v["kind"], name("kind"), ParamsError, CONTROLLERS, "controller")
+        qp_form = choice(v["qp_form"], name("qp_form"), ParamsError, QP_FORMS, "form")
+        numbers = {
+            key: positive(
+                v[key], name(key), ParamsError, allow_inf=key in MAY_BE_INF, inf_hint=inf_hint
+            )
+            for key in ("xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain", "dt")
+        }
+        horizon = integer(v["horizon"], name("horizon"), ParamsError)
+        if horizon < 2:
+            raise ParamsError(
+                f"{name('horizon')}: must be at least 2 steps, got {horizon} (set N >= 2)"
+            )
+        every = integer(v["update_every"], name("update_every"), ParamsError)
+        if not 1 <= every < horizon:
+            raise ParamsError(
+                f"{name('update_every')}: must satisfy 1 <= update_every < horizon = {horizon}, "
+                f"got {every} (lower it or raise {name('horizon')})"
+            )
+        return cls(kind=kind, qp_form=qp_form, horizon=horizon, update_every=every, **numbers)
 
     @property
     def h_c(self) -> float:

@@ -32,6 +32,7 @@ from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position
 from sim.local import RunResult, StepRecord
 from sim.scenario import Scenario
+from sim.startup import agent_failures
 from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
 
 MAX_PROCESSES = 20
@@ -197,7 +198,7 @@ def run_zenoh(
             )
             sim.before_step = partial(_inject, injector, faults.seed)
             sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
-        sim.wait_for_robots()
+        sim.wait_for_robots(failed=agent_failures(groups, procs, log_dir, lambda: sim.alive))
         return sim.run()
     finally:
         if injector is not None:

@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -69,9 +69,10 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from agents.density import Density, DensityError, density_from_table
-from agents.params import CONTROLLERS, QP_FORMS, ControllerParams
+from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
 from agents.tomlfiles import bundled_descriptions, load_toml
+from agents.values import integer, one_line, positive
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
 from agents.values import type_name as _type
@@ -85,11 +86,13 @@ SAME_POINT = 1e-9
 #: candidates drawn per robot before rejection sampling gives up
 MAX_DRAWS_PER_ROBOT = 10_000
 
+#: the controller parameters that the file keeps in [timing]; the rest are in [controller]
+_TIMING_PARAMS = ("dt", "horizon", "update_every")
 _TABLES: dict[str, tuple[str, ...]] = {
     "region": ("vertices", "box"),
     "robots": ("count", "seed", "positions", "ids"),
-    "controller": ("kind", "xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain", "qp_form"),
-    "timing": ("dt", "horizon", "update_every", "duration"),
+    "controller": tuple(f.name for f in fields(ControllerParams) if f.name not in _TIMING_PARAMS),
+    "timing": (*_TIMING_PARAMS, "duration"),
     "stop": ("residual_tol",),
 }
 _TOP_KEYS = (
@@ -104,8 +107,6 @@ _TOP_KEYS = (
     "faults",
 )
 _REQUIRED = ("region", "density", "robots")
-_POSITIVE_CONTROLLER = ("xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain")
-_MAY_BE_INF = ("kappa", "eps")
 DEFAULT_DURATION = 1.0  # [s]
 DEFAULT_RESIDUAL_TOL = 1e-3  # [diam(S)]
 
@@ -249,36 +250,14 @@ def _region(t: Mapping[str, Any]) -> ConvexRegion:
 
 
 def _params(ctrl: Mapping[str, Any], timing: Mapping[str, Any]) -> ControllerParams:
-    """[controller] and [timing] over the defaults of ControllerParams."""
-    d = ControllerParams()
-    values: dict[str, Any] = {}
-    kind = ctrl.get("kind", d.kind)
-    if not isinstance(kind, str) or kind not in CONTROLLERS:
-        raise ScenarioError(
-            f"controller.kind: unknown controller {kind!r} (use one of {', '.join(CONTROLLERS)})"
-        )
-    values["kind"] = kind
-    qp_form = ctrl.get("qp_form", d.qp_form)
-    if not isinstance(qp_form, str) or qp_form not in QP_FORMS:
-        raise ScenarioError(
-            f"controller.qp_form: unknown form {qp_form!r} (use one of {', '.join(QP_FORMS)})"
-        )
-    values["qp_form"] = qp_form
-    for key in _POSITIVE_CONTROLLER:
-        inf_ok = key in _MAY_BE_INF
-        values[key] = _number(ctrl, f"controller.{key}", getattr(d, key), allow_inf=inf_ok)
-    values["dt"] = _number(timing, "timing.dt", d.dt)
-    horizon = _integer(timing, "timing.horizon", d.horizon)
-    if horizon < 2:
-        raise ScenarioError(f"timing.horizon: must be at least 2 steps, got {horizon} (set N >= 2)")
-    every = _integer(timing, "timing.update_every", d.update_every)
-    if not 1 <= every < horizon:
-        raise ScenarioError(
-            f"timing.update_every: must satisfy 1 <= update_every < horizon = {horizon}, "
-            f"got {every} (lower it or raise timing.horizon)"
-        )
-    values["horizon"], values["update_every"] = horizon, every
-    return ControllerParams(**values)
+    """[controller] and [timing] over the defaults of ControllerParams (its rules; the
+    messages name each key by its table)."""
+    raw = {**ctrl, **{k: v for k, v in timing.items() if k in _TIMING_PARAMS}}
+    where = {k: "timing." if k in _TIMING_PARAMS else "controller." for k in raw}
+    try:
+        return ControllerParams.from_mapping(raw, where)
+    except ParamsError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...], FloatArray]:
@@ -410,37 +389,22 @@ def _leaf(key: str) -> str:
     return key.rsplit(".", 1)[-1]
 
 
-def _number(t: Mapping[str, Any], key: str, default: float, *, allow_inf: bool = False) -> float:
-    """A positive number [unit of the key]; ``key`` is the dotted name for messages."""
-    v = t.get(_leaf(key), default)
-    if not _is_number(v):
-        raise ScenarioError(f"{key}: must be a number, got {_type(v)} {v!r} (write e.g. 1.0)")
-    v = float(v)
-    if math.isnan(v):
-        raise ScenarioError(f"{key}: must be a number, got nan (give a finite value)")
-    if math.isinf(v) and not allow_inf:
-        raise ScenarioError(
-            f"{key}: must be finite, got {v} (only controller.kappa and controller.eps may be inf)"
-        )
-    if v <= 0:
-        raise ScenarioError(f"{key}: must be positive, got {v:g} (set a value > 0)")
-    return v
+def _number(t: Mapping[str, Any], key: str, default: float) -> float:
+    """A positive finite number [unit of the key]; ``key`` is the dotted name for messages."""
+    return positive(
+        t.get(_leaf(key), default),
+        key,
+        ScenarioError,
+        inf_hint="only controller.kappa and controller.eps may be inf",
+    )
 
 
 def _integer(t: Mapping[str, Any], key: str, default: int | None) -> int:
-    v = t.get(_leaf(key), default)
-    if not _is_int(v):
-        raise ScenarioError(f"{key}: must be an integer, got {_type(v)} {v!r} (write e.g. 10)")
-    return int(v)
+    return integer(t.get(_leaf(key), default), key, ScenarioError)
 
 
 def _string(t: Mapping[str, Any], key: str, default: str) -> str:
-    v = t.get(key, default)
-    if not isinstance(v, str):
-        raise ScenarioError(f"{key}: must be a string, got {_type(v)} {v!r} (quote it)")
-    if "\n" in v or "\r" in v:
-        raise ScenarioError(f"{key}: must be one line (remove the line breaks)")
-    return v
+    return one_line(t.get(key, default), key, ScenarioError)
 
 
 def _points(value: Any, key: str) -> FloatArray:

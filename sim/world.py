@@ -16,7 +16,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from functools import cached_property, partial
 from pathlib import Path
 from typing import Any
@@ -56,7 +56,7 @@ def scenario_message(
     stale_limit: int = STALE_LIMIT,
 ) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start."""
-    params = {k: v for k, v in vars(scenario.params).items()}
+    params = asdict(scenario.params)
     return protocol.encode(
         "scenario",
         0,
@@ -240,10 +240,17 @@ class Simulator:
         while (ev := self.bus.next_event(0)) is not None:
             self.handle(ev)
 
-    def wait_for_robots(self, timeout: float = STARTUP_TIMEOUT) -> None:
-        """Block until every scenario robot's token is alive (event-driven)."""
+    def wait_for_robots(
+        self, timeout: float = STARTUP_TIMEOUT, failed: Callable[[], str | None] | None = None
+    ) -> None:
+        """Block until every scenario robot's token is alive (event-driven); ``failed``
+        (polled) names robots whose agents died before their tokens came: raised at once."""
         want = set(self.scenario.ids)
-        self._pump(time.monotonic() + timeout, lambda: want <= self.alive)
+        until = time.monotonic() + timeout
+        while not want <= self.alive and time.monotonic() < until:
+            self._pump(min(until, time.monotonic() + 0.25), lambda: want <= self.alive)
+            if failed is not None and (why := failed()) is not None:
+                raise StartupError(why)
         if not want <= self.alive:
             raise StartupError(
                 f"robots {sorted(want - self.alive)} did not come up within {timeout:.0f} s; "

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import heapq
-import math
 import signal
 import sys
 import time
@@ -36,8 +35,9 @@ from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
 from agents.node import protocol
 from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS, Bus, Event, make_config
-from agents.params import ControllerParams
+from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
+from agents.values import integer, positive
 from agents.voronoi import cell_metrics, voronoi_cell
 
 FloatArray = NDArray[np.float64]
@@ -197,42 +197,20 @@ class SwarmSetup:
 
 
 def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
-    """Build region, density and params from a decoded ``sim/scenario`` message."""
+    """Build region, density and params from a decoded ``sim/scenario`` message; every
+    value is checked by the rules of its own kind (ControllerParams.from_mapping for the
+    params), a broken one raises ProtocolError("schema") naming the key."""
     try:
         region = ConvexRegion.from_vertices(msg["region"])
         density = density_from_table(msg["density"])
-    except (RegionError, DensityError) as err:
+        params = ControllerParams.from_mapping(msg["params"], "params.")
+        step_timeout = positive(msg["step_timeout"], "step_timeout", ParamsError)
+        stale_limit = integer(msg.get("stale_limit", STALE_LIMIT), "stale_limit", ParamsError)
+        if stale_limit < 0:
+            raise ParamsError(f"stale_limit: must be >= 0 steps, got {stale_limit}")
+    except (RegionError, DensityError, ParamsError) as err:
         raise protocol.ProtocolError("schema", str(err)) from err
-    known = set(ControllerParams.__dataclass_fields__)
-    raw = msg["params"]
-    if set(raw) - known:
-        raise protocol.ProtocolError("schema", f"unknown params {sorted(set(raw) - known)}")
-    values: dict[str, Any] = {}
-    for name, v in raw.items():
-        if name in ("kind", "qp_form"):
-            values[name] = protocol._str(v)
-        elif name in ("horizon", "update_every"):
-            values[name] = protocol._int(v)
-        elif (
-            isinstance(v, bool)
-            or not isinstance(v, int | float)
-            or math.isnan(v)
-            or (math.isinf(v) and name not in ("kappa", "eps"))
-        ):
-            raise protocol.ProtocolError("schema", f"params.{name} = {v!r}")
-        else:
-            values[name] = float(v)
-    stale_limit = msg.get("stale_limit", STALE_LIMIT)
-    if stale_limit < 0:
-        raise protocol.ProtocolError("schema", f"stale_limit = {stale_limit} < 0")
-    return SwarmSetup(
-        region,
-        density,
-        ControllerParams(**values),
-        list(msg["ids"]),
-        float(msg["step_timeout"]),
-        int(stale_limit),
-    )
+    return SwarmSetup(region, density, params, list(msg["ids"]), step_timeout, stale_limit)
 
 
 class AgentProcess:
