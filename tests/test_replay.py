@@ -30,7 +30,8 @@ from sim.record.replay import (
     replay,
     republish,
 )
-from sim.scenario import load_scenario
+from sim.scenario import load_scenario, scenario_from_table
+from tests.processes import drhcc
 
 SAME_KEYS = (
     "scenario",
@@ -49,6 +50,8 @@ SAME_KEYS = (
     "fallbacks",
 )
 FIGURES = ("start", "final", "trajectories", "metrics")
+NOT_RECORDED = ("wall_time",)
+"""Summary fields a recording cannot rebuild (see the sim.record.replay docstring)."""
 
 
 @cache
@@ -127,6 +130,37 @@ def test_replay_reproduces_the_runs_summary_and_figures(run_dir: Path, tmp_path:
     for fig in FIGURES:
         assert paths[fig].stat().st_size > 1000
     assert not (tmp_path / "replay" / "run.mcap").exists()
+
+
+def test_replay_keeps_every_summary_field_of_a_local_run(run_dir: Path, tmp_path: Path) -> None:
+    """Every summary.json field but the unrecorded ones is the run's, exactly."""
+    original = _summary(run_dir / "summary.json")
+    replayed = _summary(replay(run_dir / "run.mcap", tmp_path / "replay")["summary"])
+    assert replayed.keys() == original.keys()
+    for key in original.keys() - set(NOT_RECORDED):
+        assert replayed[key] == original[key], key
+
+
+def test_replay_counts_steps_outside_the_region_between_updates(tmp_path: Path) -> None:
+    """A Lloyd law overshooting its centroids (gain * dt = 1.9) with 3 dt steps per
+    update: robots leave S, also between updates; the replay counts every dt step
+    outside, as the run did, and keeps every other summary field too."""
+    sc = scenario_from_table(
+        {
+            "region": {"box": [0, 0, 1, 1]},
+            "density": {"kind": "uniform"},
+            "robots": {"count": 6, "seed": 2},
+            "controller": {"kind": "lloyd", "lloyd_gain": 190.0, "u_max": 100.0},
+            "timing": {"horizon": 5, "update_every": 3, "duration": 0.3},
+        },
+        "overshoot-6",
+    )
+    write_outputs(run_local(sc), tmp_path / "run")
+    original = _summary(tmp_path / "run" / "summary.json")
+    replayed = _summary(replay(tmp_path / "run" / "run.mcap", tmp_path / "replay")["summary"])
+    assert original["left_region"] > 0
+    for key in original.keys() - set(NOT_RECORDED):
+        assert replayed[key] == original[key], key
 
 
 def test_loaded_steps_equal_the_runs_steps(run_dir: Path) -> None:
@@ -306,7 +340,9 @@ def _zenoh_recording(path: Path, *, missing_last: tuple[str, ...] = ()) -> RunRe
                 )
             msgs = _step_messages(step, result.ids)
             msgs["metrics"]["missed"] = [result.ids[n]] if n % 2 else []
-            msgs["metrics"]["dropped"] = {"stale": n, "malformed": 1}
+            # running totals, as the simulator records them: 1 malformed and n stale
+            # samples more at update n
+            msgs["metrics"]["dropped"] = {"stale": n * (n + 1) // 2, "malformed": n + 1}
             for kind in WORLD_KINDS:
                 if kind not in msgs:
                     continue
@@ -418,7 +454,7 @@ def test_republish_sends_raw_samples_paced_by_log_time(
     with Bus(make_config("router", listen=[endpoint])) as router:
         router.subscribe("drhcc/**")
         sent = republish(path, [endpoint], speed=2.0)
-        got = []
+        got: list[tuple[str, bytes]] = []
         while len(got) < sent and (ev := router.next_event(10.0)) is not None:
             got.append((ev.key, ev.payload))
     assert sent == len(raw) == 15
@@ -441,3 +477,83 @@ def test_republish_closes_the_bus_on_error(tmp_path: Path, monkeypatch: pytest.M
     with pytest.raises(RuntimeError, match="publish failed"):
         republish(path, [], speed=1000.0)
     assert _FakeBus.instances[0].closed
+
+
+# -- replay of a networked run with faults -----------------------------------------------
+
+_FAULTY_SCENARIO = """\
+name = "faulty-8"
+[region]
+box = [0.0, 0.0, 1.0, 1.0]
+[density]
+kind = "uniform"
+[robots]
+count = 8
+seed = 1
+[timing]
+duration = 0.6
+"""
+
+# a kill and a pause (missed deadlines, removals, a return), loss and garbling on the
+# agents' links (link-fault decisions, stale waits, payloads the agents dropped)
+_FAULTY_PLAN = """\
+name = "mixed"
+seed = 3
+[[events]]
+t = 0.1
+kind = "kill"
+robots = [3]
+[[events]]
+t = 0.2
+kind = "pause"
+robots = [5]
+[[events]]
+t = 0.3
+kind = "resume"
+robots = [5]
+[[events]]
+t = 0.1
+kind = "drop"
+rate = 0.2
+until = 0.4
+[[events]]
+t = 0.1
+kind = "corrupt"
+rate = 0.5
+until = 0.4
+robots = [1]
+"""
+
+
+def test_replay_of_a_faulty_networked_run_keeps_every_summary_field(tmp_path: Path) -> None:
+    """`drhcc run` over Zenoh with a kill, a pause and link faults, then `drhcc replay`
+    of its run.mcap: the replayed summary.json equals the run's on every field but
+    NOT_RECORDED, among them the missed deadlines, drops, stale waits, removals,
+    arrivals, events and link-fault decisions, each non-zero in this run. (About 15 s.)"""
+    scenario, plan = tmp_path / "faulty-8.toml", tmp_path / "mixed.toml"
+    scenario.write_text(_FAULTY_SCENARIO)
+    plan.write_text(_FAULTY_PLAN)
+    run_dir, rep_dir = tmp_path / "run", tmp_path / "rep"
+    out = drhcc("run", str(scenario), "--faults", str(plan), "--out", str(run_dir), timeout=120)
+    assert out.returncode == 0, out.stderr
+    rep = drhcc("replay", str(run_dir / "run.mcap"), "--out", str(rep_dir), timeout=60)
+    assert rep.returncode == 0, rep.stderr
+    original = _summary(run_dir / "summary.json")
+    replayed = _summary(rep_dir / "summary.json")
+
+    # the run has something in every field a replay used to lose
+    assert original["missed"] > 0  # robots 3 (killed) and 5 (paused) until removed
+    assert {r["id"] for r in original["removed"]} == {3, 5}
+    assert [(a["id"], a["cause"]) for a in original["added"]] == [(5, "returned")]
+    assert original["stale_waits"] > 0 and original["dropped"].get("agents", 0) > 0
+    assert {"drop", "corrupt"} <= original["link_faults"].keys()
+    assert any("fault kill" in e["text"] for e in original["events"])
+
+    assert replayed.keys() == original.keys()
+    differ = {
+        key: (original[key], replayed[key])
+        for key in original.keys() - set(NOT_RECORDED)
+        if replayed[key] != original[key]
+    }
+    assert differ == {}
+    assert replayed["missed"] == original["missed"]

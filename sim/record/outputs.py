@@ -30,7 +30,8 @@ def _finite_or_none(x: float | None) -> float | None:
 
 
 def summary_dict(result: RunResult) -> dict[str, Any]:
-    """The summary.json content (ISSUE 2 field list), per-step lists included."""
+    """The summary.json content, per-step lists included (sim/record/replay.py says
+    which fields a replay rebuilds from the recording)."""
     sc = result.scenario
     steps = result.steps
     last = steps[-1]

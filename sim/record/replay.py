@@ -13,6 +13,29 @@ scenario file is needed.
 
 A truncated recording (writer killed) replays as the prefix of complete updates it
 holds: an update missing one of its channels at the cut is dropped.
+
+What the replayed summary.json (sim/record/outputs.summary_dict) rebuilds, from what:
+
+- the scenario, region, density, params, residual_tol: the ``scenario`` metadata;
+- ``controller``: the ``run`` metadata;
+- ``t``, ``residual``, ``J``, ``H_star`` (and its rises), ``steps``, ``sim_time``,
+  ``final_*``, ``initial_positions``, ``final_positions``, ``ids`` (the robots in the
+  world at the last update), ``converged``, ``fallbacks``, ``missed`` (the ``missed``
+  ids of each update's metrics, counted): the world channels, exactly;
+- ``left_region``: the recorded positions and plans of each update integrated again
+  (sim.local.integrate, the run's own dynamics on the same numbers), exactly;
+- ``dropped``: the last complete update's metrics (the simulator records its running
+  totals, ``agents`` included);
+- ``removed``, ``added``, ``events``: the ``world/events`` channel (zenoh runs);
+- ``stale_waits`` and ``link_faults``: the raw ``agent/<id>/plan`` samples, taken as
+  the simulator took them (each robot's last valid plan in log-time order: its
+  ``stale`` count and its link-fault decision counts ``faults``, summed over the
+  robots). Zero and empty for a local run, which has neither.
+
+Not rebuilt: ``wall_time``. The recording holds each update's compute time ``wall``
+but not the run's wall time (which also covers recording, fault injection and the
+waits between updates), so the replay reports the sum of the updates' ``wall``. Nor
+are the per-update ``timings`` recorded (they are not in the summary).
 """
 
 from __future__ import annotations
@@ -29,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from agents.node import protocol
-from sim.local import RunResult, StepRecord
+from sim.local import RunResult, StepRecord, integrate
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
 from sim.scenario import Scenario, ScenarioError, scenario_from_table
@@ -64,8 +87,8 @@ class RecordingInfo:
     :param time_span: (first, last) sim time of the complete updates [s].
     :param updates: number of complete updates (``len(result.steps)``).
     :param dropped_updates: updates with some world channel missing, left out.
-    :param dropped: network samples dropped by the simulator, summed over the metrics,
-        per reason (zenoh runs; empty for local ones).
+    :param dropped: network samples dropped by the simulator per reason, the last
+        update's running totals (zenoh runs; empty for local ones).
     :param missed: plans that missed their deadline, summed over the metrics.
     :param swarm: the swarm name of the world channels.
     :param transport: ``"local"`` or ``"zenoh"`` (from the metadata).
@@ -214,13 +237,18 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     per complete update (sorted by ``k``; ``timings`` are not recorded and stay
     empty), and totals recomputed from those updates:
 
-    - ``converged``: final residual < ``residual_tol * diam(S)``;
-    - ``wall_time``: the sum of the updates' compute times ``wall`` [s];
+    - ``converged``: final residual < ``residual_tol * diam(S)``, with robots in the
+      world (an empty world covers nothing);
+    - ``wall_time``: the sum of the updates' compute times ``wall`` [s] (the run's own
+      wall time is not recorded);
     - ``fallbacks``: the sum of the updates' fallbacks;
-    - ``left_region``: robot positions outside S over the recorded updates after the
-      first. A local run counts after every dt step instead, so the two agree when
-      ``update_every == 1`` and the replayed count can be lower otherwise (a robot
-      that leaves and re-enters S between two updates).
+    - ``missed``: the robots of the updates' ``missed`` lists, counted;
+    - ``left_region``: robot positions outside S after every dt step, each update's
+      recorded positions integrated again with its recorded plans (as the run did);
+    - ``dropped``: the last update's running totals;
+    - ``removed``, ``added``, ``events``: from ``world/events``;
+    - ``stale``, ``link``: from the raw plan samples (:func:`_agent_reports`) recorded
+      up to the last update.
 
     An update is complete when it has positions, centroids, cells, neighbours and
     metrics, and plans too unless it is a final update (converged or out of time) or
@@ -277,31 +305,30 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     steps = [_step(k, parts) for k, parts in kept]
 
     region = scenario.region
-    left = sum(int(np.sum(region.distance_outside(s.positions) > 1e-9)) for s in steps[1:])
     tol = scenario.residual_tol * region.diameter
     controller = run_meta.get("controller") or scenario.params.kind
     events, removed, added = _world_events(messages, swarm)
+    # the simulator records running totals: the last update's are the run's
+    dropped = {str(r): int(n) for r, n in (kept[-1][1]["metrics"].get("dropped") or {}).items()}
+    stale, link = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
     result = RunResult(
         scenario=scenario,
         controller=controller,
         ids=[int(i) for i in steps[-1].ids] or ids,
         steps=steps,
-        converged=steps[-1].residual < tol,
+        converged=bool(steps[-1].ids) and steps[-1].residual < tol,
         wall_time=float(sum(s.wall for s in steps)),
-        left_region=left,
+        left_region=_left_region(scenario, steps),
         fallbacks=sum(s.fallbacks for s in steps),
+        missed=sum(len(s.missed) for s in steps),
+        dropped=dropped,
+        stale=stale,
         removed=removed,
         added=added,
         events=events,
+        link=link,
     )
 
-    dropped: Counter[str] = Counter()
-    missed = 0
-    for _, parts in kept:
-        metrics = parts["metrics"]
-        missed += len(metrics.get("missed") or ())
-        for reason, count in (metrics.get("dropped") or {}).items():
-            dropped[str(reason)] += int(count)
     channels = Counter(m.topic for m in messages)
     info = RecordingInfo(
         path=path,
@@ -312,7 +339,7 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         updates=len(steps),
         dropped_updates=len(by_k) - len(kept),
         dropped=dict(sorted(dropped.items())),
-        missed=missed,
+        missed=result.missed,
         swarm=swarm,
         transport=run_meta.get("transport", "local"),
         raw_samples=sum(n for topic, n in channels.items() if _is_raw(topic)),
@@ -327,10 +354,9 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
 def replay(path: Path, out_dir: Path) -> dict[str, Path]:
     """Write the run's summary.json and figures again, from the recording alone.
 
-    The same files as the run wrote (sim/outputs.write_report), not the recording.
-    Fields that depend on what is recorded, not on the run, may differ: ``wall_time``
-    (sum of the updates' compute times) and, for ``update_every > 1``,
-    ``left_region`` (see :func:`load_recording`).
+    The same files as the run wrote (sim/record/outputs.write_report), not the
+    recording. Every summary field is the run's except ``wall_time``, which is not
+    recorded (the sum of the updates' compute times here; see the module docstring).
 
     :returns: ``{"summary": ..., "start": ..., "final": ..., "trajectories": ...,
         "metrics": ...}`` paths.
@@ -434,6 +460,55 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
     finally:
         bus.close()
     return len(samples)
+
+
+def _left_region(scenario: Scenario, steps: list[StepRecord]) -> int:
+    """Robot-steps (dt steps) outside S: each update's positions moved by its plans, as
+    the run moved them (the same function on the same recorded numbers)."""
+    params = scenario.params
+    left = 0
+    for s in steps:
+        if s.plans is None or len(s.positions) == 0:
+            continue
+        _, outside = integrate(
+            scenario.region, s.positions, s.plans, params.dt, params.update_every
+        )
+        left += outside
+    return left
+
+
+def _agent_reports(
+    messages: list[RecordedMessage], swarm: str, scenario: Scenario, until_ns: int
+) -> tuple[int, dict[str, int]]:
+    """The agents' stale waits and link-fault decision counts, as the simulator summed
+    them: each robot's last valid plan sample (recorded up to sim time ``until_ns``)
+    gives its ``stale`` and, if it has them, its ``faults`` counts."""
+    stale: dict[int, int] = {}
+    link: dict[int, dict[str, int]] = {}
+    for m in messages:
+        if not _is_raw(m.topic) or m.publish_time_ns > until_ns:
+            continue
+        try:
+            parsed = protocol.parse_key(swarm, m.topic)
+        except protocol.ProtocolError:
+            continue
+        if parsed is None or parsed[0] != "plan" or parsed[1] is None:
+            continue
+        rid = parsed[1]
+        try:
+            msg = protocol.decode("plan", m.data, rid)
+        except (protocol.ProtocolError, ValueError):
+            continue  # dropped by the simulator too
+        if len(msg["u"]) != scenario.params.horizon:
+            continue  # refused by the simulator (schema)
+        stale[rid] = int(msg.get("stale", 0))
+        if "faults" in msg:
+            link[rid] = {str(kind): int(n) for kind, n in msg["faults"].items()}
+    totals: dict[str, int] = {}
+    for counts in link.values():
+        for kind, n in counts.items():
+            totals[kind] = totals.get(kind, 0) + n
+    return sum(stale.values()), dict(sorted(totals.items()))
 
 
 def _world_events(
