@@ -14,10 +14,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.errors import DrhccError
+
 FloatArray = NDArray[np.float64]
 
 
-class DensityError(ValueError):
+class DensityError(DrhccError, ValueError):
     """A density table that cannot be built (the message names the key)."""
 
 

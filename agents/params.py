@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+from agents.errors import DrhccError
 from agents.values import choice, integer, positive
 
 CONTROLLERS = ("drhcc", "crhcc", "lloyd", "lqr")
@@ -15,7 +16,7 @@ QP_FORMS = ("sparse", "dense")
 MAY_BE_INF = ("kappa", "eps")
 
 
-class ParamsError(ValueError):
+class ParamsError(DrhccError, ValueError):
     """Controller parameters that cannot be used; the one-line message names the key."""
 
 

@@ -8,10 +8,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.errors import DrhccError
+
 FloatArray = NDArray[np.float64]
 
 
-class RegionError(ValueError):
+class RegionError(DrhccError, ValueError):
     """A polygon that cannot be a mission space (the message says which rule it breaks)."""
 
 

@@ -97,6 +97,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from agents.errors import DrhccError
 from agents.tomlfiles import bundled_descriptions, load_toml
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
@@ -164,7 +165,7 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
 _KEY_FORBIDDEN = set("#?$ \t\r\n")
 
 
-class FaultPlanError(ValueError):
+class FaultPlanError(DrhccError, ValueError):
     """A fault plan that cannot be run; the one-line message names the event/key and fix."""
 
     def __init__(self, message: str) -> None:

@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from agents.errors import DrhccError
 from agents.node import protocol
 from agents.node.bus import AGENT_RUNTIME, Bus, host_name, make_config
 from faults.process import send
@@ -26,12 +27,15 @@ from faults.process import send
 REPLY_TIMEOUT = 5.0  # [s] for the simulator to answer a request
 
 
-class RemoteError(RuntimeError):
+class RemoteError(DrhccError, RuntimeError):
     """The swarm could not be reached or refused the request (message says why)."""
+
+    exit_code = 1
 
     def __init__(self, message: str, usage: bool = False) -> None:
         super().__init__(message)
         self.usage = usage  # the request itself was wrong (exit 2), not the swarm
+        self.exit_code = 2 if usage else 1
 
 
 def request(

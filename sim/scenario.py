@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from agents.density import Density, DensityError, density_from_table
+from agents.errors import DrhccError
 from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
 from agents.tomlfiles import bundled_descriptions, load_toml
@@ -111,7 +112,7 @@ DEFAULT_DURATION = 1.0  # [s]
 DEFAULT_RESIDUAL_TOL = 1e-3  # [diam(S)]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(DrhccError, ValueError):
     """A scenario that cannot be run; the one-line message names the key and the fix."""
 
     def __init__(self, message: str) -> None:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.errors import DrhccError
 from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import Bus, Event
@@ -43,8 +44,10 @@ DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
 STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
 
 
-class StartupError(RuntimeError):
-    """Not every robot of the scenario showed up in time."""
+class StartupError(DrhccError, RuntimeError):
+    """Not every robot of the scenario showed up in time, or their agents failed."""
+
+    exit_code = 1
 
 
 def scenario_message(

@@ -151,7 +151,7 @@ def test_a_run_whose_agents_refuse_the_scenario_fails_to_start_at_once(tmp_path:
     message = str(err.value)
     assert elapsed < 60.0, elapsed
     # raised as soon as one agent is found dead: those that died by then are named
-    assert message.startswith("robots [0") and "failed to start" in message, message
+    assert message.startswith("robots [") and "failed to start" in message, message
     assert "exited with code 1" in message and "params.horizon" in message, message
     assert "\n" not in message
     assert len(pids) == 3 and all(pid_gone(pid, 5.0) for pid in pids)

@@ -35,6 +35,8 @@ from typing import Any
 
 import msgpack
 
+from agents.errors import DrhccError
+
 VERSION = 1
 MAX_PAYLOAD = 64 * 1024  # [bytes]
 MAX_ARRAY = 4096
@@ -42,8 +44,10 @@ MAX_MAP = 64
 MAX_STR = 256
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DrhccError, ValueError):
     """A payload that is dropped; ``reason`` is one of the counted drop reasons."""
+
+    exit_code = 1  # the sender's fault, not the user's input
 
     def __init__(self, reason: str, detail: str = "") -> None:
         super().__init__(f"{reason}: {detail}" if detail else reason)

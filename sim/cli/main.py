@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agents.errors import DrhccError
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
 from agents.params import CONTROLLERS
@@ -115,7 +116,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
             print(f"{reply['text']} (swarm {args.swarm!r})")
     except RemoteError as err:
         print(f"{name}: {err}", file=sys.stderr)
-        return EXIT_USAGE if err.usage else 1
+        return err.exit_code
     return 0
 
 
@@ -552,23 +553,14 @@ def _terminate(signum: int, _frame: object) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
-    from faults.plan import FaultPlanError
-    from sim.world import StartupError
-
     args = build_parser().parse_args(argv)
     if args.command != "agent":  # the agent installs its own handlers
         signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args))
-    except ScenarioError as err:
+    except DrhccError as err:  # bad input (exit 2) or a run that failed (exit 1)
         print(f"drhcc: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except FaultPlanError as err:
-        print(f"drhcc: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except StartupError as err:
-        print(f"drhcc: {err}", file=sys.stderr)
-        return 1
+        return err.exit_code
     except KeyboardInterrupt:
         print("drhcc: interrupted", file=sys.stderr)
         return 130
