@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.voronoi import all_cells, cell_metrics
-from sim.local import RunResult, residual_of
+from sim.lockstep import residual_of
+from sim.records import RunResult
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """The simulator's side of runtime fault requests (``faults.runtime``).
 
-``handle_request`` is called from the simulator's event loop with one sample on
+``handle_request`` is the simulator's ``on_request`` hook (the launcher wires it): it is
+called from the simulator's event loop with one sample on
 ``fault/request``; it stamps and checks the event, applies what the simulator owns (the
 link-fault table the agents follow, an expected new robot, a robot that will return),
 records it as a fault marker, and replies on ``fault/reply/<nonce>``.
@@ -61,7 +62,8 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
     sc, h_c = sim.scenario, sim.scenario.params.h_c
     request = dict(msg["event"])
     kind = request.get("kind")
-    ever = sorted({*sc.ids, *sim.extra_ids, *sim.world, *sim.absent, *sim.pending})
+    members = sim.members
+    ever = members.ever(sc.ids)
     if kind in LINK_KINDS:
         t_start = (sim.k + 1) * h_c + max(msg["after"], 0.0)  # agents have it by then
     else:
@@ -71,8 +73,9 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
     if kind == "add":
         rid = request.setdefault("id", max(ever, default=-1) + 1)
         if request.get("position") is None:
-            rng = np.random.default_rng([sim.seed, rid if isinstance(rid, int) and rid >= 0 else 0])
-            others = list(sim.world.values())
+            seed = [sim.config.seed, rid if isinstance(rid, int) and rid >= 0 else 0]
+            others = list(members.world.values())
+            rng = np.random.default_rng(seed)
             request["position"] = random_free_position(sc.region, others, rng).tolist()
     event, entry = stamp(
         request,
@@ -88,29 +91,26 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
         sim.set_link_faults(with_event(sim.link_faults, entry))
     elif kind == "add":
         rid = int(event.params["id"])
-        sim.extra_ids = (*sim.extra_ids, rid)
-        sim.expect_robot(rid, np.asarray(event.params["position"], dtype=float))
+        members.expect_robot(rid, np.asarray(event.params["position"], dtype=float))
     else:  # kill, terminate, pause, resume: the caller signals the processes
         for rid in event.robots:
-            holder = sim.token_holders.get(rid)
-            if kind == "resume" and rid not in sim.paused:
+            if kind == "resume" and rid not in members.paused:
                 raise FaultPlanError(f"robots: robot {rid} is not paused (pause it first)")
-            if kind == "pause" and rid in sim.paused:
+            if kind == "pause" and rid in members.paused:
                 raise FaultPlanError(f"robots: robot {rid} is already paused")
-            here = rid in sim.paused or rid in sim.alive  # a frozen one may have lost its token
-            if holder is None or rid in sim.departed or not here:
+            if not members.is_here(rid):
                 raise FaultPlanError(
                     f"robots: robot {rid} is not in swarm {sim.swarm!r} "
-                    f"(in the world: {sorted(sim.world)})"
+                    f"(in the world: {sorted(members.world)})"
                 )
+            holder = members.token_holders[rid]
             if "host" in msg and holder[1] != msg["host"]:  # refused before any record
                 raise FaultPlanError(
                     f"robots: robot {rid} runs on host {holder[1]!r}, not {msg['host']!r}: "
                     f"run drhcc faults {kind} on that host"
                 )
             pids[str(rid)] = list(holder)
-        sim.note_signal(event.kind, event.robots)
-    end = event.until if event.until is not None else event.t
-    sim.last_fault_time = max(sim.last_fault_time or 0.0, end)
+        members.note_signal(event.kind, event.robots)
+    sim.fault_until(event.until if event.until is not None else event.t)
     sim.record_event(event.t, f"fault {describe(entry)} (runtime)")
     return entry, pids

@@ -30,10 +30,13 @@ from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position
-from sim.local import RunResult, StepRecord
+from sim.injection import handle_request
+from sim.membership import Membership
+from sim.record.recording import Recorder
+from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 from sim.startup import agent_failures
-from sim.world import DEFAULT_STEP_TIMEOUT, Simulator, open_recorder
+from sim.world import DEFAULT_STEP_TIMEOUT, SimConfig, Simulator, open_recorder
 
 MAX_PROCESSES = 20
 STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
@@ -126,6 +129,21 @@ def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace: float = STOP
                 pass
 
 
+def make_simulator(
+    bus: Bus,
+    config: SimConfig,
+    recorder: Recorder | None,
+    *,
+    extra_ids: tuple[int, ...] = (),
+    on_step: Callable[[StepRecord], None] | None = None,
+) -> Simulator:
+    """A simulator of the scenario's robots at their starts, with runtime fault requests
+    answered (``sim.injection``); ``extra_ids`` may join later (planned adds)."""
+    sc = config.scenario
+    members = Membership.starting(sc.ids, sc.positions, extra_ids)
+    return Simulator(bus, config, recorder, members, on_step=on_step, on_request=handle_request)
+
+
 def run_zenoh(
     scenario: Scenario,
     out_dir: Path,
@@ -161,22 +179,19 @@ def run_zenoh(
             tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )
         link = plan_to_table(faults) if faults and faults.link_events() else None
-        sim = Simulator(
-            bus,
+        config = SimConfig(
             scenario,
             swarm,
-            recorder,
             step_timeout=step_timeout,
-            on_step=on_step,
-            extra_ids=added,
-            link_faults=link,
+            stale_limit=stale_limit,
+            hold=hold,
+            wall_limit=wall_limit,
+            seed=faults.seed if faults else 0,
         )
-        sim.wall_limit = wall_limit
+        sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=on_step)
+        sim.link_faults = link
         if finish is not None:  # set from outside (a signal handler): end at the next step
             sim.finish = finish
-        sim.hold = hold
-        sim.stale_limit = stale_limit
-        sim.seed = faults.seed if faults else 0
         sim.start()
         groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
         procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms)
@@ -221,8 +236,9 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
             pos = event.params.get("position")
             if pos is None:
                 rng = np.random.default_rng([seed, rid])
-                pos = random_free_position(sim.scenario.region, list(sim.world.values()), rng)
-            sim.expect_robot(rid, np.asarray(pos, dtype=float))
+                others = list(sim.members.world.values())
+                pos = random_free_position(sim.scenario.region, others, rng)
+            sim.members.expect_robot(rid, np.asarray(pos, dtype=float))
         if event.kind in SIGNAL_KINDS:
-            sim.note_signal(event.kind, event.robots)
+            sim.members.note_signal(event.kind, event.robots)
         sim.record_event(t, injector.fire(event))

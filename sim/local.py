@@ -8,105 +8,22 @@ each robot's controller with its neighbours' positions, centroids and previous p
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.centralised import centralised_cost, solve_centralised
-from agents.controllers import Controller, RobotView, make_controller
+from agents.controllers import Controller, RobotView, StepResult, make_controller
 from agents.problem import shift_and_pad
 from agents.qp import QPSolver
-from agents.region import ConvexRegion
 from agents.voronoi import Cell, CellMetrics, all_cells, cell_metrics
+from sim.lockstep import Lockstep
+from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
-
-
-@dataclass
-class StepRecord:
-    """One update: the state at t_k and the plans computed from it."""
-
-    k: int
-    t: float  # [s]
-    positions: FloatArray  # (n,2) [m]
-    centroids: FloatArray  # (n,2) [m]
-    cells: list[FloatArray]  # vertices per robot [m]
-    neighbours: list[tuple[int, ...]]
-    residual: float  # max_i |p_i - C_i| [m]
-    J: float  # coverage cost
-    H_star: float | None = None  # sum of local optimal costs
-    plans: FloatArray | None = None  # (n,N,2) [m/s]
-    fallbacks: int = 0
-    wall: float = 0.0  # [s] compute time of this update
-    timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
-    missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
-    ids: list[int] = field(default_factory=list)  # robots in the world (rows); [] = the run's
-
-
-@dataclass
-class RunResult:
-    scenario: Scenario
-    controller: str
-    ids: list[int]
-    steps: list[StepRecord]
-    converged: bool
-    wall_time: float  # [s]
-    left_region: int  # robot-steps (dt steps) outside S
-    fallbacks: int
-    missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
-    dropped: dict[str, int] = field(default_factory=dict)  # malformed payloads by reason
-    stale: int = 0  # agent waits that hit their deadline (networked runs)
-    removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
-    added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
-    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
-    link: dict[str, int] = field(default_factory=dict)  # link-fault decisions by kind
-
-    def step_ids(self, step: StepRecord) -> list[int]:
-        """The robots of one step's rows (they change when robots leave or join)."""
-        return step.ids or self.ids
-
-    @property
-    def all_ids(self) -> list[int]:
-        """Every robot that was ever in the world, first appearance first."""
-        seen: dict[int, None] = {}
-        for s in self.steps:
-            seen.update(dict.fromkeys(self.step_ids(s)))
-        return list(seen)
-
-    @property
-    def trajectory(self) -> FloatArray:
-        """(updates, robots, 2) positions [m], one column per robot of ``all_ids``; NaN
-        where a robot was not in the world."""
-        cols = {rid: n for n, rid in enumerate(self.all_ids)}
-        out = np.full((len(self.steps), len(cols), 2), np.nan)
-        for i, s in enumerate(self.steps):
-            for rid, p in zip(self.step_ids(s), s.positions, strict=True):
-                out[i, cols[rid]] = p
-        return out
-
-
-def integrate(
-    region: ConvexRegion, positions: FloatArray, plans: FloatArray, dt: float, m: int
-) -> tuple[FloatArray, int]:
-    """C1, the world's dynamics: p(t + dt) = p(t) + dt u for the first m inputs of every
-    plan (n,N,2) [m/s] (zero-order hold). Returns the positions [m] and the robot-steps
-    spent outside S."""
-    outside = 0
-    for step in range(m):
-        positions = positions + dt * plans[:, step, :]
-        outside += int(np.sum(region.distance_outside(positions) > 1e-9))
-    return positions, outside
-
-
-def residual_of(positions: FloatArray, centroids: FloatArray) -> float:
-    """r(P) = max_i ||p_i - C_i|| [m]."""
-    return float(np.max(np.linalg.norm(positions - centroids, axis=1)))
 
 
 def measure(
@@ -123,91 +40,83 @@ def run_local(
 ) -> RunResult:
     """Run the scenario to convergence (residual < tol * diam) or its duration."""
     params = scenario.params
-    region = scenario.region
     ids = list(scenario.ids)
     positions = np.array(scenario.positions, dtype=float)
-    n_rob, m = len(ids), params.update_every
-    max_updates = math.ceil(scenario.duration / params.h_c - 1e-9)
-    tol = scenario.residual_tol * region.diameter
     controllers: list[Controller] = (
-        [] if params.kind == "crhcc" else [make_controller(params, region) for _ in ids]
+        [] if params.kind == "crhcc" else [make_controller(params, scenario.region) for _ in ids]
     )
     central_solver = QPSolver("sparse")
-    plans: list[FloatArray | None] = [None] * n_rob
-    steps: list[StepRecord] = []
-    left = fallbacks = 0
-    converged = False
-    start = time.perf_counter()
-    for k in range(max_updates + 1):
+    plans: list[FloatArray | None] = [None] * len(ids)
+    lock = Lockstep(scenario)
+    for k, t in lock.updates():
         t0 = time.perf_counter()
         cells, metrics = measure(scenario, ids, positions)
-        t1 = time.perf_counter()
-        centroids = np.array([mt.centroid for mt in metrics])
-        residual = residual_of(positions, centroids)
-        rec = StepRecord(
-            k=k,
-            t=k * params.h_c,
-            positions=positions.copy(),
-            centroids=centroids,
-            cells=[c.vertices for c in cells],
-            neighbours=[c.neighbours for c in cells],
-            residual=residual,
-            J=float(sum(mt.cost for mt in metrics)),
-            timings={"cells_centroids": t1 - t0},
+        centroids = np.array([mt.centroid for mt in metrics]).reshape(-1, 2)
+        rec = lock.measure(
+            k,
+            t,
+            ids,
+            positions,
+            cells,
+            centroids,
+            [mt.cost for mt in metrics],
+            {"cells_centroids": time.perf_counter() - t0},
         )
-        if residual < tol or k == max_updates:
-            converged = residual < tol
-            rec.wall = time.perf_counter() - t0
-            steps.append(rec)
-            if on_step:
-                on_step(rec)
-            break
-        index = {rid: n for n, rid in enumerate(ids)}
-        new_plans = np.zeros((n_rob, params.horizon, 2))
-        if params.kind == "crhcc":
-            edges = sorted(
-                {
-                    (min(i, index[j]), max(i, index[j]))
-                    for i, c in enumerate(cells)
-                    for j in c.neighbours
-                }
-            )
-            u, result = solve_centralised(
-                params, region, positions, centroids, edges, central_solver
-            )
-            if u is None:
-                rec.fallbacks = n_rob
-                for i in range(n_rob):
-                    new_plans[i] = shift_and_pad(plans[i], m, params.horizon)
+        last = lock.is_last(rec)
+        if not last:
+            if params.kind == "crhcc":
+                results = _central_step(scenario, rec, cells, plans, central_solver)
             else:
-                new_plans[:] = u
-                rec.H_star = centralised_cost(params, positions, u, centroids, edges)
-            rec.timings["qp_solve"] = result.solve_time
-        else:
-            costs: list[float | None] = []
-            for i, rid in enumerate(ids):
-                own = RobotView(rid, positions[i], centroids[i], plans[i])
-                nbrs = [
-                    RobotView(j, positions[index[j]], centroids[index[j]], plans[index[j]])
-                    for j in cells[i].neighbours
+                index = {rid: n for n, rid in enumerate(ids)}
+                results = [
+                    controllers[i].step(
+                        _view(rec, i, plans),
+                        [_view(rec, index[j], plans) for j in cells[i].neighbours],
+                    )
+                    for i in range(len(ids))
                 ]
-                res = controllers[i].step(own, nbrs)
-                new_plans[i] = res.plan
-                rec.fallbacks += int(res.fallback)
-                costs.append(res.cost)
-                for key, val in res.timings.items():
-                    rec.timings[key] = rec.timings.get(key, 0.0) + val
-            if all(c is not None for c in costs):
-                rec.H_star = float(sum(c for c in costs if c is not None))
-        fallbacks += rec.fallbacks
-        rec.plans = new_plans
-        plans = [new_plans[i] for i in range(n_rob)]
-        positions, outside = integrate(region, positions, new_plans, params.dt, m)
-        left += outside
-        rec.wall = time.perf_counter() - t0
-        steps.append(rec)
+            new_plans = lock.take_plans(rec, results)
+            if params.kind == "crhcc" and rec.fallbacks == 0:
+                edges = _edges(rec, cells)
+                rec.H_star = centralised_cost(params, positions, new_plans, centroids, edges)
+            plans = list(new_plans)
+            positions = lock.advance(positions, new_plans)
+        lock.finish(rec, t0)
         if on_step:
             on_step(rec)
-    return RunResult(
-        scenario, params.kind, ids, steps, converged, time.perf_counter() - start, left, fallbacks
+        if last:
+            break
+    return lock.result(ids)
+
+
+def _view(rec: StepRecord, i: int, plans: list[FloatArray | None]) -> RobotView:
+    """Robot i's own view at update k: p_i, C_i and its previous plan."""
+    return RobotView(rec.ids[i], rec.positions[i], rec.centroids[i], plans[i])
+
+
+def _edges(rec: StepRecord, cells: list[Cell]) -> list[tuple[int, int]]:
+    """The neighbour pairs (i < j, as row indices) of the tessellation."""
+    index = {rid: n for n, rid in enumerate(rec.ids)}
+    return sorted(
+        {(min(i, index[j]), max(i, index[j])) for i, c in enumerate(cells) for j in c.neighbours}
     )
+
+
+def _central_step(
+    scenario: Scenario,
+    rec: StepRecord,
+    cells: list[Cell],
+    plans: list[FloatArray | None],
+    solver: QPSolver,
+) -> list[StepResult | None]:
+    """crhcc: one centralised QP for the whole swarm; on failure every robot falls back to
+    its shifted previous plan."""
+    params = scenario.params
+    u, result = solve_centralised(
+        params, scenario.region, rec.positions, rec.centroids, _edges(rec, cells), solver
+    )
+    rec.timings["qp_solve"] = result.solve_time
+    if u is None:
+        m, horizon = params.update_every, params.horizon
+        return [StepResult(shift_and_pad(p, m, horizon), True, result.status, None) for p in plans]
+    return [StepResult(u[i], False, result.status, None) for i in range(len(plans))]

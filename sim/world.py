@@ -12,10 +12,9 @@ to the per-update ``world/*`` channels that the in-process runner writes too.
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import cached_property, partial
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.controllers import StepResult
 from agents.errors import DrhccError
 from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
@@ -31,12 +31,13 @@ from agents.node.bus import Bus, Event
 from agents.voronoi import Cell, all_cells, cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
-from sim.injection import handle_request
-from sim.local import RunResult, StepRecord, integrate, residual_of
+from sim.lockstep import Lockstep
+from sim.membership import Membership
 from sim.record.foxglove import LOG_SCHEMA, log_message, write_foxglove
 from sim.record.outputs import SCHEMA_VERSION
 from sim.record.outputs import _step_messages as step_messages
 from sim.record.recording import Recorder
+from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -76,67 +77,125 @@ def scenario_message(
     )
 
 
-@dataclass
-class Simulator:
-    """Owns the world of one swarm on an open Bus; ``run()`` steps it to the end."""
+@dataclass(frozen=True)
+class SimConfig:
+    """How the simulator runs one swarm: fixed for the whole run."""
 
-    bus: Bus
     scenario: Scenario
     swarm: str
-    recorder: Recorder | None
-    step_timeout: float = DEFAULT_STEP_TIMEOUT
-    on_step: Callable[[StepRecord], None] | None = None
-    alive: set[int] = field(default_factory=set)
-    dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
-    agent_dropped: dict[int, int] = field(default_factory=dict)
-    agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
-    plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
-    reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
-    k: int = 0
-    samples: int = 0
-    world: dict[int, FloatArray] = field(default_factory=dict)  # id -> true position [m]
-    absent: dict[int, FloatArray] = field(default_factory=dict)  # removed, may return
-    pending: dict[int, FloatArray] = field(default_factory=dict)  # expected to join
-    departed: set[int] = field(default_factory=set)  # said goodbye before leaving
-    returning: set[int] = field(default_factory=set)  # resumed, not back yet
-    removed: list[dict[str, Any]] = field(default_factory=list)
-    added: list[dict[str, Any]] = field(default_factory=list)
-    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
-    before_step: Callable[[Simulator, float], None] | None = None  # fault injection hook
-    last_fault_time: float | None = None  # [s] no convergence stop before this
-    wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
-    finish: threading.Event = field(default_factory=threading.Event)  # end at next step
-    extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
-    link_faults: dict[str, Any] | None = None  # the plan's table, for the agents' links
-    agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # decisions
-    token_holders: dict[int, tuple[int, str]] = field(default_factory=dict)  # (pid, host)
-    seed: int = 0  # for random choices of runtime faults (an added robot's position)
-    hold: bool = False  # run to the end of the duration even once converged
-    paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
+    step_timeout: float = DEFAULT_STEP_TIMEOUT  # [s] per wait in lockstep
     stale_limit: int = STALE_LIMIT  # [steps] the agents' staleness rule (served to them)
+    hold: bool = False  # run to the end of the duration even once converged
+    wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
+    seed: int = 0  # for random choices of runtime faults (an added robot's position)
 
     @property
     def prefix(self) -> str:
         return protocol.key(self.swarm)
 
-    @cached_property
+    @property
     def request_key(self) -> str:
-        """Where ``drhcc faults`` sends its requests (checked on every sample: built once)."""
+        """Where ``drhcc faults`` sends its requests."""
         return protocol.key(self.swarm, "fault", "request")
+
+
+@dataclass
+class Traffic:
+    """What the simulator heard: samples, drops by reason, and what agents reported."""
+
+    samples: int = 0
+    dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
+    agent_dropped: dict[int, int] = field(default_factory=dict)  # per robot
+    agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
+    agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # fault decisions
+
+    def dropped_counts(self) -> dict[str, int]:
+        """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
+        dropped = dict(self.dropped)
+        agent_total = sum(self.agent_dropped.values())
+        if agent_total:
+            dropped["agents"] = agent_total
+        return dropped
+
+    def link_decisions(self) -> dict[str, int]:
+        """Link-fault decisions the agents reported (kind -> count, all robots)."""
+        total: dict[str, int] = {}
+        for counts in self.agent_link.values():
+            for kind, n in counts.items():
+                total[kind] = total.get(kind, 0) + n
+        return dict(sorted(total.items()))
+
+
+#: the simulator's hooks: called before each update with (simulator, t [s]), and with
+#: each ``fault/request`` payload
+BeforeStep = Callable[["Simulator", float], None]
+RequestHandler = Callable[["Simulator", bytes], None]
+
+
+@dataclass
+class Simulator:
+    """Owns the world of one swarm on an open Bus; ``run()`` steps it to the end.
+
+    ``config`` is fixed; ``members`` says who is in the world; the hooks are wired by the
+    launcher (``before_step`` fires planned faults, ``on_request`` answers runtime fault
+    requests: without it such requests are recorded and dropped).
+    """
+
+    bus: Bus
+    config: SimConfig
+    recorder: Recorder | None
+    members: Membership
+    on_step: Callable[[StepRecord], None] | None = None
+    before_step: BeforeStep | None = None
+    on_request: RequestHandler | None = None
+    link_faults: dict[str, Any] | None = None  # the table of the agents' link faults
+    last_fault_time: float | None = None  # [s] no convergence stop before this
+    finish: threading.Event = field(default_factory=threading.Event)  # end at next step
+    traffic: Traffic = field(default_factory=Traffic)
+    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text) markers
+    k: int = 0  # the current update
+    plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
+    reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.config.scenario
+
+    @property
+    def swarm(self) -> str:
+        return self.config.swarm
+
+    @property
+    def prefix(self) -> str:
+        return self.config.prefix
+
+    @property
+    def alive(self) -> set[int]:
+        """Robots whose liveliness token is alive."""
+        return self.members.alive
+
+    @property
+    def dropped(self) -> protocol.DropCounter:
+        return self.traffic.dropped
+
+    @cached_property
+    def _request_key(self) -> str:  # checked on every sample: built once
+        return self.config.request_key
 
     def start(self) -> None:
         """Subscribe, serve the scenario, declare the sim's token."""
+        cfg = self.config
         self.bus.subscribe(f"{self.prefix}/**")
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
         self.bus.serve(  # built per query: runtime faults change ids and link faults
             f"{self.prefix}/sim/scenario",
             lambda: scenario_message(
-                self.scenario,
-                self.swarm,
-                self.step_timeout,
-                self.extra_ids,
+                cfg.scenario,
+                cfg.swarm,
+                cfg.step_timeout,
+                self.members.extra_ids,
                 self.link_faults,
-                self.stale_limit,
+                cfg.stale_limit,
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
@@ -149,33 +208,9 @@ class Simulator:
     def handle(self, ev: Event) -> None:
         """Record the sample, then use what the sim needs (plans, tokens)."""
         if ev.kind in ("alive", "gone"):
-            parts = ev.key.split("/")
-            if len(parts) >= 5 and parts[3] != "sim":
-                try:
-                    token_id = int(parts[3])
-                except ValueError:
-                    self.dropped.drop("bad_key")
-                    return
-                if ev.kind == "alive":
-                    self.alive.add(token_id)
-                    pid, _, rest = parts[4].partition("-")  # <pid>-<nonce>-<host>
-                    host = rest.partition("-")[2]
-                    if pid.isdigit():
-                        self.token_holders[token_id] = (int(pid), host)
-                else:
-                    self.alive.discard(token_id)
-            if self.recorder is not None:
-                t = self.k * self.scenario.params.h_c
-                self.recorder.write_json(
-                    f"{self.prefix}/foxglove/log",
-                    log_message(t, f"{ev.kind} {ev.key}"),
-                    schema_name="foxglove.Log",
-                    schema=LOG_SCHEMA,
-                    log_time_ns=ev.recv_ns,
-                    publish_time_ns=self._sim_time_ns(),
-                )
+            self._token(ev)
             return
-        self.samples += 1
+        self.traffic.samples += 1
         if self.recorder is not None:
             self.recorder.write_raw(
                 ev.key,
@@ -183,50 +218,70 @@ class Simulator:
                 log_time_ns=ev.recv_ns,
                 publish_time_ns=self._sim_time_ns(),
             )
-        if ev.key == self.request_key:
-            handle_request(self, ev.payload)
+        if ev.key == self._request_key:
+            if self.on_request is None:
+                self.dropped.drop("no_fault_support")
+            else:
+                self.on_request(self, ev.payload)
             return
         try:
             parsed = protocol.parse_key(self.swarm, ev.key)
         except protocol.ProtocolError as err:
             self.dropped.drop(err.reason)
             return
-        if parsed is None:
+        kind, rid = parsed if parsed is not None else ("", None)
+        if rid is None:
             return
-        kind, rid = parsed
-        if kind == "bye" and rid is not None:
-            try:
-                protocol.decode("bye", ev.payload, rid)
-                self.departed.add(rid)
-            except protocol.ProtocolError as err:
-                self.dropped.drop(err.reason)
+        try:
+            if kind not in protocol.SCHEMAS:
+                raise protocol.ProtocolError("bad_key", ev.key)
+            # everything is decoded, so malformed traffic is counted where it is seen
+            msg = protocol.decode(kind, ev.payload, rid)
+        except protocol.ProtocolError as err:
+            self.dropped.drop(err.reason)
             return
-        if kind != "plan" and rid is not None:
-            # validate the rest too, so malformed traffic is counted where it is seen
+        if kind == "bye":
+            self.members.said_bye(rid)
+        elif kind == "centroid" and msg["k"] == self.k:
+            self.reported[rid] = msg
+        elif kind == "plan":
+            self._plan(rid, msg)
+
+    def _token(self, ev: Event) -> None:
+        """A liveliness token of a robot appeared or vanished; recorded in the log."""
+        parts = ev.key.split("/")
+        if len(parts) >= 5 and parts[3] != "sim":
             try:
-                if kind not in protocol.SCHEMAS:
-                    raise protocol.ProtocolError("bad_key", ev.key)
-                msg = protocol.decode(kind, ev.payload, rid)
-            except protocol.ProtocolError as err:
-                self.dropped.drop(err.reason)
+                token_id = int(parts[3])
+            except ValueError:
+                self.dropped.drop("bad_key")
                 return
-            if kind == "centroid" and msg["k"] == self.k:
-                self.reported[rid] = msg
+            if ev.kind == "alive":
+                self.members.token_alive(token_id, parts[4])
+            else:
+                self.members.token_gone(token_id)
+        if self.recorder is not None:
+            t = self.k * self.scenario.params.h_c
+            self.recorder.write_json(
+                f"{self.prefix}/foxglove/log",
+                log_message(t, f"{ev.kind} {ev.key}"),
+                schema_name="foxglove.Log",
+                schema=LOG_SCHEMA,
+                log_time_ns=ev.recv_ns,
+                publish_time_ns=self._sim_time_ns(),
+            )
+
+    def _plan(self, rid: int, msg: dict[str, Any]) -> None:
+        """A decoded ``agent/<rid>/plan``: its counters, and the plan if of this step."""
+        if len(msg["u"]) != self.scenario.params.horizon:
+            self.dropped.drop("schema")  # plan length != horizon
             return
-        if kind == "plan" and rid is not None:
-            try:
-                msg = protocol.decode("plan", ev.payload, rid)
-                if len(msg["u"]) != self.scenario.params.horizon:
-                    raise protocol.ProtocolError("schema", "plan length != horizon")
-            except protocol.ProtocolError as err:
-                self.dropped.drop(err.reason)
-                return
-            self.agent_dropped[rid] = msg["dropped"]
-            self.agent_stale[rid] = msg.get("stale", 0)
-            if "faults" in msg:
-                self.agent_link[rid] = msg["faults"]
-            if msg["k"] == self.k:
-                self.plans[rid] = msg
+        self.traffic.agent_dropped[rid] = msg["dropped"]
+        self.traffic.agent_stale[rid] = msg.get("stale", 0)
+        if "faults" in msg:
+            self.traffic.agent_link[rid] = msg["faults"]
+        if msg["k"] == self.k:
+            self.plans[rid] = msg
 
     def _pump(self, until: float, done: Callable[[], bool]) -> None:
         """Handle events until done() or the monotonic deadline."""
@@ -260,40 +315,7 @@ class Simulator:
                 "start their agents (drhcc agent --id I --connect ...) or raise the timeout"
             )
 
-    # -- the run -----------------------------------------------------------------------
-
-    # -- who is in the world -------------------------------------------------------------
-
-    def expect_robot(self, rid: int, position: FloatArray) -> None:
-        """A robot that will join (``add``): it enters the world at ``position`` [m] once
-        its token appears."""
-        self.pending[rid] = np.asarray(position, dtype=float)
-
-    def _update_membership(self, t: float) -> None:
-        """Apply the tokens: a robot whose token vanished leaves the world at this step; a
-        returning or expected robot joins (ALGORITHM.md section 7, adaptivity)."""
-        for rid in list(self.world):
-            if rid not in self.alive:
-                cause = "departed" if rid in self.departed else "lost"
-                self.absent[rid] = self.world.pop(rid)
-                self.removed.append({"id": rid, "t": t, "cause": cause})
-                self._event(
-                    t, f"robot {rid} removed ({cause})", kind="removed", id=rid, cause=cause
-                )
-        for rid in sorted(self.alive):
-            if rid in self.world:
-                continue
-            if rid in self.pending:
-                self.world[rid] = self.pending.pop(rid)
-                cause = "added"
-            elif rid in self.absent and rid not in self.departed:
-                self.world[rid] = self.absent.pop(rid)
-                self.returning.discard(rid)
-                cause = "returned"
-            else:
-                continue
-            self.added.append({"id": rid, "t": t, "cause": cause})
-            self._event(t, f"robot {rid} joined ({cause})", kind="added", id=rid, cause=cause)
+    # -- faults and world events ---------------------------------------------------------
 
     def set_link_faults(self, table: dict[str, Any]) -> None:
         """A new link-fault table (a runtime fault): the agents get it on ``sim/faults``
@@ -310,22 +332,9 @@ class Simulator:
             return False
         return partition_at(plan_from_table(self.link_faults, "link faults"), t) is not None
 
-    def note_signal(self, kind: str, robots: Iterable[int]) -> None:
-        """A process fault sent to robots (plan or runtime): track who is paused, and do
-        not end the run before a resumed robot is back."""
-        for rid in robots:
-            if kind == "pause":
-                self.paused.add(rid)
-            elif kind == "resume":
-                self.paused.discard(rid)
-                self.expect_return(rid)
-            else:
-                self.paused.discard(rid)
-
-    def expect_return(self, rid: int) -> None:
-        """A resumed robot: the run does not stop before it is back in the world."""
-        if rid not in self.world:
-            self.returning.add(rid)
+    def fault_until(self, t: float) -> None:
+        """A fault acts until sim time t [s]: the run does not stop on convergence before."""
+        self.last_fault_time = max(self.last_fault_time or 0.0, t)
 
     def record_event(self, t: float, text: str) -> None:
         """A fault or other world event at sim time t [s], in the recording and plots."""
@@ -354,161 +363,124 @@ class Simulator:
             publish_time_ns=t_ns,
         )
 
+    def _update_membership(self, t: float) -> None:
+        """Apply the tokens (adaptivity): leavers and joiners, each a world event."""
+        for ch in self.members.update(t):
+            self._event(t, ch.text, kind=ch.kind, id=ch.id, cause=ch.cause)
+
+    def settled(self, t: float) -> bool:
+        """No scheduled fault is still to come (a run does not stop before its faults),
+        no robot is expected back, and the run is not held open for runtime faults."""
+        if self.config.hold or self.members.waiting_for_someone:
+            return False
+        return self.last_fault_time is None or t > self.last_fault_time
+
     # -- the run -----------------------------------------------------------------------
 
     def run(self) -> RunResult:
-        sc = self.scenario
-        params, region = sc.params, sc.region
-        self.world = {
-            rid: np.array(p, dtype=float) for rid, p in zip(sc.ids, sc.positions, strict=True)
-        }
-        m = params.update_every
-        max_updates = math.ceil(sc.duration / params.h_c - 1e-9)
-        tol = sc.residual_tol * region.diameter
-        steps: list[StepRecord] = []
-        left = fallbacks = 0
-        converged = False
+        """Step the world to the end (the lockstep core's stop rule) and say stop."""
+        lock = Lockstep(self.scenario)
         previous_neighbours: dict[int, tuple[int, ...]] = {}
         finish_at: int | None = None  # the step the run ends at, once finish is set
-        start = time.perf_counter()
-        for k in range(max_updates + 1):
+        for k, t in lock.updates():
             self.k = k
-            t = k * params.h_c
             t0 = time.perf_counter()
             if self.before_step is not None:
                 self.before_step(self, t)
             self._drain()  # what came in since the last step, tokens too
             self._update_membership(t)
-            ids = list(self.world)
-            positions = np.array([self.world[r] for r in ids]).reshape(-1, 2)
+            ids, positions = self.members.ids(), self.members.positions()
             self.plans, self.reported = {}, {}
-            # poses first; while the agents work the sim cuts the cells for the record
-            for i, rid in enumerate(ids):
-                self.bus.put(
-                    protocol.key(self.swarm, "robot", rid, "pose"),
-                    protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), ids=ids),
-                )
+            self._publish_poses(k, t, ids, positions)
+            # while the agents work the sim cuts the cells for the record
             t_pub = time.perf_counter()
-            cells = all_cells(region, ids, positions)
+            cells = all_cells(self.scenario.region, ids, positions)
             t_cells = time.perf_counter()
             self._pump(
-                time.monotonic() + self.step_timeout,
-                partial(self._step_complete, ids),
+                time.monotonic() + self.config.step_timeout, partial(self._step_complete, ids)
             )
             t_plans = time.perf_counter()
-            centroids, costs_j = self._centroids(cells)
-            residual = residual_of(positions, centroids) if ids else 0.0
-            rec = StepRecord(
-                k=k,
-                t=t,
-                positions=positions.copy(),
-                centroids=centroids,
-                cells=[c.vertices for c in cells],
-                neighbours=[c.neighbours for c in cells],
-                residual=residual,
-                J=float(sum(costs_j)),
-                timings={"sim_cells": t_cells - t_pub},
-                ids=ids,
+            centroids, costs = self._centroids(cells)
+            rec = lock.measure(
+                k, t, ids, positions, cells, centroids, costs, {"sim_cells": t_cells - t_pub}
             )
-            for cell in cells:
-                if previous_neighbours.get(cell.owner) != cell.neighbours:
-                    if cell.owner in previous_neighbours:
-                        self._event(
-                            t,
-                            f"robot {cell.owner} neighbours {list(cell.neighbours)}",
-                            False,
-                            kind="neighbours",
-                            id=cell.owner,
-                            neighbours=list(cell.neighbours),
-                        )
-                    previous_neighbours[cell.owner] = cell.neighbours
+            self._neighbour_events(t, cells, previous_neighbours)
             if self.finish.is_set() and finish_at is None:
                 finish_at = k + 1  # one more step: it takes in what was noticed until now
-            out_of_wall = (finish_at is not None and k >= finish_at) or (
-                self.wall_limit is not None and time.perf_counter() - start > self.wall_limit
+            forced = (finish_at is not None and k >= finish_at) or (
+                self.config.wall_limit is not None
+                and time.perf_counter() - lock.start > self.config.wall_limit
             )
-            if (residual < tol and self.settled(t)) or k == max_updates or out_of_wall:
-                converged = residual < tol
-                rec.wall = time.perf_counter() - t0
-                self._finish_step(rec, ids, [])
-                steps.append(rec)
+            if lock.is_last(rec, settled=self.settled(t), forced=forced):
+                lock.finish(rec, t0)
+                self._finish_step(rec, [])
                 break
-            new_plans = np.zeros((len(ids), params.horizon, 2))
             missed = [rid for rid in ids if rid not in self.plans]
-            costs: list[float | None] = []
-            for i, rid in enumerate(ids):
-                msg = self.plans.get(rid)
-                if msg is None:
-                    costs.append(None)
-                    continue  # holds still: zero input
-                new_plans[i] = np.array(msg["u"], dtype=float)
-                rec.fallbacks += int(bool(msg["fallback"]))
-                cost = msg["cost"]
-                costs.append(None if cost is None else float(cost))
-                for key, val in msg.get("timings", {}).items():
-                    rec.timings[key] = rec.timings.get(key, 0.0) + float(val)
-            if costs and all(c is not None for c in costs):
-                rec.H_star = float(sum(c for c in costs if c is not None))
-            rec.plans = new_plans
-            fallbacks += rec.fallbacks
-            positions, outside = integrate(region, positions, new_plans, params.dt, m)
-            left += outside
-            for i, rid in enumerate(ids):
-                self.world[rid] = positions[i]
+            plans = lock.take_plans(rec, [self._result(self.plans.get(rid)) for rid in ids])
+            self.members.move(ids, lock.advance(positions, plans))
             rec.timings["sim_publish"] = t_pub - t0
             rec.timings["sim_wait_plans"] = t_plans - t_cells
-            rec.wall = time.perf_counter() - t0
-            self._finish_step(rec, ids, missed)
-            steps.append(rec)
+            lock.finish(rec, t0)
+            self._finish_step(rec, missed)
         self.bus.put(
             f"{self.prefix}/sim/control",
-            protocol.encode("control", self.k, self.k * params.h_c, cmd="stop"),
+            protocol.encode("control", self.k, self.k * self.scenario.params.h_c, cmd="stop"),
         )
-        final_ids = steps[-1].ids if steps else list(sc.ids)
-        return RunResult(
-            sc,
-            params.kind,
-            list(final_ids),
-            steps,
-            converged,
-            time.perf_counter() - start,
-            left,
-            fallbacks,
+        steps = lock.steps
+        return lock.result(
+            steps[-1].ids if steps else list(self.scenario.ids),
             missed=sum(len(s.missed) for s in steps),
-            dropped=self.dropped_counts(),
-            stale=sum(self.agent_stale.values()),
-            link=self.link_decisions(),
-            removed=list(self.removed),
-            added=list(self.added),
+            dropped=self.traffic.dropped_counts(),
+            stale=sum(self.traffic.agent_stale.values()),
+            link=self.traffic.link_decisions(),
+            removed=list(self.members.removed),
+            added=list(self.members.added),
             events=list(self.events),
         )
+
+    def _publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
+        """B1's input: every robot's sensed pose p_i(t_k) [m] and the robots in the world."""
+        for i, rid in enumerate(ids):
+            self.bus.put(
+                protocol.key(self.swarm, "robot", rid, "pose"),
+                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), ids=ids),
+            )
+
+    @staticmethod
+    def _result(msg: dict[str, Any] | None) -> StepResult | None:
+        """A robot's ``plan`` message as the controller's step result (None: it missed
+        the deadline and holds still)."""
+        if msg is None:
+            return None
+        cost = msg["cost"]
+        return StepResult(
+            plan=np.array(msg["u"], dtype=float),
+            fallback=bool(msg["fallback"]),
+            status=str(msg.get("status", "")),
+            cost=None if cost is None else float(cost),
+            timings={key: float(val) for key, val in msg.get("timings", {}).items()},
+        )
+
+    def _neighbour_events(
+        self, t: float, cells: list[Cell], previous: dict[int, tuple[int, ...]]
+    ) -> None:
+        """A world event for every robot whose neighbour set changed since last update."""
+        for cell in cells:
+            if previous.get(cell.owner) != cell.neighbours:
+                if cell.owner in previous:
+                    self._event(
+                        t,
+                        f"robot {cell.owner} neighbours {list(cell.neighbours)}",
+                        False,
+                        kind="neighbours",
+                        id=cell.owner,
+                        neighbours=list(cell.neighbours),
+                    )
+                previous[cell.owner] = cell.neighbours
 
     def _step_complete(self, ids: list[int]) -> bool:
         """Every robot in the world has sent its centroid and plan, or is gone."""
         return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
-
-    def settled(self, t: float) -> bool:
-        """No scheduled fault is still to come (a run does not stop before its faults),
-        and the run is not held open for faults injected at runtime."""
-        if self.hold or self.pending or self.returning:
-            return False
-        return self.last_fault_time is None or t > self.last_fault_time
-
-    def link_decisions(self) -> dict[str, int]:
-        """Link-fault decisions the agents reported (kind -> count, all robots)."""
-        total: dict[str, int] = {}
-        for counts in self.agent_link.values():
-            for kind, n in counts.items():
-                total[kind] = total.get(kind, 0) + n
-        return dict(sorted(total.items()))
-
-    def dropped_counts(self) -> dict[str, int]:
-        """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
-        dropped = dict(self.dropped)
-        agent_total = sum(self.agent_dropped.values())
-        if agent_total:
-            dropped["agents"] = agent_total
-        return dropped
 
     def _centroids(self, cells: list[Cell]) -> tuple[FloatArray, list[float]]:
         """The true C_i and J_i per robot: as an agent reported them when it cut its cell
@@ -531,9 +503,11 @@ class Simulator:
                 costs.append(met.cost)
         return np.array(centroids).reshape(-1, 2), costs
 
-    def _finish_step(self, rec: StepRecord, ids: list[int], missed: list[int]) -> None:
+    def _finish_step(self, rec: StepRecord, missed: list[int]) -> None:
+        """Record update ``rec`` (world/* and the Foxglove scene), publish its metrics."""
         rec.missed = missed
-        dropped = self.dropped_counts()
+        ids = rec.ids
+        dropped = self.traffic.dropped_counts()
         if self.recorder is not None:
             t_ns = int(round(rec.t * 1e9))
             for kind, payload in step_messages(rec, ids).items():

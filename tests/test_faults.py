@@ -11,8 +11,8 @@ import pytest
 
 from faults.plan import load_plan
 from sim.launcher import run_zenoh
-from sim.local import RunResult
 from sim.record.replay import load_recording
+from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario
 from tests.processes import drhcc
 

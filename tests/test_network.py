@@ -15,9 +15,10 @@ import pytest
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from sim.launcher import free_port, run_zenoh
-from sim.local import RunResult, run_local
+from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
+from sim.records import RunResult
 from sim.scenario import load_scenario
 from tests.processes import pid_gone
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sim.local import RunResult, run_local
+from sim.local import run_local
 from sim.record.foxglove import (
     LINE_LOOP,
     LOG_SCHEMA,
@@ -30,6 +30,7 @@ from sim.record.replay import (
     replay,
     republish,
 )
+from sim.records import RunResult
 from sim.scenario import load_scenario, scenario_from_table
 from tests.processes import drhcc
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from agents.params import ControllerParams
-from sim.local import RunResult, run_local
+from sim.local import run_local
+from sim.records import RunResult
 from sim.scenario import Scenario, bundled_scenarios, load_scenario
 
 

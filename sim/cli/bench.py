@@ -19,7 +19,8 @@ from agents.controllers import RobotView, build_local_problem
 from agents.params import ControllerParams
 from agents.qp import QPSolver
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
-from sim.local import RunResult, run_local
+from sim.local import run_local
+from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario, scenario_from_table
 
 PAPER = (

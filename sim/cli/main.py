@@ -31,7 +31,7 @@ from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
     from faults.plan import FaultPlan
-    from sim.local import RunResult
+    from sim.records import RunResult
     from sim.scenario import Scenario
 
 EXIT_USAGE = 2
@@ -243,8 +243,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_sim(args: argparse.Namespace) -> int:
     from agents.node.bus import Bus, make_config
     from sim.cli.progress import Progress
+    from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
-    from sim.world import Simulator, open_recorder
+    from sim.world import SimConfig, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
@@ -254,17 +255,17 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         listen = args.listen or ["tcp/127.0.0.1:7447"]
         config = make_config("router", listen=listen, lease_ms=args.lease)
     progress = Progress(scenario.duration)
+    sim_config = SimConfig(
+        scenario,
+        args.swarm,
+        step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
+        stale_limit=args.stale_limit,
+        hold=args.hold,
+    )
     with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
-        sim = Simulator(
-            bus,
-            scenario,
-            args.swarm,
-            rec,
-            step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
-            on_step=lambda r: progress.update(r.t, r.residual),
+        sim = make_simulator(
+            bus, sim_config, rec, on_step=lambda r: progress.update(r.t, r.residual)
         )
-        sim.hold = args.hold
-        sim.stale_limit = args.stale_limit
         sim.start()
         print(
             f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",

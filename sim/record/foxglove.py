@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.local import StepRecord
 from sim.record.recording import Recorder
+from sim.records import StepRecord
 
 __all__ = [
     "LOG_SCHEMA",

@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from sim.local import RunResult, StepRecord
 from sim.record.figures import write_figures
 from sim.record.foxglove import write_foxglove
 from sim.record.recording import Recorder
+from sim.records import RunResult, StepRecord
 
 SCHEMA_VERSION = 1
 LOCAL_SWARM = "local"

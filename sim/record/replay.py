@@ -23,7 +23,7 @@ What the replayed summary.json (sim/record/outputs.summary_dict) rebuilds, from 
   world at the last update), ``converged``, ``fallbacks``, ``missed`` (the ``missed``
   ids of each update's metrics, counted): the world channels, exactly;
 - ``left_region``: the recorded positions and plans of each update integrated again
-  (sim.local.integrate, the run's own dynamics on the same numbers), exactly;
+  (sim.lockstep.integrate, the run's own dynamics on the same numbers), exactly;
 - ``dropped``: the last complete update's metrics (the simulator records its running
   totals, ``agents`` included);
 - ``removed``, ``added``, ``events``: the ``world/events`` channel (zenoh runs);
@@ -52,9 +52,10 @@ from typing import Any
 import numpy as np
 
 from agents.node import protocol
-from sim.local import RunResult, StepRecord, integrate
+from sim.lockstep import integrate
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
+from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario, ScenarioError, scenario_from_table
 
 __all__ = [

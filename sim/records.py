@@ -1,0 +1,80 @@
+"""What a run leaves: one record per update and the result of the whole run.
+
+Both runners (``sim.local`` in one process, ``sim.world`` over the network) build the
+same records through ``sim.lockstep``; the recording, replay, figures and bench read them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class StepRecord:
+    """One update: the state at t_k and the plans computed from it."""
+
+    k: int
+    t: float  # [s]
+    positions: FloatArray  # (n,2) [m]
+    centroids: FloatArray  # (n,2) [m]
+    cells: list[FloatArray]  # vertices per robot [m]
+    neighbours: list[tuple[int, ...]]
+    residual: float  # max_i |p_i - C_i| [m]
+    J: float  # coverage cost
+    H_star: float | None = None  # sum of local optimal costs
+    plans: FloatArray | None = None  # (n,N,2) [m/s]
+    fallbacks: int = 0
+    wall: float = 0.0  # [s] compute time of this update
+    timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
+    missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
+    ids: list[int] = field(default_factory=list)  # robots in the world (rows); [] = the run's
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    controller: str
+    ids: list[int]
+    steps: list[StepRecord]
+    converged: bool
+    wall_time: float  # [s]
+    left_region: int  # robot-steps (dt steps) outside S
+    fallbacks: int
+    missed: int = 0  # robot-updates whose plan missed the deadline (networked runs)
+    dropped: dict[str, int] = field(default_factory=dict)  # malformed payloads by reason
+    stale: int = 0  # agent waits that hit their deadline (networked runs)
+    removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
+    added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
+    events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
+    link: dict[str, int] = field(default_factory=dict)  # link-fault decisions by kind
+
+    def step_ids(self, step: StepRecord) -> list[int]:
+        """The robots of one step's rows (they change when robots leave or join)."""
+        return step.ids or self.ids
+
+    @property
+    def all_ids(self) -> list[int]:
+        """Every robot that was ever in the world, first appearance first."""
+        seen: dict[int, None] = {}
+        for s in self.steps:
+            seen.update(dict.fromkeys(self.step_ids(s)))
+        return list(seen)
+
+    @property
+    def trajectory(self) -> FloatArray:
+        """(updates, robots, 2) positions [m], one column per robot of ``all_ids``; NaN
+        where a robot was not in the world."""
+        cols = {rid: n for n, rid in enumerate(self.all_ids)}
+        out = np.full((len(self.steps), len(cols), 2), np.nan)
+        for i, s in enumerate(self.steps):
+            for rid, p in zip(self.step_ids(s), s.positions, strict=True):
+                out[i, cols[rid]] = p
+        return out
