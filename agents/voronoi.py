@@ -40,6 +40,10 @@ class Cell:
 
     ``vertices`` (K,2) counter-clockwise [m]; ``edge_owner[k]`` is the robot whose
     bisector makes the edge from vertex k to k+1, or -1 for the region's boundary.
+    ``reach`` [m]: the cell comes out the same, to the bit, from any set of other robots
+    that holds every robot within this distance of ``position``: max(2 R, d_last), R the
+    cell's circumradius around the owner, d_last the distance of the farthest robot the
+    cut took in (robots are taken nearest first, and one farther than 2 R ends the cut).
     """
 
     owner: int
@@ -47,6 +51,7 @@ class Cell:
     vertices: FloatArray
     edge_owner: tuple[int, ...]
     neighbours: tuple[int, ...]
+    reach: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -117,14 +122,16 @@ def voronoi_cell(
     poly = [(float(x), float(y)) for x, y in region.vertices]
     labels = [BOUNDARY] * len(poly)
     others = np.asarray(other_positions, dtype=float).reshape(-1, 2)
+    r2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in poly)
+    last2 = 0.0  # squared distance of the farthest robot taken in
     if len(others):
         dist2 = (others[:, 0] - px) ** 2 + (others[:, 1] - py) ** 2
         order = np.argsort(dist2, kind="stable")
-        r2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in poly)
         for idx in order:
             d2 = float(dist2[idx])
             if d2 > 4.0 * r2:  # farther than 2R: no bisector can reach the cell
                 break
+            last2 = d2
             qx, qy = float(others[idx, 0]), float(others[idx, 1])
             oid = int(other_ids[idx])
             if d2 == 0.0:
@@ -150,7 +157,8 @@ def voronoi_cell(
     vertices.setflags(write=False)
     pos = np.array([px, py])
     pos.setflags(write=False)
-    return Cell(owner, pos, vertices, tuple(labels), tuple(sorted(nbrs)))
+    reach = max(2.0 * math.sqrt(r2), math.sqrt(last2))
+    return Cell(owner, pos, vertices, tuple(labels), tuple(sorted(nbrs)), reach)
 
 
 def cell_metrics(cell: Cell, density: Density) -> CellMetrics:

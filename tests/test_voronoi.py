@@ -7,6 +7,7 @@ from scipy.spatial import Delaunay
 from shapely.geometry import Polygon, box
 
 from agents.density import Uniform
+from agents.region import ConvexRegion
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from tests.problems import hexagon, random_positions, unit_square
 
@@ -108,3 +109,26 @@ def test_single_robot_owns_the_region() -> None:
     region = unit_square()
     cell = voronoi_cell(region, 0, [0.3, 0.3], [], np.zeros((0, 2)))
     assert Polygon(cell.vertices).equals(box(0, 0, 1, 1)) and cell.neighbours == ()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_cell_from_robots_within_reach_equals_full_cell(seed: int) -> None:
+    """Cell.reach is a certificate: the robots within reach give the same cell, to the
+    bit, as all robots; one robot inside reach left out can change it."""
+    rng = np.random.default_rng(seed)
+    region = ConvexRegion.box(0.0, 0.0, 10.0, 10.0)
+    pos = rng.uniform(0.0, 10.0, (300, 2))
+    for i in rng.choice(300, 10, replace=False):
+        others = [j for j in range(300) if j != i]
+        full = voronoi_cell(region, int(i), pos[i], others, pos[others])
+        dist = np.linalg.norm(pos[others] - pos[i], axis=1)
+        near = [j for j, d in zip(others, dist, strict=True) if d <= full.reach]
+        cut = voronoi_cell(region, int(i), pos[i], near, pos[near])
+        assert np.array_equal(cut.vertices, full.vertices)
+        assert cut.neighbours == full.neighbours and cut.reach == full.reach
+        assert full.reach >= 2.0 * max(np.linalg.norm(full.vertices - pos[i], axis=1))
+        nearest = near[int(np.argmin(dist[[others.index(j) for j in near]]))]
+        fewer = [j for j in near if j != nearest]
+        assert voronoi_cell(region, int(i), pos[i], fewer, pos[fewer]).neighbours != (
+            full.neighbours
+        )
