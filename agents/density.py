@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import DrhccError
+from agents.values import choice, number, pair, positive
 
 FloatArray = NDArray[np.float64]
 
@@ -153,38 +154,25 @@ _KEYS: dict[str, dict[str, str]] = {
 
 
 def _num(table: Mapping[str, Any], key: str, where: str, default: float | None = None) -> float:
+    """The finite number table[key], or ``default`` if it is absent (None: required)."""
     if key not in table:
         if default is None:
-            raise DensityError(f"{where}.{key} is missing")
+            raise DensityError(f"{where}.{key}: missing (give {key} = <number>)")
         return default
-    v = table[key]
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise DensityError(f"{where}.{key} must be a number, got {type(v).__name__}")
-    if not np.isfinite(v):
-        raise DensityError(f"{where}.{key} must be finite, got {v}")
-    return float(v)
+    return number(table[key], f"{where}.{key}", DensityError)
 
 
 def _positive(
     table: Mapping[str, Any], key: str, where: str, default: float | None = None
 ) -> float:
-    v = _num(table, key, where, default)
-    if v <= 0:
-        raise DensityError(f"{where}.{key} must be positive, got {v}")
-    return v
+    """The positive finite number table[key], or ``default`` if it is absent."""
+    if key not in table and default is not None:
+        return default
+    return positive(_num(table, key, where), f"{where}.{key}", DensityError)
 
 
 def _pair(table: Mapping[str, Any], key: str, where: str) -> tuple[float, float]:
-    v = table.get(key)
-    if (
-        not isinstance(v, list)
-        or len(v) != 2
-        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
-    ):
-        raise DensityError(f"{where}.{key} must be a pair of numbers [x, y]")
-    if not all(np.isfinite(v)):
-        raise DensityError(f"{where}.{key} must be finite")
-    return float(v[0]), float(v[1])
+    return pair(table.get(key), f"{where}.{key}", DensityError)
 
 
 def _check_keys(table: Mapping[str, Any], allowed: set[str], where: str) -> None:
@@ -200,9 +188,7 @@ def density_from_table(
 ) -> Density:
     """Build a density from ``{"kind": ..., params...}``; bbox is the region's for grids."""
     where = "density"
-    kind = table.get("kind")
-    if kind not in _KEYS:
-        raise DensityError(f"density.kind must be one of {', '.join(_KEYS)}, got {kind!r}")
+    kind = choice(table.get("kind"), "density.kind", DensityError, tuple(_KEYS), "density")
     _check_keys(table, set(_KEYS[kind]) | {"kind"}, where)
     if kind == "uniform":
         return Uniform(_positive(table, "weight", where, 1.0))

@@ -46,16 +46,20 @@ def number(
     allow_inf: bool = False,
     inf_hint: str = "give a finite value",
     example: str = "1.0",
+    non_finite: ErrorClass | None = None,
 ) -> float:
     """A number (int or float, never a bool) that is not nan, and finite unless
-    ``allow_inf``; ``inf_hint`` says how to fix an inf."""
+    ``allow_inf``; ``inf_hint`` says how to fix an inf. ``non_finite`` (default: ``error``)
+    builds the error for a nan or inf."""
     if not is_number(v):
         raise error(f"{name}: must be a number, got {type_name(v)} {v!r} (write e.g. {example})")
     x = float(v)
     if math.isnan(x):
-        raise error(f"{name}: must be a number, got nan (give a finite value)")
+        if allow_inf:
+            raise (non_finite or error)(f"{name}: must be a number or inf, got nan")
+        raise (non_finite or error)(f"{name}: must be finite, got nan (give a finite value)")
     if math.isinf(x) and not allow_inf:
-        raise error(f"{name}: must be finite, got {x} ({inf_hint})")
+        raise (non_finite or error)(f"{name}: must be finite, got {x} ({inf_hint})")
     return x
 
 
@@ -81,6 +85,27 @@ def integer(v: Any, name: str, error: ErrorClass, *, example: str = "10") -> int
     return int(v)
 
 
+def boolean(v: Any, name: str, error: ErrorClass) -> bool:
+    """True or false, nothing else."""
+    if not isinstance(v, bool):
+        raise error(f"{name}: must be a boolean, got {type_name(v)} {v!r} (write true or false)")
+    return v
+
+
+def string(v: Any, name: str, error: ErrorClass) -> str:
+    """A string."""
+    if not isinstance(v, str):
+        raise error(f"{name}: must be a string, got {type_name(v)} {v!r} (quote it)")
+    return v
+
+
+def one_line(v: Any, name: str, error: ErrorClass) -> str:
+    """A string without line breaks."""
+    if "\n" in string(v, name, error) or "\r" in v:
+        raise error(f"{name}: must be one line (remove the line breaks)")
+    return v
+
+
 def choice(v: Any, name: str, error: ErrorClass, choices: tuple[str, ...], what: str) -> str:
     """One of ``choices`` (strings); ``what`` names the thing ("controller", "form")."""
     if not isinstance(v, str) or v not in choices:
@@ -88,10 +113,12 @@ def choice(v: Any, name: str, error: ErrorClass, choices: tuple[str, ...], what:
     return v
 
 
-def one_line(v: Any, name: str, error: ErrorClass) -> str:
-    """A string without line breaks."""
-    if not isinstance(v, str):
-        raise error(f"{name}: must be a string, got {type_name(v)} {v!r} (quote it)")
-    if "\n" in v or "\r" in v:
-        raise error(f"{name}: must be one line (remove the line breaks)")
-    return v
+def pair(v: Any, name: str, error: ErrorClass, *, hint: str = "") -> tuple[float, float]:
+    """A point [x, y] of two finite numbers; ``hint`` is added to the type message."""
+    if not isinstance(v, list) or len(v) != 2 or not all(is_number(c) for c in v):
+        more = f" ({hint})" if hint else ""
+        raise error(f"{name}: must be a pair of numbers [x, y], got {v!r}{more}")
+    x, y = float(v[0]), float(v[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise error(f"{name}: must be finite, got {v!r} (no nan or inf)")
+    return x, y

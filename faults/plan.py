@@ -100,7 +100,7 @@ from typing import Any
 from agents.errors import DrhccError
 from agents.tomlfiles import bundled_descriptions, load_toml
 from agents.values import is_int as _is_int
-from agents.values import is_number as _is_number
+from agents.values import number, one_line, pair
 from agents.values import type_name as _type
 
 EVENT_KINDS = (
@@ -561,15 +561,8 @@ def _groups(value: Any, key: str) -> tuple[tuple[int, ...], ...]:
 
 
 def _position(value: Any, key: str) -> tuple[float, float]:
-    if not isinstance(value, list) or len(value) != 2 or not all(_is_number(c) for c in value):
-        raise FaultPlanError(
-            f"{key}: must be a pair of numbers [x, y] [m], got {value!r} "
-            "(or omit it for a random free position)"
-        )
-    x, y = (float(c) for c in value)
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise FaultPlanError(f"{key}: must be finite, got {value!r} (no nan or inf)")
-    return (x, y)
+    """A point [x, y] [m]."""
+    return pair(value, key, FaultPlanError, hint="[m], or omit it for a random free position")
 
 
 def _key_pattern(value: Any, key: str) -> str:
@@ -605,12 +598,7 @@ def _key_pattern(value: Any, key: str) -> str:
 
 def _number(v: Any, key: str) -> float:
     """A finite number; ``key`` is the dotted name for messages."""
-    if not _is_number(v):
-        raise FaultPlanError(f"{key}: must be a number, got {_type(v)} {v!r} (write e.g. 0.5)")
-    v = float(v)
-    if not math.isfinite(v):
-        raise FaultPlanError(f"{key}: must be finite, got {v} (give a finite value)")
-    return v
+    return number(v, key, FaultPlanError, example="0.5")
 
 
 def _non_negative(v: Any, key: str) -> float:
@@ -621,12 +609,7 @@ def _non_negative(v: Any, key: str) -> float:
 
 
 def _string(t: Mapping[str, Any], key: str, default: str, prefix: str) -> str:
-    v = t.get(key, default)
-    if not isinstance(v, str):
-        raise FaultPlanError(f"{prefix}{key}: must be a string, got {_type(v)} {v!r} (quote it)")
-    if "\n" in v or "\r" in v:
-        raise FaultPlanError(f"{prefix}{key}: must be one line (remove the line breaks)")
-    return v
+    return one_line(t.get(key, default), f"{prefix}{key}", FaultPlanError)
 
 
 def _ids_text(ids: set[int]) -> str:

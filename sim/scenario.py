@@ -73,7 +73,7 @@ from agents.errors import DrhccError
 from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
 from agents.tomlfiles import bundled_descriptions, load_toml
-from agents.values import integer, one_line, positive
+from agents.values import integer, one_line, pair, positive
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
 from agents.values import type_name as _type
@@ -412,12 +412,7 @@ def _points(value: Any, key: str) -> FloatArray:
     """A list of [x, y] pairs of finite numbers [m] as an (n,2) array."""
     if not isinstance(value, list) or not value:
         raise ScenarioError(f"{key}: must be a non-empty list of [x, y] pairs, got {value!r}")
-    for i, p in enumerate(value):
-        if not isinstance(p, list) or len(p) != 2 or not all(_is_number(c) for c in p):
-            raise ScenarioError(f"{key}[{i}]: must be a pair of numbers [x, y], got {p!r}")
-        if not all(math.isfinite(c) for c in p):
-            raise ScenarioError(f"{key}[{i}]: must be finite, got {p!r} (no nan or inf)")
-    return np.array(value, dtype=float).reshape(-1, 2)
+    return np.array([pair(p, f"{key}[{i}]", ScenarioError) for i, p in enumerate(value)])
 
 
 # --- helpers ----------------------------------------------------------------------------

@@ -6,13 +6,18 @@ lists of floats [m] or [m/s].
 
 | key (under drhcc/<swarm>/)     | from  | fields (besides v, k, t)                              |
 |--------------------------------|-------|-------------------------------------------------------|
-| ``robot/<id>/pose``            | sim   | id, p [m], ids (robots in the world at step k)        |
-| ``agent/<id>/position``        | agent | id, p [m]; u, uk: its plan of step uk (B1, C3)        |
-| ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
+| ``robot/<id>/pose``            | sim   | id, p [m]                                             |
+| ``sim/world``                  | sim   | ids (robots in the world at step k, world order),     |
+|                                |       | tiles (the tile index of each one's position)         |
+| ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, p [m]; u, uk: its plan of step uk (B1, C3); under |
+| ``position``                   |       | the tile of p (``agents.tiles``)                      |
+| ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, c [m], neighbours, mass, cost   (B4); the tile of |
+| ``centroid``                   |       | its position                                          |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
 | ``agent/<id>/bye``             | agent | id: a graceful departure, just before the token goes  |
-| ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
+| ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout,|
+|                                |       | tiles (the grid: x0, y0 [m], side [m], nx, ny)        |
 | ``sim/control``                | sim   | cmd ("start" or "stop")                               |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
 | ``sim/faults``                 | sim   | faults: the link-fault table in force (runtime faults)|
@@ -36,6 +41,7 @@ from typing import Any
 import msgpack
 
 from agents.errors import DrhccError
+from agents.values import boolean, integer, number, string
 
 VERSION = 1
 MAX_PAYLOAD = 64 * 1024  # [bytes]
@@ -59,94 +65,96 @@ def key(swarm: str, *parts: object) -> str:
     return "/".join(["drhcc", swarm, *(str(p) for p in parts)])
 
 
-# --- field checkers: return the value or raise ProtocolError("schema"/"non_finite") --
+# --- field checkers: (value, field name) -> the value, or ProtocolError("schema") ---------
+# --- ("non_finite" for a nan or inf); the scalar rules are agents.values' ------------
 
 
-def _int(v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ProtocolError("schema", f"expected an integer, got {type(v).__name__}")
-    return v
+def _schema(message: str) -> ProtocolError:
+    return ProtocolError("schema", message)
 
 
-def _num(v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ProtocolError("schema", f"expected a number, got {type(v).__name__}")
-    if not math.isfinite(v):
-        raise ProtocolError("non_finite", f"{v}")
-    return float(v)
+def _non_finite(message: str) -> ProtocolError:
+    return ProtocolError("non_finite", message)
 
 
-def _opt_num(v: Any) -> float | None:
-    return None if v is None else _num(v)
+def _int(v: Any, name: str) -> int:
+    return integer(v, name, _schema)
 
 
-def _bool(v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise ProtocolError("schema", "expected a boolean")
-    return v
+def _num(v: Any, name: str) -> float:
+    return number(v, name, _schema, non_finite=_non_finite)
 
 
-def _str(v: Any) -> str:
-    if not isinstance(v, str):
-        raise ProtocolError("schema", "expected a string")
-    return v
+def _opt_num(v: Any, name: str) -> float | None:
+    return None if v is None else _num(v, name)
 
 
-def _point(v: Any) -> list[float]:
+def _bool(v: Any, name: str) -> bool:
+    return boolean(v, name, _schema)
+
+
+def _str(v: Any, name: str) -> str:
+    return string(v, name, _schema)
+
+
+def _point(v: Any, name: str) -> list[float]:
     if not isinstance(v, list) or len(v) != 2:
-        raise ProtocolError("schema", "expected a point [x, y]")
-    return [_num(v[0]), _num(v[1])]
+        raise ProtocolError("schema", f"{name}: expected a point [x, y]")
+    return [_num(v[0], f"{name}[0]"), _num(v[1], f"{name}[1]")]
 
 
-def _points(v: Any) -> list[list[float]]:
+def _points(v: Any, name: str) -> list[list[float]]:
     if not isinstance(v, list):
-        raise ProtocolError("schema", "expected a list of points")
+        raise ProtocolError("schema", f"{name}: expected a list of points")
     # fast path: msgpack gives floats as float; one pass over the flat values
     if all(
         type(p) is list and len(p) == 2 and type(p[0]) is float and type(p[1]) is float for p in v
     ):
         if not all(math.isfinite(p[0]) and math.isfinite(p[1]) for p in v):
-            raise ProtocolError("non_finite", "a point has nan or inf")
+            raise ProtocolError("non_finite", f"{name}: a point has nan or inf")
         return v
-    return [_point(p) for p in v]
+    return [_point(p, f"{name}[{i}]") for i, p in enumerate(v)]
 
 
-def _ids(v: Any) -> list[int]:
+def _ids(v: Any, name: str) -> list[int]:
     if not isinstance(v, list):
-        raise ProtocolError("schema", "expected a list of ids")
-    return [_int(i) for i in v]
+        raise ProtocolError("schema", f"{name}: expected a list of ids")
+    if all(type(rid) is int for rid in v):  # fast path: a world's ids every step
+        return v
+    return [_int(rid, f"{name}[{i}]") for i, rid in enumerate(v)]
 
 
-def _map(v: Any) -> dict[str, Any]:
+def _map(v: Any, name: str) -> dict[str, Any]:
     if not isinstance(v, dict):
-        raise ProtocolError("schema", "expected a map")
+        raise ProtocolError("schema", f"{name}: expected a map")
     return v
 
 
-def _fault_log(v: Any) -> list[list[Any]]:
+def _fault_log(v: Any, name: str) -> list[list[Any]]:
     """Link-fault decisions: [kind, key relative to drhcc/<swarm>/, step k] each."""
     if not isinstance(v, list):
-        raise ProtocolError("schema", "expected a list of decisions")
-    for d in v:
+        raise ProtocolError("schema", f"{name}: expected a list of decisions")
+    for i, d in enumerate(v):
         if not (isinstance(d, list) and len(d) == 3):
-            raise ProtocolError("schema", "a decision is [kind, key, k]")
-        _str(d[0]), _str(d[1]), _int(d[2])
+            raise ProtocolError("schema", f"{name}[{i}]: a decision is [kind, key, k]")
+        _str(d[0], f"{name}[{i}][0]"), _str(d[1], f"{name}[{i}][1]"), _int(d[2], f"{name}[{i}][2]")
     return v
 
 
-def _counts(v: Any) -> dict[str, int]:
-    return {_str(k): _int(n) for k, n in _map(v).items()}
+def _counts(v: Any, name: str) -> dict[str, int]:
+    return {_str(k, name): _int(n, f"{name}.{k}") for k, n in _map(v, name).items()}
 
 
-def _timings(v: Any) -> dict[str, float]:
-    return {_str(k): _num(n) for k, n in _map(v).items()}
+def _timings(v: Any, name: str) -> dict[str, float]:
+    return {_str(k, name): _num(n, f"{name}.{k}") for k, n in _map(v, name).items()}
 
 
-Checker = Callable[[Any], Any]
+Checker = Callable[[Any, str], Any]
 _HEAD: dict[str, Checker] = {"v": _int, "k": _int, "t": _num}
 
 SCHEMAS: dict[str, dict[str, Checker]] = {
-    "pose": {"id": _int, "p": _point, "ids": _ids},
+    "pose": {"id": _int, "p": _point},
+    "world": {"ids": _ids, "tiles": _ids},
     "position": {"id": _int, "p": _point},
     "centroid": {"id": _int, "c": _point, "neighbours": _ids, "mass": _num, "cost": _num},
     "plan": {
@@ -168,6 +176,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
         "ids": _ids,
         "positions": _points,
         "step_timeout": _num,
+        "tiles": _map,
     },
     "faults": {"faults": _map},
     "inject": {"event": _map, "after": _num, "nonce": _str},
@@ -182,7 +191,16 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 }
 #: fields a sender may add that receivers ignore unless they know them
 OPTIONAL: dict[str, dict[str, Checker]] = {
-    "plan": {"timings": _timings, "stale": _int, "faults": _counts, "fault_log": _fault_log},
+    # rx, rx_bytes: samples and bytes the robot's process has received so far, divided
+    # by the robots it hosts (the simulator takes their rate per step)
+    "plan": {
+        "timings": _timings,
+        "stale": _int,
+        "faults": _counts,
+        "fault_log": _fault_log,
+        "rx": _num,
+        "rx_bytes": _num,
+    },
     # the window's length [s] from the stamped start (absent: to the end of the run)
     "inject": {"span": _num, "host": _str},  # host: the requester's (signals need it)
     # robot id -> [pid, host] of the process holding its token (process faults)
@@ -235,12 +253,12 @@ def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
     for name, check in {**_HEAD, **schema}.items():
         if name not in msg:
             raise ProtocolError("schema", f"missing field {name!r}")
-        out[name] = check(msg[name])
+        out[name] = check(msg[name], name)
     for name, value in msg.items():
         if name in out:
             continue
         if name in optional:
-            out[name] = optional[name](value)
+            out[name] = optional[name](value, name)
         else:
             raise ProtocolError("schema", f"unknown field {name!r}")
     return out
@@ -256,8 +274,14 @@ def decode(
     return msg
 
 
+def tile_key(swarm: str, rid: int, tile: tuple[int, int], kind: str) -> str:
+    """Where robot rid publishes its ``position`` or ``centroid``: under its tile."""
+    return key(swarm, "agent", rid, "tile", tile[0], tile[1], kind)
+
+
 def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
-    """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3); None if foreign.
+    """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3),
+    ``agent/3/tile/1/2/position`` -> ("position", 3); None if foreign.
 
     Raises ProtocolError("bad_key") for a key under the swarm with a malformed id.
     """
@@ -265,6 +289,8 @@ def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
     if len(parts) < 3 or parts[0] != "drhcc" or parts[1] != swarm:
         return None
     rest = parts[2:]
+    if len(rest) == 6 and rest[0] == "agent" and rest[2] == "tile":
+        rest = [rest[0], rest[1], rest[5]]  # agent/<id>/tile/<tx>/<ty>/<kind>
     if len(rest) == 3 and rest[0] in ("agent", "robot"):
         try:
             rid = int(rest[1])
