@@ -103,21 +103,24 @@ from agents.values import is_int as _is_int
 from agents.values import number, one_line, pair
 from agents.values import type_name as _type
 
-EVENT_KINDS = (
-    "kill",
-    "terminate",
-    "pause",
-    "resume",
-    "add",
-    "drop",
-    "delay",
-    "duplicate",
-    "reorder",
-    "corrupt",
-    "partition",
-    "heal",
-    "slow",
-)
+_WINDOW = ("until", "keys", "robots", "to")
+#: every event kind, once: (the keys it requires, the keys it may take) besides t and kind
+_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "kill": (("robots",), ()),
+    "terminate": (("robots",), ()),
+    "pause": (("robots",), ()),
+    "resume": (("robots",), ()),
+    "add": (("id",), ("position",)),
+    "drop": (("rate",), _WINDOW),
+    "delay": (("mean",), ("jitter", *_WINDOW)),
+    "duplicate": (("rate",), _WINDOW),
+    "reorder": (("rate",), _WINDOW),
+    "corrupt": (("rate",), _WINDOW),
+    "partition": (("groups",), ()),
+    "heal": ((), ()),
+    "slow": (("extra",), ("until", "robots")),
+}
+EVENT_KINDS = tuple(_KINDS)
 #: events the launcher carries out on agent processes
 SIGNAL_KINDS = ("kill", "terminate", "pause", "resume")  # a signal to the robot's process
 PROCESS_KINDS = (*SIGNAL_KINDS, "add")
@@ -130,38 +133,9 @@ DEFAULT_KEYS = "agent/**"
 DEFAULT_SEED = 0
 
 _TOP_KEYS = ("name", "description", "seed", "events")
-_WINDOW = ("until", "keys", "robots", "to")
 #: per kind: the keys it takes besides t and kind, required ones first
-_KIND_KEYS: dict[str, tuple[str, ...]] = {
-    "kill": ("robots",),
-    "terminate": ("robots",),
-    "pause": ("robots",),
-    "resume": ("robots",),
-    "add": ("id", "position"),
-    "drop": ("rate", *_WINDOW),
-    "delay": ("mean", "jitter", *_WINDOW),
-    "duplicate": ("rate", *_WINDOW),
-    "reorder": ("rate", *_WINDOW),
-    "corrupt": ("rate", *_WINDOW),
-    "partition": ("groups",),
-    "heal": (),
-    "slow": ("extra", "until", "robots"),
-}
-_REQUIRED: dict[str, tuple[str, ...]] = {
-    "kill": ("robots",),
-    "terminate": ("robots",),
-    "pause": ("robots",),
-    "resume": ("robots",),
-    "add": ("id",),
-    "drop": ("rate",),
-    "delay": ("mean",),
-    "duplicate": ("rate",),
-    "reorder": ("rate",),
-    "corrupt": ("rate",),
-    "partition": ("groups",),
-    "heal": (),
-    "slow": ("extra",),
-}
+_KIND_KEYS = {kind: required + optional for kind, (required, optional) in _KINDS.items()}
+_REQUIRED = {kind: required for kind, (required, _) in _KINDS.items()}
 _KEY_FORBIDDEN = set("#?$ \t\r\n")
 
 
