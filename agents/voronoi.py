@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from agents.density import Density
 from agents.integrate import polygon_moments, polygon_moments_uniform
@@ -175,21 +176,61 @@ def cell_metrics(cell: Cell, density: Density) -> CellMetrics:
     return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)
 
 
+#: others first handed to voronoi_cell in all_cells: the k nearest (most cells need fewer)
+FIRST_K = 24
+#: relative margin on Cell.reach against the rounding of the k-d tree's distances
+REACH_MARGIN = 1e-9
+
+
 def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -> list[Cell]:
-    """Every robot's cell from the full position set (in-process and reference use)."""
-    positions = np.asarray(positions, dtype=float)
+    """Every robot's cell, each the same to the bit as voronoi_cell from all the others.
+
+    voronoi_cell gets only the robots near the owner, in world order (ascending row, so
+    its stable sort breaks distance ties as with the full set): first the FIRST_K
+    nearest; if the cell's reach is not inside the distance that set is complete to,
+    every robot within (a margin over) the reach, again until it is.
+    """
+    positions = np.asarray(positions, dtype=float).reshape(-1, 2)
     ids = list(ids)
+    n = len(ids)
+    if n == 0:
+        return []
+    id_arr = np.asarray(ids)
+    if n <= FIRST_K + 1:
+        rows = np.arange(n)
+        return [
+            voronoi_cell(region, rid, positions[i], ids[:i] + ids[i + 1 :], positions[rows != i])
+            for i, rid in enumerate(ids)
+        ]
+    tree = cKDTree(positions)
+    dist, near = tree.query(positions, k=FIRST_K + 1)
     cells = []
-    for n, rid in enumerate(ids):
-        mask = np.ones(len(ids), dtype=bool)
-        mask[n] = False
-        cells.append(
-            voronoi_cell(
-                region,
-                rid,
-                positions[n],
-                [i for i, m in zip(ids, mask, strict=True) if m],
-                positions[mask],
-            )
-        )
+    for i, rid in enumerate(ids):
+        row = near[i]
+        sel = np.sort(row[row != i])
+        # every robot closer than dist[i, -1] is in row
+        cells.append(_cell_near(region, tree, rid, i, positions, id_arr, sel, dist[i, -1]))
     return cells
+
+
+def _cell_near(
+    region: ConvexRegion,
+    tree: cKDTree,
+    rid: int,
+    i: int,
+    positions: FloatArray,
+    id_arr: NDArray[np.int_],
+    sel: NDArray[np.intp],
+    complete_to: float,
+) -> Cell:
+    """Robot ``rid``'s (row i) cell from the rows ``sel`` (ascending), which hold every
+    robot closer than ``complete_to`` [m]; widened until the cell's reach is inside."""
+    n = len(positions)
+    while True:
+        cell = voronoi_cell(region, rid, positions[i], id_arr[sel].tolist(), positions[sel])
+        need = cell.reach * (1.0 + REACH_MARGIN)
+        if need < complete_to or len(sel) == n - 1:
+            return cell
+        complete_to = max(need, 1.5 * complete_to)
+        ball = np.array(tree.query_ball_point(positions[i], complete_to), dtype=np.intp)
+        sel = np.sort(ball[ball != i])  # every robot within complete_to
