@@ -12,6 +12,7 @@ region's diameter in the centroid, where any fixed coarse grid fails.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -155,3 +156,70 @@ def polygon_moments(
             break
         tris = _split(tris[~ok]).reshape(-1, 3, 2)
     return Moments(float(total[0]), total[1:3].copy(), float(total[3]), area_total)
+
+
+#: most triangles in a polygon's fan that polygon_moments_many integrates in its batch:
+#: numpy sums fewer than 8 numbers one after the other, which the batch repeats
+BATCH_MAX_TRIANGLES = 7
+
+
+def polygon_moments_many(
+    polygons: Sequence[FloatArray], density: Density, rtol: float = RTOL, order: int = RULE_ORDER
+) -> list[Moments]:
+    """``[polygon_moments(v, density, rtol, order) for v in polygons]``, to the bit.
+
+    The first level of every polygon of 3 to BATCH_MAX_TRIANGLES + 2 vertices is
+    integrated in one batch: the same numbers per triangle (the rules act on each point
+    alone) and the per-polygon sums in polygon_moments' order (from 0, triangle by
+    triangle). A polygon that needs a finer level, a uniform density, or a polygon of
+    other size goes through polygon_moments itself.
+    """
+    out: list[Moments | None] = [None] * len(polygons)
+    groups: dict[int, list[int]] = {}
+    for idx, v in enumerate(polygons):
+        n_tri = len(v) - 2
+        if density.is_uniform or not 1 <= n_tri <= BATCH_MAX_TRIANGLES:
+            out[idx] = polygon_moments(v, density, rtol, order)
+        else:
+            groups.setdefault(n_tri, []).append(idx)
+    if groups:
+        verts = {t: np.stack([polygons[i] for i in members]) for t, members in groups.items()}
+        tris = np.concatenate([_fan_many(v).reshape(-1, 3, 2) for v in verts.values()])
+        fine_all = _triangle_integrals(tris, density, order)
+        coarse_all = _triangle_integrals(tris, density, order - 3)
+        areas_all = _areas(tris)
+        start = 0
+        for n_tri, members in groups.items():
+            rows = slice(start, start + n_tri * len(members))
+            start = rows.stop
+            fine = fine_all[rows].reshape(len(members), n_tri, 4)
+            coarse = coarse_all[rows].reshape(len(members), n_tri, 4)
+            areas = areas_all[rows].reshape(len(members), n_tri)
+            total = 0.0 + fine[:, 0]  # sum(axis=0) of each polygon's (T,4): 0 + t0 + t1 ...
+            area_total = 0.0 + areas[:, 0]
+            for k in range(1, n_tri):
+                total = total + fine[:, k]
+                area_total = area_total + areas[:, k]
+            extent = np.maximum(np.max(np.ptp(verts[n_tri], axis=1), axis=1), 1e-300)
+            scale = np.maximum(np.abs(total[:, 0]), 1e-300)
+            err = np.maximum(
+                np.abs(fine[:, :, 0] - coarse[:, :, 0]),
+                np.max(np.abs(fine[:, :, 1:3] - coarse[:, :, 1:3]), axis=2) / extent[:, None],
+            )
+            ok = np.all(err <= (rtol * scale)[:, None] * areas / area_total[:, None], axis=1)
+            for g, idx in enumerate(members):
+                if ok[g]:
+                    tot = total[g]
+                    out[idx] = Moments(
+                        float(tot[0]), tot[1:3].copy(), float(tot[3]), float(area_total[g])
+                    )
+                else:
+                    out[idx] = polygon_moments(polygons[idx], density, rtol, order)
+    return [m for m in out if m is not None]
+
+
+def _fan_many(vertices: FloatArray) -> FloatArray:
+    """_fan of G polygons of n vertices each (G,n,2): triangles (G, n-2, 3, 2)."""
+    g, n = vertices.shape[:2]
+    first = np.broadcast_to(vertices[:, :1], (g, n - 2, 2))
+    return np.stack([first, vertices[:, 1:-1], vertices[:, 2:]], axis=2)

@@ -23,7 +23,12 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from agents.density import Density
-from agents.integrate import polygon_moments, polygon_moments_uniform
+from agents.integrate import (
+    Moments,
+    polygon_moments,
+    polygon_moments_many,
+    polygon_moments_uniform,
+)
 from agents.region import ConvexRegion
 
 FloatArray = NDArray[np.float64]
@@ -167,6 +172,28 @@ def cell_metrics(cell: Cell, density: Density) -> CellMetrics:
     if len(cell.vertices) < 3:
         return CellMetrics(0.0, cell.position.copy(), 0.0, 0.0, True)
     mom = polygon_moments(cell.vertices, density)
+    p = cell.position
+    if mom.mass <= MASS_EPS * mom.area:
+        area_mom = polygon_moments_uniform(cell.vertices)
+        return CellMetrics(mom.mass, area_mom.first / area_mom.mass, mom.area, 0.0, True)
+    centroid = mom.first / mom.mass
+    cost = 0.5 * (mom.second - 2.0 * float(p @ mom.first) + float(p @ p) * mom.mass)
+    return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)
+
+
+def all_cell_metrics(cells: Sequence[Cell], density: Density) -> list[CellMetrics]:
+    """``[cell_metrics(c, density) for c in cells]``, to the bit, with the moments of all
+    the cells integrated in one batch (polygon_moments_many)."""
+    cut = [c for c in cells if len(c.vertices) >= 3]
+    moments = iter(polygon_moments_many([c.vertices for c in cut], density))
+    return [
+        _metrics_of(c, next(moments)) if len(c.vertices) >= 3 else cell_metrics(c, density)
+        for c in cells
+    ]
+
+
+def _metrics_of(cell: Cell, mom: Moments) -> CellMetrics:
+    """cell_metrics of a cell of 3 or more vertices from its moments ``mom``."""
     p = cell.position
     if mom.mass <= MASS_EPS * mom.area:
         area_mom = polygon_moments_uniform(cell.vertices)

@@ -18,7 +18,7 @@ from agents.centralised import centralised_cost, solve_centralised
 from agents.controllers import Controller, RobotView, StepResult, make_controller
 from agents.problem import shift_and_pad
 from agents.qp import QPSolver
-from agents.voronoi import Cell, CellMetrics, all_cells, cell_metrics
+from agents.voronoi import Cell, CellMetrics, all_cell_metrics, all_cells
 from sim.lockstep import Lockstep
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
@@ -31,7 +31,7 @@ def measure(
 ) -> tuple[list[Cell], list[CellMetrics]]:
     """B1-B3 for every robot: cells and their metrics from the true positions."""
     cells = all_cells(scenario.region, ids, positions)
-    return cells, [cell_metrics(c, scenario.density) for c in cells]
+    return cells, all_cell_metrics(cells, scenario.density)
 
 
 def run_local(

@@ -7,12 +7,22 @@ Equality here is exact (array_equal, ==), never approximate.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
-from agents import voronoi
+from agents import integrate, voronoi
+from agents.density import density_from_table
 from agents.region import ConvexRegion
-from agents.voronoi import Cell, all_cells, voronoi_cell
+from agents.voronoi import (
+    Cell,
+    CellMetrics,
+    all_cell_metrics,
+    all_cells,
+    cell_metrics,
+    voronoi_cell,
+)
 from tests.problems import hexagon, random_positions, unit_square
 
 
@@ -86,3 +96,60 @@ def test_all_cells_small_swarms(n: int) -> None:
     pos = random_positions(region, n, 4) if n else np.zeros((0, 2))
     ids = list(range(n))
     _assert_same_cells(all_cells(region, ids, pos), _reference_cells(region, ids, pos))
+
+
+DENSITIES: dict[str, dict[str, Any]] = {
+    "uniform": {"kind": "uniform", "weight": 1.5},
+    "gaussian": {"kind": "gaussian", "center": [0.8, 0.8], "k": 1.0},
+    "gaussian-narrow": {"kind": "gaussian", "center": [0.3, 0.6], "std": 0.05, "weight": 2.0},
+    "vanishing": {"kind": "gaussian", "center": [-3.0, -3.0], "k": 400.0},  # massless cells
+    "mixture": {
+        "kind": "mixture",
+        "components": [
+            {"weight": 1.0, "mean": [0.2, 0.3], "cov": [[0.01, 0.004], [0.004, 0.02]]},
+            {"weight": 0.5, "mean": [0.7, 0.8], "cov": [[0.03, -0.01], [-0.01, 0.02]]},
+        ],
+    },
+    "line": {"kind": "line", "k": 400.0, "a": 1.0, "b": -1.0, "c": 0.0},  # refines
+    "disk": {"kind": "disk", "k": 20.0, "center": [0.5, 0.5], "r": 0.3, "sharpness": 50.0},
+    "grid": {
+        "kind": "grid",
+        "values": [[0.1, 0.5, 1.0, 0.2], [0.3, 2.0, 0.1, 0.0], [1.0, 0.4, 0.6, 3.0]],
+        "bounds": [0, 0, 1, 1],
+    },
+}
+
+
+def _metric_cells() -> list[Cell]:
+    """Cells of 3 to 10+ vertices, large and tiny, and empty ones (robots outside S)."""
+    region = unit_square()
+    pos = np.vstack([_clustered(150, 5), random_positions(region, 60, 6), [[3.0, 3.0]]])
+    cells = all_cells(region, list(range(len(pos))), pos)
+    assert {len(c.vertices) for c in cells} >= {0, 3, 4, 5, 6, 7, 8, 9}
+    return cells
+
+
+def _assert_same_metrics(a: CellMetrics, b: CellMetrics) -> None:
+    assert (a.mass, a.area, a.cost, a.massless) == (b.mass, b.area, b.cost, b.massless)
+    assert np.array_equal(a.centroid, b.centroid)
+
+
+@pytest.mark.parametrize("name", sorted(DENSITIES))
+def test_batched_moments_equal_one_polygon_at_a_time(name: str) -> None:
+    density = density_from_table(DENSITIES[name])
+    cells = [c for c in _metric_cells() if len(c.vertices) >= 3]
+    polys = [c.vertices for c in cells]
+    for got, poly in zip(integrate.polygon_moments_many(polys, density), polys, strict=True):
+        ref = integrate.polygon_moments(poly, density)
+        assert (got.mass, got.second, got.area) == (ref.mass, ref.second, ref.area)
+        assert np.array_equal(got.first, ref.first)
+
+
+@pytest.mark.parametrize("name", sorted(DENSITIES))
+def test_all_cell_metrics_equal_cell_metrics(name: str) -> None:
+    density = density_from_table(DENSITIES[name])
+    cells = _metric_cells()
+    got = all_cell_metrics(cells, density)
+    assert len(got) == len(cells)
+    for a, cell in zip(got, cells, strict=True):
+        _assert_same_metrics(a, cell_metrics(cell, density))
