@@ -26,8 +26,7 @@ the bit.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from typing import overload
+from collections.abc import Sequence
 
 import numpy as np
 import shapely
@@ -60,12 +59,12 @@ def tessellate(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) 
     return Tessellation(region, ids, positions)
 
 
-class Tessellation(Sequence[Cell]):
-    """The cells of robots ``ids`` at ``positions``, one per row, as a sequence.
+class Tessellation(list[Cell]):
+    """The cells of robots ``ids`` at ``positions``, one per row (a list of Cell).
 
     ``suspect``: the rows whose vectorised cell may differ from the reference's in its
-    neighbours (module docstring); ``exact(row)`` replaces a row's cell with the
-    reference's and returns it.
+    neighbours (module docstring), already replaced by the reference's; ``exact(row)``
+    replaces a row's cell with the reference's and returns it.
     """
 
     def __init__(self, region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -> None:
@@ -85,27 +84,10 @@ class Tessellation(Sequence[Cell]):
             cells = [self._empty(row) for row in range(len(self.ids))]
             suspect = set(range(len(self.ids)))
             self._radius = [math.inf] * len(self.ids)
-        self._cells = cells
+        super().__init__(cells)
         self.suspect = frozenset(suspect)
         for row in sorted(suspect):
             self.exact(row)
-
-    # -- the sequence --------------------------------------------------------------------
-
-    def __len__(self) -> int:
-        return len(self._cells)
-
-    @overload
-    def __getitem__(self, index: int) -> Cell: ...
-
-    @overload
-    def __getitem__(self, index: slice) -> list[Cell]: ...
-
-    def __getitem__(self, index: int | slice) -> Cell | list[Cell]:
-        return self._cells[index]
-
-    def __iter__(self) -> Iterator[Cell]:
-        return iter(self._cells)
 
     # -- the reference -------------------------------------------------------------------
 
@@ -115,7 +97,7 @@ class Tessellation(Sequence[Cell]):
         robot within 2 R (R the cell's circumradius around the robot), so that no robot
         left out could have cut the cell. Replaces the row's cell and returns it."""
         if row in self._exact:
-            return self._cells[row]
+            return self[row]
         assert self._tree is not None
         n = len(self.ids)
         p = self.positions[row]
@@ -139,7 +121,7 @@ class Tessellation(Sequence[Cell]):
             if len(others) == n - 1 or _covered(cell, r):
                 break
             r = max(2.0 * r, 2.0 * _circumradius(cell) * (1.0 + 1e-6))
-        self._cells[row] = cell
+        self[row] = cell
         self._exact.add(row)
         return cell
 

@@ -32,6 +32,7 @@ from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position
 from sim.injection import handle_request
 from sim.membership import Membership
+from sim.record.outputs import SCENE_HZ
 from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
@@ -161,8 +162,10 @@ def run_zenoh(
     lease_ms: int = LEASE_MS,
     stale_limit: int = STALE_LIMIT,
     finish: threading.Event | None = None,
+    scene_hz: float = SCENE_HZ,
 ) -> RunResult:
-    """The whole networked job on this machine; the recording goes to out_dir/run.mcap.
+    """The whole networked job on this machine; the recording goes to out_dir/run.mcap
+    (the Foxglove scene and the cells at ``scene_hz`` [1/s of sim time]).
 
     With a fault plan every robot gets a process of its own (a signal hits one robot),
     and the plan's process events fire between steps at their sim times.
@@ -187,6 +190,7 @@ def run_zenoh(
             hold=hold,
             wall_limit=wall_limit,
             seed=faults.seed if faults else 0,
+            scene_hz=scene_hz,
         )
         sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=on_step)
         sim.link_faults = link

@@ -28,13 +28,14 @@ from agents.errors import DrhccError
 from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import Bus, Event
-from agents.voronoi import Cell, all_cells, cell_metrics
+from agents.tessellation import Tessellation, tessellate
+from agents.voronoi import Cell, cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
 from sim.lockstep import Lockstep
 from sim.membership import Membership
 from sim.record.foxglove import LOG_SCHEMA, log_message, write_foxglove
-from sim.record.outputs import SCHEMA_VERSION
+from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due
 from sim.record.outputs import _step_messages as step_messages
 from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
@@ -88,6 +89,7 @@ class SimConfig:
     hold: bool = False  # run to the end of the duration even once converged
     wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
     seed: int = 0  # for random choices of runtime faults (an added robot's position)
+    scene_hz: float = SCENE_HZ  # [1/s of sim time] the scene and world/cells (first, last)
 
     @property
     def prefix(self) -> str:
@@ -394,7 +396,7 @@ class Simulator:
             self._publish_poses(k, t, ids, positions)
             # while the agents work the sim cuts the cells for the record
             t_pub = time.perf_counter()
-            cells = all_cells(self.scenario.region, ids, positions)
+            cells = tessellate(self.scenario.region, ids, positions)
             t_cells = time.perf_counter()
             self._pump(
                 time.monotonic() + self.config.step_timeout, partial(self._step_complete, ids)
@@ -482,19 +484,24 @@ class Simulator:
         """Every robot in the world has sent its centroid and plan, or is gone."""
         return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
 
-    def _centroids(self, cells: list[Cell]) -> tuple[FloatArray, list[float]]:
+    def _centroids(self, cells: Tessellation) -> tuple[FloatArray, list[float]]:
         """The true C_i and J_i per robot: as an agent reported them when it cut its cell
         from exact data (the same function on the same cell, so the same numbers);
-        computed here where missing or made from partial data."""
+        computed here where missing or made from partial data.
+
+        ``cells`` are the vectorised cut's. A robot whose agent reported exact data with
+        the same neighbours keeps its cell; every other robot's cell is cut again by the
+        reference (voronoi_cell, what the agents run) for the record, and its report is
+        taken only if it has that cell's neighbours."""
         centroids, costs = [], []
-        for cell in cells:
+        for row, cell in enumerate(cells):
             msg = self.reported.get(cell.owner)
+            exact = msg is not None and msg.get("exact") is True
+            said = None if msg is None else tuple(msg["neighbours"])
+            if not exact or said != cell.neighbours:
+                cell = cells.exact(row)
             # an agent that missed someone's position (loss, partition) cut another cell
-            if (
-                msg is not None
-                and msg.get("exact") is True
-                and tuple(msg["neighbours"]) == cell.neighbours
-            ):
+            if msg is not None and exact and said == cell.neighbours:
                 centroids.append(np.array(msg["c"], dtype=float))
                 costs.append(float(msg["cost"]))
             else:
@@ -504,13 +511,16 @@ class Simulator:
         return np.array(centroids).reshape(-1, 2), costs
 
     def _finish_step(self, rec: StepRecord, missed: list[int]) -> None:
-        """Record update ``rec`` (world/* and the Foxglove scene), publish its metrics."""
+        """Record update ``rec`` (world/*; the cells and the Foxglove scene at the scene's
+        rate, the first and the final update always), publish its metrics."""
         rec.missed = missed
         ids = rec.ids
         dropped = self.traffic.dropped_counts()
         if self.recorder is not None:
             t_ns = int(round(rec.t * 1e9))
-            for kind, payload in step_messages(rec, ids).items():
+            h_c = self.scenario.params.h_c
+            scene = scene_due(rec.k, h_c, self.config.scene_hz, final=rec.plans is None)
+            for kind, payload in step_messages(rec, ids, cells=scene).items():
                 if kind == "metrics":
                     payload = {**payload, "missed": missed, "dropped": dropped}
                 self.recorder.write(
@@ -519,14 +529,15 @@ class Simulator:
                     log_time_ns=time.time_ns(),
                     publish_time_ns=t_ns,
                 )
-            write_foxglove(
-                self.recorder,
-                rec,
-                ids,
-                self.swarm,
-                region=self.scenario.region.vertices,
-                log_time_ns=time.time_ns(),
-            )
+            if scene:
+                write_foxglove(
+                    self.recorder,
+                    rec,
+                    ids,
+                    self.swarm,
+                    region=self.scenario.region.vertices,
+                    log_time_ns=time.time_ns(),
+                )
         self.bus.put(
             f"{self.prefix}/sim/metrics",
             protocol.encode(

@@ -378,7 +378,7 @@ def test_zenoh_recording_counts_raw_samples_missed_and_dropped(tmp_path: Path) -
     assert "drhcc/s1/agent/*/plan" in text and "15  (3 keys)" in text
 
 
-@pytest.mark.parametrize("missing", [("plans",), ("plans", "metrics"), ("cells",)])
+@pytest.mark.parametrize("missing", [("plans",), ("plans", "metrics"), ("neighbours",)])
 def test_incomplete_update_is_dropped(tmp_path: Path, missing: tuple[str, ...]) -> None:
     """An update missing some world channel is left out; the ones before it are kept."""
     path = tmp_path / "partial.mcap"
@@ -387,6 +387,19 @@ def test_incomplete_update_is_dropped(tmp_path: Path, missing: tuple[str, ...]) 
     assert info.updates == 4 and info.dropped_updates == 1
     assert [s.k for s in result.steps] == [s.k for s in original.steps[:4]]
     assert "1 incomplete left out" in inspect_text(path)
+
+
+def test_update_without_cells_is_kept(tmp_path: Path) -> None:
+    """Cells are recorded at the scene's rate only: an update without them is complete
+    and replays with empty cells, the rest of it exact."""
+    path = tmp_path / "sparse.mcap"
+    original = _zenoh_recording(path, missing_last=("cells",))
+    result, info = load_recording(path)
+    assert info.updates == 5 and info.dropped_updates == 0
+    last, want = result.steps[-1], original.steps[4]
+    assert [len(c) for c in last.cells] == [0] * len(want.ids or original.ids)
+    np.testing.assert_array_equal(last.positions, want.positions)
+    assert last.neighbours == want.neighbours
 
 
 def test_id_ranges_fold_runs() -> None:

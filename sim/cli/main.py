@@ -13,6 +13,7 @@ before anything runs: one line on stderr naming the problem, exit code 2.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -47,12 +48,14 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
     return 0
 
 
-def _write_run(result: RunResult, out_dir: Path, *, with_mcap: bool) -> None:
+def _write_run(
+    result: RunResult, out_dir: Path, *, with_mcap: bool, scene_hz: float = math.inf
+) -> None:
     """Summary and figures; the recording too unless a networked recorder wrote it."""
     from sim.record.outputs import summary_dict, summary_table, write_outputs, write_report
 
     if with_mcap:
-        paths = write_outputs(result, out_dir)
+        paths = write_outputs(result, out_dir, scene_hz=scene_hz)
     else:
         paths = {**write_report(result, out_dir), "mcap": out_dir / "run.mcap"}
     print(summary_table(summary_dict(result)))
@@ -202,6 +205,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     plan = _fault_plan(args, scenario)
+    scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     progress = Progress(scenario.duration)
     try:
@@ -233,10 +237,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 stale_limit=args.stale_limit,
                 finish=finish,
                 on_router=partial(_announce_router, args.swarm),
+                scene_hz=scene_hz,
             )
     finally:
         progress.close()
-    _write_run(result, out_dir, with_mcap=args.transport == "local")
+    _write_run(result, out_dir, with_mcap=args.transport == "local", scene_hz=scene_hz)
     return 0
 
 
@@ -248,6 +253,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.world import SimConfig, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
+    scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     if args.connect:
         config = make_config("client", connect=args.connect, lease_ms=args.lease)
@@ -261,6 +267,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
         stale_limit=args.stale_limit,
         hold=args.hold,
+        scene_hz=scene_hz,
     )
     with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
         sim = make_simulator(
@@ -393,6 +400,25 @@ def _stale_limit(text: str) -> int:
     return value
 
 
+def _scene_option(p: argparse.ArgumentParser) -> None:
+    from sim.record.outputs import SCENE_HZ
+
+    p.add_argument(
+        "--scene-hz",
+        metavar="HZ",
+        help="rate [1/s of sim time] of the recording's Foxglove scene and world/cells "
+        f"(default {SCENE_HZ:g}; 0: only the first and last update; inf: every update); "
+        "the other world channels are recorded every update",
+    )
+
+
+def _scene_hz(args: argparse.Namespace) -> float:
+    """--scene-hz checked (a SceneRateError exits 2), or the default."""
+    from sim.record.outputs import SCENE_HZ, check_scene_hz
+
+    return SCENE_HZ if args.scene_hz is None else check_scene_hz(args.scene_hz)
+
+
 def _hold_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--hold",
@@ -428,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     run.add_argument("--swarm", default="default", help="swarm name (key prefix)")
     _hold_option(run)
+    _scene_option(run)
     run.add_argument(
         "--max-processes",
         type=int,
@@ -452,6 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _net_options(sim)
     _hold_option(sim)
+    _scene_option(sim)
     sim.set_defaults(func=_cmd_sim)
 
     agent = sub.add_parser("agent", help="one or more robots as an agent process", add_help=False)

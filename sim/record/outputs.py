@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.errors import DrhccError
 from sim.record.figures import write_figures
 from sim.record.foxglove import write_foxglove
 from sim.record.recording import Recorder
@@ -17,6 +18,41 @@ from sim.records import RunResult, StepRecord
 
 SCHEMA_VERSION = 1
 LOCAL_SWARM = "local"
+#: the default rate [1/s of sim time] of the Foxglove scene and of ``world/cells``: at
+#: n = 1000 a scene costs about 130 ms to write and the cells 5 ms, the other world
+#: channels 8 ms per update; one update in ten at the usual h_c = 0.01 s
+SCENE_HZ = 10.0
+
+
+class SceneRateError(DrhccError, ValueError):
+    """A --scene-hz that is not a rate."""
+
+
+def check_scene_hz(value: str | float) -> float:
+    """The --scene-hz rate [1/s]: a number >= 0 (inf: every update)."""
+    try:
+        hz = float(value)
+    except ValueError:
+        hz = math.nan
+    if not hz >= 0.0:
+        raise SceneRateError(
+            f"--scene-hz must be a rate >= 0 [1/s of sim time] (0: only the first and "
+            f"last update; default {SCENE_HZ:g}), got {value!r}"
+        )
+    return hz
+
+
+def scene_due(k: int, h_c: float, hz: float, final: bool) -> bool:
+    """Whether update k (at t = k h_c [s]) records the scene and the cells: the first and
+    the final update always, else the first update in each period 1/hz of sim time
+    (every update once hz >= 1/h_c; none between first and last for hz = 0)."""
+    if k == 0 or final:
+        return True
+    if not hz > 0.0:
+        return False
+    if hz * h_c >= 1.0:
+        return True
+    return math.floor(k * h_c * hz + 1e-9) > math.floor((k - 1) * h_c * hz + 1e-9)
 
 
 def default_out_dir(scenario_name: str, root: Path = Path("recordings")) -> Path:
@@ -83,13 +119,18 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
     }
 
 
-def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]:
-    """One msgpack message per kind for this update."""
+def _step_messages(
+    rec: StepRecord, ids: list[int], cells: bool = True
+) -> dict[str, dict[str, Any]]:
+    """One msgpack message per kind for this update (``cells`` only if asked)."""
     base = {"v": SCHEMA_VERSION, "k": rec.k, "t": rec.t, "ids": ids}
     msgs: dict[str, dict[str, Any]] = {
         "positions": {**base, "positions": rec.positions.tolist()},
         "centroids": {**base, "centroids": rec.centroids.tolist()},
-        "cells": {**base, "cells": [c.tolist() for c in rec.cells]},
+    }
+    if cells:
+        msgs["cells"] = {**base, "cells": [c.tolist() for c in rec.cells]}
+    msgs |= {
         "neighbours": {**base, "neighbours": [list(n) for n in rec.neighbours]},
         "metrics": {
             **base,
@@ -107,9 +148,12 @@ def _step_messages(rec: StepRecord, ids: list[int]) -> dict[str, dict[str, Any]]
     return msgs
 
 
-def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
+def write_mcap(
+    path: Path, result: RunResult, swarm: str = LOCAL_SWARM, scene_hz: float = math.inf
+) -> None:
     """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics,
-    then the update's ``foxglove.SceneUpdate`` (sim/record/foxglove.py)."""
+    then the update's ``foxglove.SceneUpdate`` (sim/record/foxglove.py); the cells and
+    the scene only at ``scene_hz`` [1/s] (:func:`scene_due`; default every update)."""
     sc = result.scenario
     meta = {
         "scenario": {
@@ -126,13 +170,16 @@ def write_mcap(path: Path, result: RunResult, swarm: str = LOCAL_SWARM) -> None:
     }
     region = sc.region.vertices
     with Recorder(path, metadata=meta) as rec:
+        h_c = sc.params.h_c
         for step in result.steps:
             t_ns = int(round(step.t * 1e9))
-            for kind, payload in _step_messages(step, result.ids).items():
+            scene = scene_due(step.k, h_c, scene_hz, final=step.plans is None)
+            for kind, payload in _step_messages(step, result.ids, cells=scene).items():
                 rec.write(
                     f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns, publish_time_ns=t_ns
                 )
-            write_foxglove(rec, step, result.ids, swarm, region=region)
+            if scene:
+                write_foxglove(rec, step, result.ids, swarm, region=region)
 
 
 def write_report(
@@ -185,11 +232,12 @@ def _by_id(
     return [mine.get(rid, missing) for rid in ids]
 
 
-def write_outputs(result: RunResult, out_dir: Path) -> dict[str, Path]:
-    """Write summary.json, run.mcap and the figures into out_dir; return their paths."""
+def write_outputs(result: RunResult, out_dir: Path, scene_hz: float = math.inf) -> dict[str, Path]:
+    """Write summary.json, run.mcap (the scene and cells at ``scene_hz`` [1/s]) and the
+    figures into out_dir; return their paths."""
     report = write_report(result, out_dir)
     mcap = out_dir / "run.mcap"
-    write_mcap(mcap, result)
+    write_mcap(mcap, result, scene_hz=scene_hz)
     return {"summary": report.pop("summary"), "mcap": mcap, **report}
 
 

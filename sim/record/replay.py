@@ -12,7 +12,10 @@ scenario comes from the ``scenario`` metadata record (its TOML table as JSON), s
 scenario file is needed.
 
 A truncated recording (writer killed) replays as the prefix of complete updates it
-holds: an update missing one of its channels at the cut is dropped.
+holds: an update missing one of its channels at the cut is dropped. The cells are
+recorded with the scene (``--scene-hz``: the first and the final update, and some in
+between); the other updates replay with empty cells. The figures draw the cells of the
+first and the last update (none for a truncated file's last if it had none).
 
 What the replayed summary.json (sim/record/outputs.summary_dict) rebuilds, from what:
 
@@ -69,11 +72,13 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-REQUIRED_KINDS = ("positions", "centroids", "cells", "neighbours", "metrics")
+REQUIRED_KINDS = ("positions", "centroids", "neighbours", "metrics")
 """World channels every update has."""
-WORLD_KINDS = (*REQUIRED_KINDS[:4], "plans", "metrics")
+WORLD_KINDS = ("positions", "centroids", "cells", "neighbours", "plans", "metrics")
 """Every world channel, in the order a run writes them. ``plans`` is absent from an
-update after which nothing was planned (the last update of a run)."""
+update after which nothing was planned (the last update of a run); ``cells`` from the
+updates between the scene's (``--scene-hz``; the first and the final update have them),
+whose rebuilt cells are empty."""
 
 
 @dataclass(frozen=True)
@@ -183,7 +188,8 @@ def _step(k: int, parts: dict[str, dict[str, Any]]) -> StepRecord:
         msg = parts[kind]
         return dict(zip((int(i) for i in msg["ids"]), msg[kind], strict=True))
 
-    pos, cen, cel, nbr = (rows(kind) for kind in REQUIRED_KINDS[:4])
+    pos, cen, nbr = rows("positions"), rows("centroids"), rows("neighbours")
+    cel = rows("cells") if "cells" in parts else {}
     positions = np.full((n, 2), np.nan)
     centroids = np.full((n, 2), np.nan)
     for row, rid in enumerate(ids):
@@ -251,10 +257,11 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     - ``stale``, ``link``: from the raw plan samples (:func:`_agent_reports`) recorded
       up to the last update.
 
-    An update is complete when it has positions, centroids, cells, neighbours and
-    metrics, and plans too unless it is a final update (converged or out of time) or
-    the recording has no plans at all. In a complete file every update is; in a
-    truncated one the update at the cut usually is not and is dropped.
+    An update is complete when it has positions, centroids, neighbours and metrics
+    (cells are recorded at the scene's rate only), and plans too unless it is a final
+    update (converged or out of time) or the recording has no plans at all. In a
+    complete file every update is; in a truncated one the update at the cut usually is
+    not and is dropped.
 
     :raises ValueError: not an MCAP file, no scenario metadata, no complete update.
     """
