@@ -15,12 +15,12 @@ calls of :func:`agents.voronoi.voronoi_cell` (the reference every agent runs):
 The numbers are the reference's to rounding (vertices, areas), and so are the
 neighbours, except where rounding could decide: a row is ``suspect`` when its cell is
 empty or flat, a label is ambiguous (a third robot about as near to the midpoint), an
-edge is within a factor of 10 of the length threshold, the robot shares its position
-with another one (the reference splits such a cell by id), or GEOS failed. For a
+edge is within a factor of 10 of the length threshold, the robot is within
+``_CLOSE * diam(S)`` of another one (GEOS gets one point for such a group; the reference
+splits a shared position's cell by id) or borders such a group, or GEOS failed. For a
 suspect row, or any row a caller wants exact, :meth:`Tessellation.exact` runs the
-reference on the robots of a ball around the robot (a KD-tree), growing the ball until
-it holds every robot the reference could take in: the result is ``all_cells``'s, to
-the bit.
+reference on the robots of a ball around the robot (a k-d tree), grown until it holds
+every robot within the cell's ``reach``: the result is ``all_cells``'s, to the bit.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from agents.region import ConvexRegion
-from agents.voronoi import BOUNDARY, EDGE_EPS, Cell, voronoi_cell
+from agents.voronoi import BOUNDARY, EDGE_EPS, REACH_MARGIN, Cell, voronoi_cell
 
 FloatArray = NDArray[np.float64]
 
@@ -93,24 +93,22 @@ class Tessellation(list[Cell]):
 
     def exact(self, row: int) -> Cell:
         """Row ``row``'s cell as ``all_cells`` gives it (the reference, to the bit): the
-        reference on the robots of a ball around it, the ball grown until it holds every
-        robot within 2 R (R the cell's circumradius around the robot), so that no robot
-        left out could have cut the cell. Replaces the row's cell and returns it."""
+        reference on the robots of a ball around it (in row order, as all_cells passes
+        them), the ball grown until it holds every robot within the cell's reach, so that
+        no robot left out could have cut the cell. Replaces the row's cell, returns it."""
         if row in self._exact:
             return self[row]
         assert self._tree is not None
         n = len(self.ids)
         p = self.positions[row]
-        diam = self.region.diameter
         radius = self._radius[row] if row < len(self._radius) else math.inf
-        if not math.isfinite(radius):
-            k = min(n, 8)
-            dist, _ = self._tree.query(p, k=k)
+        if not math.isfinite(radius):  # no vectorised cell: start from the 8 nearest
+            dist, _ = self._tree.query(p, k=min(n, 8))
             radius = float(np.max(dist))
-        r = 2.0 * radius * (1.0 + 1e-6) + _ON_EPS * diam
+        r = 2.0 * radius * (1.0 + 1e-6) + _ON_EPS * self.region.diameter
         while True:
             near = self._tree.query_ball_point(p, r, return_sorted=True)
-            others = [j for j in near if j != row]  # in row order, as all_cells passes them
+            others = [j for j in near if j != row]
             cell = voronoi_cell(
                 self.region,
                 self.ids[row],
@@ -118,9 +116,10 @@ class Tessellation(list[Cell]):
                 [self.ids[j] for j in others],
                 self.positions[others],
             )
-            if len(others) == n - 1 or _covered(cell, r):
+            need = cell.reach * (1.0 + REACH_MARGIN)
+            if need < r or len(others) == n - 1:
                 break
-            r = max(2.0 * r, 2.0 * _circumradius(cell) * (1.0 + 1e-6))
+            r = max(need, 2.0 * r)
         self[row] = cell
         self._exact.add(row)
         return cell
@@ -271,20 +270,3 @@ class Tessellation(list[Cell]):
         self._radius = [radius[q] for q in point_of.tolist()]
         suspect.update(np.flatnonzero(bad[point_of]).tolist())
         return cells, suspect
-
-
-def _circumradius(cell: Cell) -> float:
-    """max_k |v_k - p| [m] over the cell's vertices (0 for a cell without any)."""
-    if len(cell.vertices) == 0:
-        return 0.0
-    d = cell.vertices - cell.position
-    return math.sqrt(float(np.max(d[:, 0] ** 2 + d[:, 1] ** 2)))
-
-
-def _covered(cell: Cell, r: float) -> bool:
-    """The reference's cell from the robots within ``r`` [m] is its cell from all: the
-    cut stopped early (a flat cell), or every robot it could still take in (within 2 R
-    of the owner) is within r."""
-    if len(cell.vertices) < 3:
-        return True
-    return 2.0 * _circumradius(cell) * (1.0 + 1e-9) < r
