@@ -76,17 +76,16 @@ def build_local_problem(
     n, m = params.horizon, params.update_every
     first = own.plan is None
     if neighbours:
-        traj = np.stack(
-            [
-                rollout(
-                    nb.position,
-                    np.zeros((n, 2)) if first else shift_and_pad(nb.plan, m, n),
-                    params.dt,
-                )
-                for nb in neighbours
-            ]
-        )
-        offsets = np.stack([nb.centroid - own.centroid for nb in neighbours])
+        # rollout of each neighbour's shift_and_pad (zeros on the first step), all at once
+        controls = np.zeros((len(neighbours), n, 2))
+        if not first:
+            for j, nb in enumerate(neighbours):
+                if nb.plan is not None:
+                    rest = np.asarray(nb.plan, dtype=float)[m:n]
+                    controls[j, : len(rest)] = rest
+        starts = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 1, 2)
+        traj = starts + params.dt * np.cumsum(controls, axis=1)
+        offsets = np.array([nb.centroid for nb in neighbours], dtype=float) - own.centroid
     else:
         traj = np.zeros((0, n, 2))
         offsets = np.zeros((0, 2))

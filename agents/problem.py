@@ -72,11 +72,14 @@ class LocalProblem:
         u = np.asarray(u, dtype=float).reshape(-1, 2)
         p = rollout(self.p0, u, self.dt)
         coupling = p[None, :, :] - self.neighbour_traj + self.offsets[:, None, :]
-        stage = 0.5 * self.xi * np.sum(coupling**2) + self.xi * np.sum((p - self.centroid) ** 2)
+        total = np.add.reduce  # np.sum over all elements, without its dispatch
+        stage = 0.5 * self.xi * total(coupling**2, axis=None) + self.xi * total(
+            (p - self.centroid) ** 2, axis=None
+        )
         return float(
             self.dt * stage
-            + self.dt * self.eta * np.sum(u**2)
-            + self.sigma * np.sum((p[-1] - self.centroid) ** 2)
+            + self.dt * self.eta * total(u**2, axis=None)
+            + self.sigma * total((p[-1] - self.centroid) ** 2, axis=None)
         )
 
     def tracking(self, n_steps: int) -> tuple[FloatArray, FloatArray]:
@@ -85,9 +88,10 @@ class LocalProblem:
         w_c = self.dt * self.xi
         w_j = 0.5 * self.dt * self.xi
         total = np.full(n_steps, w_c + n_j * w_j)
-        acc = np.broadcast_to(w_c * self.centroid, (n_steps, 2)).copy()
+        acc = np.empty((n_steps, 2))
+        acc[:] = w_c * self.centroid
         if n_j:
-            acc += w_j * np.sum(self.neighbour_traj - self.offsets[:, None, :], axis=0)
+            acc += w_j * np.add.reduce(self.neighbour_traj - self.offsets[:, None, :], axis=0)
         total[-1] += self.sigma
         acc[-1] += self.sigma * self.centroid
         return total, acc / total[:, None]
@@ -113,25 +117,22 @@ class LocalProblem:
         n = self.horizon
         w, r = self.tracking(n)
         nu = 2 * n
-        p_diag = np.concatenate([np.full(nu, 2.0 * self.dt * self.eta), 2.0 * np.repeat(w, 2)])
-        c = np.concatenate([np.zeros(nu), -2.0 * (w[:, None] * r).ravel()])
-        a_eq, g_mat = _staged_matrices(n, self.dt, self.region)
+        fixed = _staged_fixed(n, self.dt, self.eta, self.u_max, self.region)
+        c = np.zeros(2 * nu)
+        c[nu:] = -2.0 * (w[:, None] * r).ravel()
         b_eq = np.zeros(nu)
         b_eq[:2] = self.p0
         lo, hi = self.position_bounds()
-        x_l = np.concatenate([np.full(nu, -self.u_max), lo.ravel()])
-        x_u = np.concatenate([np.full(nu, self.u_max), hi.ravel()])
-        h_u = np.tile(self.region.b, n)
         return QPData(
-            P=_diagonal_csc(p_diag),
+            P=_diagonal_csc(np.concatenate([fixed.p_inputs, 2.0 * np.repeat(w, 2)])),
             c=c,
-            A=a_eq,
+            A=fixed.a_eq,
             b=b_eq,
-            G=g_mat,
-            h_l=np.full(len(h_u), -np.inf),
-            h_u=h_u,
-            x_l=x_l,
-            x_u=x_u,
+            G=fixed.g_mat,
+            h_l=fixed.h_l,
+            h_u=fixed.h_u,
+            x_l=np.concatenate([fixed.u_lo, lo.ravel()]),
+            x_u=np.concatenate([fixed.u_hi, hi.ravel()]),
         )
 
     def condensed(self) -> QPData:
@@ -192,10 +193,65 @@ def _diagonal_pattern(size: int) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     return idx, ptr  # writeable: piqp maps them as Eigen arrays
 
 
+#: most diagonal matrices kept by _diagonal_csc (a robot's P changes with its neighbour count)
+_DIAGONAL_CACHE_SIZE = 256
+_diagonal_cache: dict[bytes, sp.csc_matrix] = {}
+
+
 def _diagonal_csc(values: FloatArray) -> sp.csc_matrix:
-    """diag(values) as CSC, built straight from its (cached) index arrays."""
-    idx, ptr = _diagonal_pattern(len(values))
-    return sp.csc_matrix((values, idx, ptr), shape=(len(values), len(values)))
+    """diag(values) as CSC, built straight from its (cached) index arrays; one matrix per
+    distinct values, shared (never write to it: piqp only takes writeable arrays)."""
+    key = values.tobytes()
+    hit = _diagonal_cache.get(key)
+    if hit is None:
+        if len(_diagonal_cache) >= _DIAGONAL_CACHE_SIZE:
+            _diagonal_cache.clear()
+        idx, ptr = _diagonal_pattern(len(values))
+        hit = sp.csc_matrix((values, idx, ptr), shape=(len(values), len(values)))
+        _diagonal_cache[key] = hit
+    return hit
+
+
+@dataclass(frozen=True)
+class _StagedFixed:
+    """The parts of the staged QP that depend only on (N, dt, eta, u_max, region); shared
+    between robots and steps, never written."""
+
+    a_eq: sp.csc_matrix
+    g_mat: sp.csc_matrix
+    p_inputs: FloatArray  # P's diagonal on the inputs: 2 dt eta
+    u_lo: FloatArray  # input box -u_max, u_max
+    u_hi: FloatArray
+    h_l: FloatArray  # region rows: -inf <= A p(k) <= b
+    h_u: FloatArray
+
+
+_fixed_cache: dict[tuple[int, float, float, float, bytes], _StagedFixed] = {}
+
+
+def _staged_fixed(
+    n: int, dt: float, eta: float, u_max: float, region: ConvexRegion
+) -> _StagedFixed:
+    key = (n, dt, eta, u_max, region.A.tobytes() + region.b.tobytes())
+    hit = _fixed_cache.get(key)
+    if hit is None:
+        nu = 2 * n
+        a_eq, g_mat = _staged_matrices(n, dt, region)
+        h_u = np.tile(region.b, n)
+        vectors = (
+            np.full(nu, 2.0 * dt * eta),
+            np.full(nu, -u_max),
+            np.full(nu, u_max),
+            np.full(len(h_u), -np.inf),
+            h_u,
+        )
+        for v in vectors:
+            v.setflags(write=False)
+        hit = _StagedFixed(a_eq, g_mat, *vectors)
+        if len(_fixed_cache) >= _DIAGONAL_CACHE_SIZE:
+            _fixed_cache.clear()
+        _fixed_cache[key] = hit
+    return hit
 
 
 _staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}

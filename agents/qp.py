@@ -49,6 +49,22 @@ class QPResult:
         return self.x is not None
 
 
+_MATRICES = ("P", "A", "G")
+_VECTORS = ("c", "b", "h_l", "h_u", "x_l", "x_u")
+
+
+def _shape(v: Any) -> tuple[int, ...]:
+    return v.shape if type(v) is np.ndarray else np.shape(v)
+
+
+def _crossed(lo: Any, hi: Any) -> bool:
+    """Some lower bound above its upper bound (False if either is None)."""
+    if lo is None or hi is None:
+        return False
+    above = lo > hi
+    return bool(above.any() if type(above) is np.ndarray else np.any(above))
+
+
 def _same_matrix(a: Any, b: Any) -> bool:
     """Same object, or equal shape and sparsity pattern (values may differ)."""
     if a is b:
@@ -99,6 +115,8 @@ class QPSolver:
         if m is None:
             return None
         if self.form == "sparse":
+            if type(m) is sp.csc_matrix:
+                return m
             return m if isinstance(m, sp.csc_matrix) else sp.csc_matrix(m)
         return np.asfortranarray(m.toarray() if sp.issparse(m) else m)
 
@@ -106,13 +124,14 @@ class QPSolver:
         last = self._last
         if self._solver is None or last is None:
             return False
-        same = all(_same_matrix(getattr(data, k), getattr(last, k)) for k in ("P", "A", "G"))
-        vectors = ("c", "b", "h_l", "h_u", "x_l", "x_u")
-        return same and all(
-            (getattr(data, k) is None) == (getattr(last, k) is None)
-            and np.shape(getattr(data, k)) == np.shape(getattr(last, k))
-            for k in vectors
-        )
+        for k in _MATRICES:
+            if not _same_matrix(getattr(data, k), getattr(last, k)):
+                return False
+        for k in _VECTORS:
+            a, b = getattr(data, k), getattr(last, k)
+            if (a is None) != (b is None) or _shape(a) != _shape(b):
+                return False
+        return True
 
     def _updated(self, data: QPData) -> Any:
         """The held solver with data updated in place, or None if it must be set up anew.
@@ -124,7 +143,7 @@ class QPSolver:
             return None
         changed = {
             k: None if _same_values(getattr(data, k), getattr(last, k)) else getattr(data, k)
-            for k in ("P", "A", "G")
+            for k in _MATRICES
         }
         try:
             solver.update(
@@ -161,9 +180,7 @@ class QPSolver:
     def solve(self, data: QPData) -> QPResult:
         """Solve, reusing the set-up solver when only the numbers changed."""
         t0 = time.perf_counter()
-        if data.x_l is not None and data.x_u is not None and np.any(data.x_l > data.x_u):
-            return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
-        if data.h_l is not None and data.h_u is not None and np.any(data.h_l > data.h_u):
+        if _crossed(data.x_l, data.x_u) or _crossed(data.h_l, data.h_u):
             return QPResult(None, "infeasible_bounds", 0, time.perf_counter() - t0)
         data = QPData(
             P=self._convert(data.P),
@@ -188,6 +205,6 @@ class QPSolver:
         if status != piqp.PIQP_SOLVED:
             return QPResult(None, status.name, int(result.info.iter), elapsed)
         x = np.array(result.x, dtype=float)
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return QPResult(None, "non_finite", int(result.info.iter), elapsed)
         return QPResult(x, status.name, int(result.info.iter), elapsed)

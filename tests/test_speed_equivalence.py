@@ -7,13 +7,20 @@ Equality here is exact (array_equal, ==), never approximate.
 
 from __future__ import annotations
 
+import math
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from agents import integrate, voronoi
+from agents.controllers import RobotView, build_local_problem
 from agents.density import density_from_table
+from agents.params import ControllerParams
+from agents.problem import LocalProblem, rollout, shift_and_pad
+from agents.qp import QPData, QPSolver
 from agents.region import ConvexRegion
 from agents.voronoi import (
     Cell,
@@ -153,3 +160,192 @@ def test_all_cell_metrics_equal_cell_metrics(name: str) -> None:
     assert len(got) == len(cells)
     for a, cell in zip(got, cells, strict=True):
         _assert_same_metrics(a, cell_metrics(cell, density))
+
+
+# --- the controller's QP: the construction as it was, term by term --------------------
+
+
+def _reference_problem(
+    params: ControllerParams, region: ConvexRegion, own: RobotView, neighbours: list[RobotView]
+) -> LocalProblem:
+    """build_local_problem as first written: one rollout of shift_and_pad per neighbour."""
+    n, m = params.horizon, params.update_every
+    first = own.plan is None
+    if neighbours:
+        traj = np.stack(
+            [
+                rollout(
+                    nb.position,
+                    np.zeros((n, 2)) if first else shift_and_pad(nb.plan, m, n),
+                    params.dt,
+                )
+                for nb in neighbours
+            ]
+        )
+        offsets = np.stack([nb.centroid - own.centroid for nb in neighbours])
+    else:
+        traj = np.zeros((0, n, 2))
+        offsets = np.zeros((0, 2))
+    compat_lo = compat_hi = None
+    if not first and math.isfinite(params.delta):
+        own_est = rollout(own.position, shift_and_pad(own.plan, m, n), params.dt)
+        compat_lo, compat_hi = own_est - params.delta, own_est + params.delta
+    return LocalProblem(
+        p0=np.asarray(own.position, dtype=float),
+        centroid=np.asarray(own.centroid, dtype=float),
+        neighbour_traj=traj,
+        offsets=offsets,
+        xi=params.xi,
+        eta=params.eta,
+        sigma=params.sigma,
+        dt=params.dt,
+        u_max=params.u_max,
+        region=region,
+        compat_lo=compat_lo,
+        compat_hi=compat_hi,
+        terminal_half_width=params.terminal_half_width,
+    )
+
+
+def _reference_tracking(pr: LocalProblem, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    n_j = len(pr.offsets)
+    w_c = pr.dt * pr.xi
+    w_j = 0.5 * pr.dt * pr.xi
+    total = np.full(n_steps, w_c + n_j * w_j)
+    acc = np.broadcast_to(w_c * pr.centroid, (n_steps, 2)).copy()
+    if n_j:
+        acc += w_j * np.sum(pr.neighbour_traj - pr.offsets[:, None, :], axis=0)
+    total[-1] += pr.sigma
+    acc[-1] += pr.sigma * pr.centroid
+    return total, acc / total[:, None]
+
+
+def _reference_staged(pr: LocalProblem) -> QPData:
+    n = pr.horizon
+    w, r = _reference_tracking(pr, n)
+    nu = 2 * n
+    p_diag = np.concatenate([np.full(nu, 2.0 * pr.dt * pr.eta), 2.0 * np.repeat(w, 2)])
+    c = np.concatenate([np.zeros(nu), -2.0 * (w[:, None] * r).ravel()])
+    eye2 = sp.identity(2)
+    a_eq = sp.hstack(
+        [-pr.dt * sp.identity(nu), sp.identity(nu) - sp.kron(sp.eye(n, k=-1), eye2)],
+        format="csc",
+    )
+    g_mat = sp.hstack(
+        [sp.csc_matrix((n * len(pr.region.b), nu)), sp.kron(sp.identity(n), pr.region.A)],
+        format="csc",
+    )
+    b_eq = np.zeros(nu)
+    b_eq[:2] = pr.p0
+    lo, hi = pr.position_bounds()
+    h_u = np.tile(pr.region.b, n)
+    return QPData(
+        P=sp.csc_matrix(np.diag(p_diag)),
+        c=c,
+        A=a_eq,
+        b=b_eq,
+        G=g_mat,
+        h_l=np.full(len(h_u), -np.inf),
+        h_u=h_u,
+        x_l=np.concatenate([np.full(nu, -pr.u_max), lo.ravel()]),
+        x_u=np.concatenate([np.full(nu, pr.u_max), hi.ravel()]),
+    )
+
+
+def _reference_cost(pr: LocalProblem, u: np.ndarray) -> float:
+    p = rollout(pr.p0, u, pr.dt)
+    coupling = p[None, :, :] - pr.neighbour_traj + pr.offsets[:, None, :]
+    stage = 0.5 * pr.xi * np.sum(coupling**2) + pr.xi * np.sum((p - pr.centroid) ** 2)
+    return float(
+        pr.dt * stage
+        + pr.dt * pr.eta * np.sum(u**2)
+        + pr.sigma * np.sum((p[-1] - pr.centroid) ** 2)
+    )
+
+
+def _same_array(a: Any, b: Any) -> bool:
+    if sp.issparse(a) or sp.issparse(b):
+        a, b = sp.csc_matrix(a), sp.csc_matrix(b)
+        a.sort_indices()
+        b.sort_indices()
+        a.eliminate_zeros()
+        b.eliminate_zeros()
+        return bool(
+            a.shape == b.shape
+            and np.array_equal(a.indptr, b.indptr)
+            and np.array_equal(a.indices, b.indices)
+            and np.array_equal(a.data, b.data)
+        )
+    if a is None or b is None:
+        return a is b
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
+
+
+def _random_views(
+    rng: np.random.Generator, n_nb: int, horizon: int, first: bool, missing: bool
+) -> tuple[RobotView, list[RobotView]]:
+    def view(i: int, plan: bool) -> RobotView:
+        return RobotView(
+            i,
+            rng.uniform(0.0, 1.0, 2),
+            rng.uniform(0.0, 1.0, 2),
+            rng.normal(0.0, 0.5, (horizon, 2)) if plan else None,
+        )
+
+    own = view(0, not first)
+    nbs = [view(j + 1, not first and not (missing and j % 2 == 0)) for j in range(n_nb)]
+    return own, nbs
+
+
+PARAMS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "m3": {"update_every": 3},
+    "kappa-inf": {"kappa": math.inf},
+    "eps": {"eps": 0.02},
+    "horizon-5": {"horizon": 5, "update_every": 2, "u_max": 20.0},
+}
+
+
+@pytest.mark.parametrize("variant", sorted(PARAMS))
+def test_fast_qp_build_equals_the_reference_construction(variant: str) -> None:
+    """build_local_problem, tracking, staged and cost give the first-written numbers:
+    every neighbour count, first steps, neighbours without a plan (a stale one)."""
+    params = ControllerParams(
+        xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10, kappa=1000.0
+    )
+    params = ControllerParams(**{**vars(params), **PARAMS[variant]})
+    rng = np.random.default_rng(sorted(PARAMS).index(variant))
+    for region in (unit_square(), hexagon()):
+        for n_nb in range(10):
+            for first, missing in ((True, False), (False, False), (False, True)):
+                own, nbs = _random_views(rng, n_nb, params.horizon, first, missing)
+                got = build_local_problem(params, region, own, nbs)
+                ref = _reference_problem(params, region, own, nbs)
+                for f in fields(LocalProblem):
+                    assert _same_array(getattr(got, f.name), getattr(ref, f.name)) or (
+                        getattr(got, f.name) == getattr(ref, f.name)
+                    ), f.name
+                w, r = got.tracking(params.horizon)
+                w_ref, r_ref = _reference_tracking(ref, params.horizon)
+                assert _same_array(w, w_ref) and _same_array(r, r_ref)
+                data, data_ref = got.staged(), _reference_staged(ref)
+                for f in fields(QPData):
+                    assert _same_array(getattr(data, f.name), getattr(data_ref, f.name)), f.name
+                u = rng.normal(0.0, 1.0, (params.horizon, 2))
+                assert got.cost(u) == _reference_cost(ref, u)
+
+
+def test_solver_takes_the_new_hessian_when_the_neighbour_count_changes() -> None:
+    """The Hessians are shared per value (cached): the solver held for one robot must
+    still hand piqp the new one when it changes, and the old one when it comes back."""
+    params = ControllerParams(xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10)
+    region = unit_square()
+    rng = np.random.default_rng(5)
+    held = QPSolver("sparse")
+    for n_nb in (3, 3, 6, 1, 3, 0, 6):
+        own, nbs = _random_views(rng, n_nb, params.horizon, True, False)
+        data = build_local_problem(params, region, own, nbs).staged()
+        got, fresh = held.solve(data), QPSolver("sparse").solve(data)
+        assert got.x is not None and fresh.x is not None
+        assert np.max(np.abs(got.x - fresh.x)) < 1e-7
