@@ -79,10 +79,16 @@ def build_local_problem(
         # rollout of each neighbour's shift_and_pad (zeros on the first step), all at once
         controls = np.zeros((len(neighbours), n, 2))
         if not first:
-            for j, nb in enumerate(neighbours):
-                if nb.plan is not None:
-                    rest = np.asarray(nb.plan, dtype=float)[m:n]
-                    controls[j, : len(rest)] = rest
+            plans = [nb.plan for nb in neighbours]
+            stacked = _stacked(plans)
+            if stacked is not None:
+                rest = stacked[:, m:n]
+                controls[:, : rest.shape[1]] = rest
+            else:
+                for j, plan in enumerate(plans):
+                    if plan is not None:
+                        rest = np.asarray(plan, dtype=float)[m:n]
+                        controls[j, : len(rest)] = rest
         starts = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 1, 2)
         traj = starts + params.dt * np.cumsum(controls, axis=1)
         offsets = np.array([nb.centroid for nb in neighbours], dtype=float) - own.centroid
@@ -90,9 +96,10 @@ def build_local_problem(
         traj = np.zeros((0, n, 2))
         offsets = np.zeros((0, 2))
     compat_lo = compat_hi = None
-    if constrained and not first and math.isfinite(params.delta):
+    delta = params.delta
+    if constrained and not first and math.isfinite(delta):
         own_est = rollout(own.position, shift_and_pad(own.plan, m, n), params.dt)
-        compat_lo, compat_hi = own_est - params.delta, own_est + params.delta
+        compat_lo, compat_hi = own_est - delta, own_est + delta
     return LocalProblem(
         p0=np.asarray(own.position, dtype=float),
         centroid=np.asarray(own.centroid, dtype=float),
@@ -108,6 +115,17 @@ def build_local_problem(
         compat_hi=compat_hi,
         terminal_half_width=params.terminal_half_width if constrained else math.inf,
     )
+
+
+def _stacked(plans: list[FloatArray | None]) -> FloatArray | None:
+    """The plans as one (k, L, 2) array if every one is there and of one shape, else None."""
+    if any(p is None for p in plans):
+        return None
+    try:
+        out = np.array(plans, dtype=float)
+    except ValueError:  # plans of different lengths
+        return None
+    return out if out.ndim == 3 and out.shape[2] == 2 else None
 
 
 class Controller:

@@ -8,7 +8,7 @@ Equality here is exact (array_equal, ==), never approximate.
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
@@ -283,7 +283,12 @@ def _same_array(a: Any, b: Any) -> bool:
 
 
 def _random_views(
-    rng: np.random.Generator, n_nb: int, horizon: int, first: bool, missing: bool
+    rng: np.random.Generator,
+    n_nb: int,
+    horizon: int,
+    first: bool,
+    missing: bool,
+    ragged: bool = False,
 ) -> tuple[RobotView, list[RobotView]]:
     def view(i: int, plan: bool) -> RobotView:
         return RobotView(
@@ -295,6 +300,8 @@ def _random_views(
 
     own = view(0, not first)
     nbs = [view(j + 1, not first and not (missing and j % 2 == 0)) for j in range(n_nb)]
+    if ragged and nbs:  # an older plan, shifted by the agent to another length
+        nbs[0] = RobotView(nbs[0].id, nbs[0].position, nbs[0].centroid, rng.normal(0, 1, (3, 2)))
     return own, nbs
 
 
@@ -310,16 +317,22 @@ PARAMS: dict[str, dict[str, Any]] = {
 @pytest.mark.parametrize("variant", sorted(PARAMS))
 def test_fast_qp_build_equals_the_reference_construction(variant: str) -> None:
     """build_local_problem, tracking, staged and cost give the first-written numbers:
-    every neighbour count, first steps, neighbours without a plan (a stale one)."""
+    every neighbour count, first steps, neighbours without a plan (a stale one) or with
+    a plan of another length."""
     params = ControllerParams(
         xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10, kappa=1000.0
     )
-    params = ControllerParams(**{**vars(params), **PARAMS[variant]})
+    params = replace(params, **PARAMS[variant])
     rng = np.random.default_rng(sorted(PARAMS).index(variant))
     for region in (unit_square(), hexagon()):
         for n_nb in range(10):
-            for first, missing in ((True, False), (False, False), (False, True)):
-                own, nbs = _random_views(rng, n_nb, params.horizon, first, missing)
+            for first, missing, ragged in (
+                (True, False, False),
+                (False, False, False),
+                (False, True, False),
+                (False, False, True),
+            ):
+                own, nbs = _random_views(rng, n_nb, params.horizon, first, missing, ragged)
                 got = build_local_problem(params, region, own, nbs)
                 ref = _reference_problem(params, region, own, nbs)
                 for f in fields(LocalProblem):
