@@ -34,7 +34,15 @@ from numpy.typing import NDArray
 from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
 from agents.node import protocol
-from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS, Bus, Event, make_config
+from agents.node.bus import (
+    DEFAULT_ENDPOINT,
+    LEASE_MS,
+    MAX_LEASE_MS,
+    MIN_LEASE_MS,
+    Bus,
+    Event,
+    make_config,
+)
 from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
 from agents.values import integer, positive
@@ -538,7 +546,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         "--connect",
         action="append",
         default=[],
-        help="Zenoh endpoint of the router (default tcp/127.0.0.1:7447)",
+        help=f"Zenoh endpoint of the router (default {DEFAULT_ENDPOINT})",
     )
     parser.add_argument("--swarm", default="default", help="swarm name (key prefix)")
     parser.add_argument(
@@ -563,7 +571,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             file=sys.stderr,
         )
         return 2
-    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    connect = args.connect or [DEFAULT_ENDPOINT]
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None

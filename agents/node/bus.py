@@ -26,6 +26,8 @@ MIN_LEASE_MS, MAX_LEASE_MS = 100, 600_000  # below 100 ms a busy machine gives f
 KEEP_ALIVE = 4  # keep-alives per lease
 TX_QUEUE_BATCHES = 8
 WAIT_BEFORE_DROP_US = 10_000  # [us]
+#: where ``drhcc sim`` listens and agents and tools connect unless told otherwise
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 
 from agents.errors import DrhccError
 from agents.node.agent import STALE_LIMIT
-from agents.node.bus import LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
+from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
 from agents.params import CONTROLLERS
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
@@ -36,7 +36,6 @@ if TYPE_CHECKING:
     from sim.scenario import Scenario
 
 EXIT_USAGE = 2
-DEFAULT_STEP_TIMEOUT = 2.0  # [s]
 LINK_FAULT_STEP_TIMEOUT = 0.3  # [s]
 
 
@@ -102,7 +101,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"{name}: {err}", file=sys.stderr)
         return EXIT_USAGE
-    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    connect = args.connect or [DEFAULT_ENDPOINT]
     try:
         reply = request(args.swarm, connect, entry, after=args.after or 0.0, span=args.span)
         stamped = reply["event"]
@@ -175,6 +174,8 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
+    from sim.world import DEFAULT_STEP_TIMEOUT
+
     if args.step_timeout is not None:
         return float(args.step_timeout)
     # link faults (planned, or injected into a held run) make waiting out losses normal
@@ -250,7 +251,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
-    from sim.world import SimConfig, open_recorder
+    from sim.world import DEFAULT_STEP_TIMEOUT, SimConfig, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     scene_hz = _scene_hz(args)
@@ -258,7 +259,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.connect:
         config = make_config("client", connect=args.connect, lease_ms=args.lease)
     else:
-        listen = args.listen or ["tcp/127.0.0.1:7447"]
+        listen = args.listen or [DEFAULT_ENDPOINT]
         config = make_config("router", listen=listen, lease_ms=args.lease)
     progress = Progress(scenario.duration)
     sim_config = SimConfig(
@@ -307,7 +308,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         if not (args.speed > 0 and args.speed < float("inf")):
             print("drhcc replay: --speed must be a positive number", file=sys.stderr)
             return EXIT_USAGE
-        sent = republish(path, args.connect or ["tcp/127.0.0.1:7447"], args.speed)
+        sent = republish(path, args.connect or [DEFAULT_ENDPOINT], args.speed)
         print(f"republished {sent} samples")
         return 0
     out_dir = Path(args.out) if args.out else path.parent / "replay"
