@@ -1,6 +1,7 @@
 """Problem 2 and its solvers: closed form, constraints, fallback, Propositions 2 and 3."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -129,7 +130,7 @@ def test_sum_of_local_costs_equals_centralised_cost() -> None:
         own = RobotView(i, pos[i], cen[i], np.zeros((10, 2)))
         nbrs = [RobotView(j, pos[j], cen[j], None) for j in c.neighbours]
         prob = build_local_problem(params, region, own, nbrs)
-        prob = type(prob)(**{**vars(prob), "neighbour_traj": traj[list(c.neighbours)]})
+        prob = replace(prob, neighbour_traj=traj[list(c.neighbours)])
         total += prob.cost(u[i])
         edges |= {(min(i, j), max(i, j)) for j in c.neighbours}
     assert total == pytest.approx(centralised_cost(params, pos, u, cen, sorted(edges)), rel=1e-12)

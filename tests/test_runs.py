@@ -3,24 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
 import pytest
 
-from agents.params import ControllerParams
 from sim.local import run_local
 from sim.records import RunResult
-from sim.scenario import Scenario, bundled_scenarios, load_scenario
+from sim.scenario import bundled_scenarios, load_scenario
 
 
 @cache
 def _run(name: str, controller: str | None = None, kappa: float | None = None) -> RunResult:
     sc = load_scenario(name, controller=controller)
     if kappa is not None:
-        sc = Scenario(
-            **{**vars(sc), "params": ControllerParams(**{**vars(sc.params), "kappa": kappa})}
-        )
+        sc = replace(sc, params=replace(sc.params, kappa=kappa))
     return run_local(sc)
 
 
@@ -119,7 +117,7 @@ def test_distributed_and_centralised_reach_similar_cost() -> None:
 def test_every_bundled_scenario_runs_briefly(name: str, controller: str) -> None:
     """Each bundled scenario runs a few updates with each controller, finite throughout."""
     sc = load_scenario(name, controller=controller)
-    sc = Scenario(**{**vars(sc), "duration": 5 * sc.params.h_c})
+    sc = replace(sc, duration=5 * sc.params.h_c)
     res = run_local(sc)
     assert len(res.steps) >= 2
     assert all(np.all(np.isfinite(s.positions)) and math.isfinite(s.J) for s in res.steps)

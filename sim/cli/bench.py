@@ -10,13 +10,13 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agents.controllers import RobotView, build_local_problem
-from agents.params import ControllerParams
 from agents.qp import QPSolver
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.local import run_local
@@ -81,11 +81,11 @@ def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) ->
     chosen = [i for i, c in enumerate(cells) if 5 <= len(c.neighbours) <= 7][:10]
     rows = []
     for n in horizons:
-        params = ControllerParams(**{**vars(sc.params), "horizon": n, "kappa": 1000.0})
+        params = replace(sc.params, horizon=n, kappa=1000.0)
         rng = np.random.default_rng(0)
         plans = [rng.normal(0, 0.1, (n, 2)) for _ in ids]
         for form in ("sparse", "dense"):
-            pform = ControllerParams(**{**vars(params), "qp_form": form})
+            pform = replace(params, qp_form=form)
             solvers = {i: QPSolver(form) for i in chosen}
             t_cell, t_cen, t_build, t_solve, t_total = [], [], [], [], []
             for r in range(-len(chosen), reps):  # the first round warms up, unmeasured
@@ -152,7 +152,7 @@ def bench_swarm_step(sizes: Sequence[int] = (20, 100, 1000), updates: int = 4) -
     rows = []
     for n in sizes:
         sc = _swarm_scenario(n)
-        sc = Scenario(**{**vars(sc), "duration": updates * sc.params.h_c})
+        sc = replace(sc, duration=updates * sc.params.h_c)
         walls: list[float] = []
         phases: dict[str, list[float]] = {}
         result = run_local(sc, on_step=None)
@@ -252,9 +252,7 @@ def bench_h_star(
     for name in names:
         for kappa in kappas:
             sc = load_scenario(name)
-            sc = Scenario(
-                **{**vars(sc), "params": ControllerParams(**{**vars(sc.params), "kappa": kappa})}
-            )
+            sc = replace(sc, params=replace(sc.params, kappa=kappa))
             res = run_local(sc)
             count, of, largest, ratio = _h_star_monotonicity(res)
             rows.append([name, kappa, f"{count} / {of}", largest, ratio, res.converged])
@@ -289,7 +287,7 @@ def bench_core(quick: bool = False) -> None:
 
 def _fixed_steps(sc: Scenario, updates: int) -> Scenario:
     """The same scenario, run for exactly ``updates`` updates (no early stop)."""
-    return Scenario(**{**vars(sc), "duration": updates * sc.params.h_c, "residual_tol": 1e-12})
+    return replace(sc, duration=updates * sc.params.h_c, residual_tol=1e-12)
 
 
 def bench_net(
@@ -527,7 +525,7 @@ def bench_soak(minutes: float = 10.0) -> str:
     from sim.launcher import run_zenoh
 
     sc = load_scenario("paper-uniform-20")
-    sc = Scenario(**{**vars(sc), "duration": 1e6 * sc.params.h_c, "residual_tol": 1e-12})
+    sc = replace(sc, duration=1e6 * sc.params.h_c, residual_tol=1e-12)
     out = Path(tempfile.mkdtemp(prefix="bench-soak-"))
     res = run_zenoh(sc, out, wall_limit=minutes * 60.0)
     walls = np.array([s.wall for s in res.steps[1:-1]])
