@@ -15,13 +15,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.params import ControllerParams
 from agents.qp import QPData, QPResult, QPSolver
 from agents.region import ConvexRegion
-
-FloatArray = NDArray[np.float64]
 
 
 def centralised_cost(

@@ -19,14 +19,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.params import ControllerParams
 from agents.problem import LocalProblem, rollout, shift_and_pad
 from agents.qp import QPSolver
 from agents.region import ConvexRegion
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

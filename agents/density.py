@@ -12,12 +12,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.errors import DrhccError
 from agents.values import choice, number, pair, positive
-
-FloatArray = NDArray[np.float64]
 
 
 class DensityError(DrhccError, ValueError):

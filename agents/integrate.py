@@ -17,11 +17,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.density import Density
-
-FloatArray = NDArray[np.float64]
 
 #: points per axis of the reference rule; 8x8 = 64 points per triangle
 RULE_ORDER = 8

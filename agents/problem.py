@@ -20,10 +20,9 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.qp import QPData
 from agents.region import ConvexRegion
-
-FloatArray = NDArray[np.float64]
 
 
 def shift_and_pad(plan: FloatArray | None, m: int, horizon: int) -> FloatArray:

@@ -15,9 +15,8 @@ from typing import Any
 import numpy as np
 import piqp
 import scipy.sparse as sp
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from agents.arrays import FloatArray
 
 
 @dataclass

@@ -8,9 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.errors import DrhccError
-
-FloatArray = NDArray[np.float64]
 
 
 class RegionError(DrhccError, ValueError):

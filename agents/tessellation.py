@@ -30,15 +30,13 @@ from collections.abc import Sequence
 
 import numpy as np
 import shapely
-from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from agents.arrays import FloatArray
 from agents.region import ConvexRegion
 from agents.voronoi import BOUNDARY, EDGE_EPS, REACH_MARGIN, Cell, voronoi_cell
-
-FloatArray = NDArray[np.float64]
 
 #: relative distance [1/m * diam] within which a point lies on a face of S, or a third
 #: robot ties with the two an edge separates

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from agents.arrays import FloatArray
 from agents.density import Density
 from agents.integrate import (
     Moments,
@@ -30,8 +31,6 @@ from agents.integrate import (
     polygon_moments_uniform,
 )
 from agents.region import ConvexRegion
-
-FloatArray = NDArray[np.float64]
 
 BOUNDARY = -1
 #: relative edge length [1/m * diam] below which a shared edge is a mere touch

@@ -14,12 +14,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.region import ConvexRegion
 from faults.plan import FaultEvent
-
-FloatArray = NDArray[np.float64]
 
 SIGNALS = {
     "kill": signal.SIGKILL,

@@ -65,9 +65,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from agents.arrays import FloatArray
 from agents.density import Density, DensityError, density_from_table
 from agents.errors import DrhccError
 from agents.params import ControllerParams, ParamsError
@@ -77,8 +77,6 @@ from agents.values import integer, one_line, pair, positive
 from agents.values import is_int as _is_int
 from agents.values import is_number as _is_number
 from agents.values import type_name as _type
-
-FloatArray = NDArray[np.float64]
 
 #: random starts keep at least this separation [diam(S)]
 RANDOM_SEPARATION = 1e-3

@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
 from agents.node import protocol
@@ -48,7 +48,6 @@ from agents.region import ConvexRegion, RegionError
 from agents.values import integer, positive
 from agents.voronoi import cell_metrics, voronoi_cell
 
-FloatArray = NDArray[np.float64]
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
 #: staleness rule: a neighbour whose message for this step has not come by the deadline

@@ -20,11 +20,11 @@ from matplotlib.colors import Colormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from matplotlib.path import Path as MplPath
-from numpy.typing import NDArray
+
+from agents.arrays import FloatArray
 
 __all__ = ["DPI", "MAP_SIZE", "METRICS_SIZE", "metrics_size", "write_figures"]
 
-FloatArray = NDArray[np.float64]
 DensityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Rgba = tuple[float, float, float, float]
 
