@@ -12,8 +12,8 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.centralised import centralised_cost, solve_centralised
 from agents.controllers import Controller, RobotView, StepResult, make_controller
 from agents.problem import shift_and_pad
@@ -22,8 +22,6 @@ from agents.voronoi import Cell, CellMetrics, all_cell_metrics, all_cells
 from sim.lockstep import Lockstep
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
-
-FloatArray = NDArray[np.float64]
 
 
 def measure(

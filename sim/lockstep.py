@@ -24,15 +24,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.region import ConvexRegion
 from agents.voronoi import Cell
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
-
-FloatArray = NDArray[np.float64]
 
 
 def integrate(

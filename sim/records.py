@@ -10,11 +10,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from sim.scenario import Scenario
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass

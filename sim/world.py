@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.errors import DrhccError
 from agents.node import protocol
@@ -41,7 +41,6 @@ from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 
-FloatArray = NDArray[np.float64]
 DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
 STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
 
