@@ -202,19 +202,25 @@ def _metrics_of(cell: Cell, mom: Moments) -> CellMetrics:
     return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)
 
 
-#: others first handed to voronoi_cell in all_cells: the k nearest (most cells need fewer)
-FIRST_K = 24
+#: others first handed to the cut in all_cells: the k nearest (most cells need fewer)
+FIRST_K = 32
 #: relative margin on Cell.reach against the rounding of the k-d tree's distances
 REACH_MARGIN = 1e-9
+#: relative band around a decision (the 2R stop, the edge-length threshold) inside which
+#: all_cells' vectorised cut leaves the cell to voronoi_cell: voronoi_cell squares with
+#: Python's ** (libm pow) and measures with math.hypot, both a last bit off numpy's at times
+DECISION_BAND = 1e-12
 
 
 def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -> list[Cell]:
     """Every robot's cell, each the same to the bit as voronoi_cell from all the others.
 
-    voronoi_cell gets only the robots near the owner, in world order (ascending row, so
-    its stable sort breaks distance ties as with the full set): first the FIRST_K
-    nearest; if the cell's reach is not inside the distance that set is complete to,
-    every robot within (a margin over) the reach, again until it is.
+    Each cut gets only the robots near the owner, in world order (ascending row, so the
+    stable sort breaks distance ties as with the full set): first the FIRST_K nearest,
+    cut for every robot at once (_cut_all, voronoi_cell's arithmetic on arrays); a cell
+    whose reach is not inside the distance that set is complete to, or that _cut_all
+    leaves, goes to voronoi_cell, with every robot within (a margin over) the reach, again
+    until it is.
     """
     positions = np.asarray(positions, dtype=float).reshape(-1, 2)
     ids = list(ids)
@@ -230,12 +236,184 @@ def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -
         ]
     tree = cKDTree(positions)
     dist, near = tree.query(positions, k=FIRST_K + 1)
+    rows = np.arange(n)
+    keep = near != rows[:, None]
+    keep[keep.all(axis=1), -1] = False  # the row itself not among them: drop the farthest
+    cand = np.sort(near[keep].reshape(n, FIRST_K), axis=1)
+    complete_to = dist[:, -1]  # every robot closer than this is in the row's candidates
+    plain = bool(np.all(np.abs(positions) < 1e100))  # finite, far from overflow
+    fast = _cut_all(region, ids, positions, cand) if plain else [None] * n
     cells = []
     for i, rid in enumerate(ids):
-        row = near[i]
-        sel = np.sort(row[row != i])
-        # every robot closer than dist[i, -1] is in row
-        cells.append(_cell_near(region, tree, rid, i, positions, id_arr, sel, dist[i, -1]))
+        cell = fast[i]
+        if cell is None or not cell.reach * (1.0 + REACH_MARGIN) < complete_to[i]:
+            cell = _cell_near(region, tree, rid, i, positions, id_arr, cand[i], complete_to[i])
+        cells.append(cell)
+    return cells
+
+
+def _cut_all(
+    region: ConvexRegion, ids: list[int], positions: FloatArray, cand: NDArray[np.intp]
+) -> list[Cell | None]:
+    """voronoi_cell(region, ids[i], positions[i], others = rows cand[i]) for every row i at
+    once, with its arithmetic in its order on arrays: robots taken nearest first (stable
+    sort), one Sutherland-Hodgman clip per round for every cell still open, the 2R stop.
+    None where voronoi_cell must decide: a 2R stop or an edge length within DECISION_BAND,
+    two robots at one point, a cell cut to fewer than 3 vertices, or the candidates used
+    up (their set is then not known to be enough)."""
+    n, k = cand.shape
+    id_arr = np.asarray(ids, dtype=np.int64)
+    px, py = positions[:, 0:1], positions[:, 1:2]
+    dist2 = (positions[cand, 0] - px) ** 2 + (positions[cand, 1] - py) ** 2
+    order = np.argsort(dist2, axis=1, kind="stable")
+    cand = np.take_along_axis(cand, order, axis=1)
+    dist2 = np.take_along_axis(dist2, order, axis=1)
+    n_reg = len(region.vertices)
+    width = n_reg + 4
+    xs = np.zeros((n, width))
+    ys = np.zeros((n, width))
+    labels = np.full((n, width), BOUNDARY, dtype=np.int64)
+    xs[:, :n_reg] = region.vertices[:, 0]
+    ys[:, :n_reg] = region.vertices[:, 1]
+    count = np.full(n, n_reg)
+    # R^2 with numpy's squares: it only steers the stop, and only outside DECISION_BAND
+    r2 = np.max((xs[:, :n_reg] - px) ** 2 + (ys[:, :n_reg] - py) ** 2, axis=1)
+    last2 = np.zeros(n)
+    left = np.zeros(n, dtype=bool)  # for voronoi_cell
+    open_ = np.arange(n)
+    for j in range(k):
+        d2 = dist2[open_, j]
+        lim = 4.0 * r2[open_]
+        unsure = (np.abs(d2 - lim) <= DECISION_BAND * lim) | (d2 == 0.0)
+        left[open_[unsure]] = True
+        go = ~unsure & ~(d2 > lim)
+        rows = open_[go]
+        if len(rows) == 0:
+            open_ = rows
+            break
+        last2[rows] = d2[go]
+        q = cand[rows, j]
+        qx, qy = positions[q, 0], positions[q, 1]
+        ox, oy = positions[rows, 0], positions[rows, 1]
+        nx, ny = qx - ox, qy - oy
+        c = 0.5 * (qx * qx + qy * qy - ox * ox - oy * oy)
+        wide = int(count[rows].max())
+        nxs, nys, nls, ncount = _clip_all(
+            xs[rows, :wide], ys[rows, :wide], labels[rows, :wide], count[rows], nx, ny, c, id_arr[q]
+        )
+        if nxs.shape[1] > xs.shape[1]:
+            grow = nxs.shape[1] - xs.shape[1]
+            xs = np.pad(xs, ((0, 0), (0, grow)))
+            ys = np.pad(ys, ((0, 0), (0, grow)))
+            labels = np.pad(labels, ((0, 0), (0, grow)), constant_values=BOUNDARY)
+        nw = nxs.shape[1]
+        xs[rows, :nw], ys[rows, :nw], labels[rows, :nw] = nxs, nys, nls
+        count[rows] = ncount
+        small = ncount < 3
+        left[rows[small]] = True
+        rows, nxs, nys, ncount = rows[~small], nxs[~small], nys[~small], ncount[~small]
+        valid = np.arange(nw) < ncount[:, None]
+        rad = (nxs - positions[rows, 0:1]) ** 2 + (nys - positions[rows, 1:2]) ** 2
+        r2[rows] = np.max(np.where(valid, rad, -np.inf), axis=1)
+        open_ = rows
+    left[open_] = True  # candidates used up
+    return _cells_of(region, ids, positions, xs, ys, labels, count, last2, left)
+
+
+def _clip_all(
+    xs: FloatArray,
+    ys: FloatArray,
+    labels: NDArray[np.int64],
+    count: NDArray[np.int_],
+    nx: FloatArray,
+    ny: FloatArray,
+    c: FloatArray,
+    label: NDArray[np.int64],
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int_]]:
+    """_clip of m polygons at once (rows of xs, ys, labels, the first count[i] valid) by
+    nx x + ny y <= c, the new edge labelled ``label``: the same vertices in the same order."""
+    m, wide = xs.shape
+    k = np.arange(wide)
+    valid = k < count[:, None]
+    k1 = np.where(k + 1 < count[:, None], k + 1, 0)
+    d = nx[:, None] * xs + ny[:, None] * ys - c[:, None]
+    d1 = np.take_along_axis(d, k1, axis=1)
+    x1 = np.take_along_axis(xs, k1, axis=1)
+    y1 = np.take_along_axis(ys, k1, axis=1)
+    in0 = d <= 0.0
+    in1 = d1 <= 0.0
+    keep = valid & in0  # vertex k stays
+    cross = valid & (in0 != in1)  # edge k -> k+1 crosses the line: its point comes next
+    emit = keep.astype(np.int_) + cross
+    new_count = emit.sum(axis=1)
+    slot = np.cumsum(emit, axis=1) - emit
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = d / (d - d1)
+        ix = xs + t * (x1 - xs)
+        iy = ys + t * (y1 - ys)
+    out_w = max(int(new_count.max()), 1)
+    out_x = np.zeros((m, out_w))
+    out_y = np.zeros((m, out_w))
+    out_l = np.full((m, out_w), BOUNDARY, dtype=np.int64)
+    r, kk = np.nonzero(keep)
+    s = slot[r, kk]
+    out_x[r, s], out_y[r, s], out_l[r, s] = xs[r, kk], ys[r, kk], labels[r, kk]
+    r, kk = np.nonzero(cross)
+    s = slot[r, kk] + keep[r, kk]
+    out_x[r, s], out_y[r, s] = ix[r, kk], iy[r, kk]
+    out_l[r, s] = np.where(in0[r, kk], label[r], labels[r, kk])
+    return out_x, out_y, out_l, new_count
+
+
+def _cells_of(
+    region: ConvexRegion,
+    ids: list[int],
+    positions: FloatArray,
+    xs: FloatArray,
+    ys: FloatArray,
+    labels: NDArray[np.int64],
+    count: NDArray[np.int_],
+    last2: FloatArray,
+    left: NDArray[np.bool_],
+) -> list[Cell | None]:
+    """The Cells of _cut_all's polygons (None where ``left``), finished as voronoi_cell
+    finishes them: R^2 with Python's squares, neighbours by math.hypot near the threshold."""
+    n, wide = xs.shape
+    valid = np.arange(wide) < count[:, None]
+    px, py = positions[:, 0:1], positions[:, 1:2]
+    # R^2 = max (x - px) ** 2 + (y - py) ** 2 with Python floats' ** (an object array's)
+    dx, dy = (xs - px)[valid].astype(object), (ys - py)[valid].astype(object)
+    rad = np.full((n, wide), -np.inf)
+    rad[valid] = (dx**2 + dy**2).astype(float)
+    r2 = np.where(left, 0.0, np.max(rad, axis=1))  # (a cell left to voronoi_cell: unused)
+    reach = np.maximum(2.0 * np.sqrt(r2), np.sqrt(last2))
+    k1 = np.where(np.arange(wide) + 1 < count[:, None], np.arange(wide) + 1, 0)
+    ex = np.take_along_axis(xs, k1, axis=1) - xs
+    ey = np.take_along_axis(ys, k1, axis=1) - ys
+    length = np.hypot(ex, ey)
+    min_len = EDGE_EPS * region.diameter
+    edge = valid & (labels != BOUNDARY)
+    long_edge = edge & (length > min_len)
+    near_threshold = edge & (np.abs(length - min_len) <= DECISION_BAND * min_len)
+    for r, kk in zip(*np.nonzero(near_threshold), strict=True):
+        long_edge[r, kk] = math.hypot(float(ex[r, kk]), float(ey[r, kk])) > min_len
+    verts = np.stack([xs, ys], axis=2)
+    verts.setflags(write=False)
+    label_rows = labels.tolist()
+    long_rows = long_edge.tolist()
+    reach_list = reach.tolist()
+    count_list = count.tolist()
+    cells: list[Cell | None] = []
+    for i, rid in enumerate(ids):
+        if left[i]:
+            cells.append(None)
+            continue
+        m = count_list[i]
+        labs = label_rows[i][:m]
+        nbrs = {lab for lab, ok in zip(labs, long_rows[i][:m], strict=True) if ok}
+        pos = positions[i].copy()
+        pos.setflags(write=False)
+        cells.append(Cell(rid, pos, verts[i, :m], tuple(labs), tuple(sorted(nbrs)), reach_list[i]))
     return cells
 
 

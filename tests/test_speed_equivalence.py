@@ -69,7 +69,35 @@ def _lattice(n_side: int) -> np.ndarray:
     return np.column_stack([x.ravel(), y.ravel()])
 
 
+def _tiny_edges(n_side: int, seed: int) -> np.ndarray:
+    """A lattice shaken by about 1e-9: Voronoi edges about as long as the neighbour
+    threshold EDGE_EPS * diam (the decision all_cells leaves to math.hypot)."""
+    rng = np.random.default_rng(seed)
+    return _lattice(n_side) + rng.normal(0.0, 1.5e-9, (n_side * n_side, 2))
+
+
+def _rings(seed: int) -> np.ndarray:
+    """Robots on concentric circles (many cocircular quadruples: vertices that meet)."""
+    rng = np.random.default_rng(seed)
+    pts = [[0.5, 0.5]]
+    for radius, count in ((0.1, 8), (0.2, 16), (0.3, 24), (0.4, 32)):
+        ang = 2 * np.pi * (np.arange(count) + rng.uniform(0, 1)) / count
+        pts.extend(np.column_stack([0.5 + radius * np.cos(ang), 0.5 + radius * np.sin(ang)]))
+    return np.array(pts)
+
+
+def _triangle() -> ConvexRegion:
+    return ConvexRegion.from_vertices([[0.0, 0.0], [2.0, 0.0], [0.3, 1.1]])
+
+
 CASES = {
+    "triangle-150": lambda: (_triangle(), random_positions(_triangle(), 150, 7)),
+    "tiny-edges": lambda: (unit_square(), _tiny_edges(12, 8)),
+    "rings": lambda: (unit_square(), _rings(9)),
+    "near-boundary": lambda: (
+        unit_square(),
+        np.clip(random_positions(unit_square(), 200, 10) ** 6, 1e-12, 1.0),
+    ),
     "uniform-300": lambda: (unit_square(), random_positions(unit_square(), 300, 0)),
     "hexagon-200": lambda: (hexagon(), random_positions(hexagon(), 200, 1)),
     "clustered-250": lambda: (unit_square(), _clustered(250, 2)),
@@ -83,21 +111,38 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("first_k", [voronoi.FIRST_K, 3])
+@pytest.mark.parametrize(
+    ("first_k", "band"),
+    [(voronoi.FIRST_K, voronoi.DECISION_BAND), (3, voronoi.DECISION_BAND), (8, 1.0)],
+)
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_all_cells_equal_the_cut_from_every_other_robot(
-    case: str, first_k: int, monkeypatch: pytest.MonkeyPatch
+    case: str, first_k: int, band: float, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """all_cells hands voronoi_cell only nearby robots (first_k = 3 forces the widening
-    on almost every cell); every cell is still the one cut from the whole swarm."""
+    """all_cells cuts from nearby robots only, all cells at once (first_k = 3 forces the
+    widening, by voronoi_cell, on almost every cell; band = 1 leaves every cell to
+    voronoi_cell); every cell is still the one voronoi_cell cuts from the whole swarm."""
     monkeypatch.setattr(voronoi, "FIRST_K", first_k)
+    monkeypatch.setattr(voronoi, "DECISION_BAND", band)
     region, pos = CASES[case]()
     rng = np.random.default_rng(len(pos))
     ids = [int(i) for i in rng.permutation(10 * len(pos))[: len(pos)]]  # any ids, any order
     _assert_same_cells(all_cells(region, ids, pos), _reference_cells(region, ids, pos))
 
 
-@pytest.mark.parametrize("n", [0, 1, 2, 5, 26, 27])
+@pytest.mark.parametrize("seed", range(12))
+def test_all_cells_random_swarms(seed: int) -> None:
+    """Many small random swarms in random convex regions, some robots outside S."""
+    rng = np.random.default_rng(100 + seed)
+    ang = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(3, 9)))
+    region = ConvexRegion.from_vertices(np.column_stack([np.cos(ang), np.sin(ang)]))
+    n = int(rng.integers(40, 160))
+    pos = np.vstack([random_positions(region, n - 2, seed), rng.uniform(-1.5, 1.5, (2, 2))])
+    ids = list(range(len(pos)))
+    _assert_same_cells(all_cells(region, ids, pos), _reference_cells(region, ids, pos))
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 33, 34])
 def test_all_cells_small_swarms(n: int) -> None:
     region = unit_square()
     pos = random_positions(region, n, 4) if n else np.zeros((0, 2))
@@ -362,3 +407,18 @@ def test_solver_takes_the_new_hessian_when_the_neighbour_count_changes() -> None
         got, fresh = held.solve(data), QPSolver("sparse").solve(data)
         assert got.x is not None and fresh.x is not None
         assert np.max(np.abs(got.x - fresh.x)) < 1e-7
+
+
+@pytest.mark.parametrize(("seed", "row"), [(19, 3), (21, 28), (42, 29)])
+def test_reach_is_voronoi_cells_where_numpy_squares_differ(seed: int, row: int) -> None:
+    """voronoi_cell's R^2 sums Python's squares (** is libm's pow), a last bit off numpy's
+    x * x for about 1 in 1000 numbers; in these swarms that bit reaches Cell.reach of
+    robot ``row``, and all_cells' reach is voronoi_cell's all the same."""
+    region = unit_square()
+    pos = random_positions(region, 40, seed)
+    ids = list(range(len(pos)))
+    ref = _reference_cells(region, ids, pos)
+    _assert_same_cells(all_cells(region, ids, pos), ref)
+    d = ref[row].vertices - ref[row].position
+    by_numpy = 2.0 * math.sqrt(float(np.max(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])))
+    assert by_numpy != ref[row].reach  # the case holds what it tests
