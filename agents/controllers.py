@@ -88,7 +88,7 @@ def build_local_problem(
                         rest = np.asarray(plan, dtype=float)[m:n]
                         controls[j, : len(rest)] = rest
         starts = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 1, 2)
-        traj = starts + params.dt * np.cumsum(controls, axis=1)
+        traj = starts + params.dt * controls.cumsum(axis=1)
         offsets = np.array([nb.centroid for nb in neighbours], dtype=float) - own.centroid
     else:
         traj = np.zeros((0, n, 2))

@@ -36,7 +36,7 @@ def shift_and_pad(plan: FloatArray | None, m: int, horizon: int) -> FloatArray:
 
 def rollout(p0: FloatArray, controls: FloatArray, dt: float) -> FloatArray:
     """Positions p(1..N) (N,2) [m] from p0 [m] under zero-order-hold controls (N,2) [m/s]."""
-    return np.asarray(p0, dtype=float) + dt * np.cumsum(controls, axis=0)
+    return np.asarray(p0, dtype=float) + dt * np.asarray(controls).cumsum(axis=0)
 
 
 @dataclass(frozen=True)
@@ -86,14 +86,13 @@ class LocalProblem:
         n_j = len(self.offsets)
         w_c = self.dt * self.xi
         w_j = 0.5 * self.dt * self.xi
-        total = np.full(n_steps, w_c + n_j * w_j)
+        weights = _weights(n_steps, n_j, self.dt, self.xi, self.sigma, self.eta)
         acc = np.empty((n_steps, 2))
         acc[:] = w_c * self.centroid
         if n_j:
             acc += w_j * np.add.reduce(self.neighbour_traj - self.offsets[:, None, :], axis=0)
-        total[-1] += self.sigma
         acc[-1] += self.sigma * self.centroid
-        return total, acc / total[:, None]
+        return weights.w.copy(), acc / weights.w_col
 
     def position_bounds(self) -> tuple[FloatArray, FloatArray]:
         """Box on p(1..N) (N,2) [m]: compatibility and, at N, the terminal box."""
@@ -114,16 +113,24 @@ class LocalProblem:
         box and compatibility/terminal boxes as bounds. P is diagonal, all else banded.
         """
         n = self.horizon
-        w, r = self.tracking(n)
+        _, r = self.tracking(n)
+        weights = _weights(n, len(self.offsets), self.dt, self.xi, self.sigma, self.eta)
         nu = 2 * n
         fixed = _staged_fixed(n, self.dt, self.eta, self.u_max, self.region)
         c = np.zeros(2 * nu)
-        c[nu:] = -2.0 * (w[:, None] * r).ravel()
+        c[nu:] = -2.0 * (weights.w_col * r).ravel()
         b_eq = np.zeros(nu)
         b_eq[:2] = self.p0
-        lo, hi = self.position_bounds()
+        if (
+            self.compat_lo is not None
+            and self.compat_hi is not None
+            and not math.isfinite(self.terminal_half_width)
+        ):
+            lo, hi = self.compat_lo, self.compat_hi  # position_bounds() without its copies
+        else:
+            lo, hi = self.position_bounds()
         return QPData(
-            P=_diagonal_csc(np.concatenate([fixed.p_inputs, 2.0 * np.repeat(w, 2)])),
+            P=weights.hessian,
             c=c,
             A=fixed.a_eq,
             b=b_eq,
@@ -208,6 +215,38 @@ def _diagonal_csc(values: FloatArray) -> sp.csc_matrix:
         idx, ptr = _diagonal_pattern(len(values))
         hit = sp.csc_matrix((values, idx, ptr), shape=(len(values), len(values)))
         _diagonal_cache[key] = hit
+    return hit
+
+
+@dataclass(frozen=True)
+class _Weights:
+    """tracking's weights w (N,) and w[:, None], and the staged QP's P = diag(2 dt eta
+    on the inputs, 2 w on the positions): they depend only on (N, n_j, dt, xi, sigma,
+    eta). Shared, never written."""
+
+    w: FloatArray
+    w_col: FloatArray
+    hessian: sp.csc_matrix
+
+
+_weights_cache: dict[tuple[int, int, float, float, float, float], _Weights] = {}
+
+
+def _weights(n: int, n_j: int, dt: float, xi: float, sigma: float, eta: float) -> _Weights:
+    key = (n, n_j, dt, xi, sigma, eta)
+    hit = _weights_cache.get(key)
+    if hit is None:
+        w_c = dt * xi
+        w_j = 0.5 * dt * xi
+        w = np.full(n, w_c + n_j * w_j)
+        w[-1] += sigma
+        p_diag = np.concatenate([np.full(2 * n, 2.0 * dt * eta), 2.0 * np.repeat(w, 2)])
+        w_col = w[:, None]
+        w.setflags(write=False)
+        hit = _Weights(w, w_col, _diagonal_csc(p_diag))
+        if len(_weights_cache) >= _DIAGONAL_CACHE_SIZE:
+            _weights_cache.clear()
+        _weights_cache[key] = hit
     return hit
 
 
