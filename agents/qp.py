@@ -64,6 +64,15 @@ def _crossed(lo: Any, hi: Any) -> bool:
     return bool(above.any() if type(above) is np.ndarray else np.any(above))
 
 
+def _same_vector_shapes(data: QPData, last: QPData) -> bool:
+    """Every vector present in both or in neither, of the same shape."""
+    for k in _VECTORS:
+        a, b = getattr(data, k), getattr(last, k)
+        if (a is None) != (b is None) or _shape(a) != _shape(b):
+            return False
+    return True
+
+
 def _same_matrix(a: Any, b: Any) -> bool:
     """Same object, or equal shape and sparsity pattern (values may differ)."""
     if a is b:
@@ -126,11 +135,7 @@ class QPSolver:
         for k in _MATRICES:
             if not _same_matrix(getattr(data, k), getattr(last, k)):
                 return False
-        for k in _VECTORS:
-            a, b = getattr(data, k), getattr(last, k)
-            if (a is None) != (b is None) or _shape(a) != _shape(b):
-                return False
-        return True
+        return _same_vector_shapes(data, last)
 
     def _updated(self, data: QPData) -> Any:
         """The held solver with data updated in place, or None if it must be set up anew.
@@ -138,12 +143,21 @@ class QPSolver:
         Only the matrices whose values changed are handed to piqp.
         """
         solver, last = self._solver, self._last
-        if solver is None or last is None or not self._can_update(data):
+        if solver is None or last is None:
             return None
-        changed = {
-            k: None if _same_values(getattr(data, k), getattr(last, k)) else getattr(data, k)
-            for k in _MATRICES
-        }
+        changed: dict[str, Any]
+        if data.P is last.P and data.A is last.A and data.G is last.G:
+            # the usual case, the very same matrices: only the vectors may have changed
+            if not _same_vector_shapes(data, last):
+                return None
+            changed = {"P": None, "A": None, "G": None}
+        elif self._can_update(data):
+            changed = {
+                k: None if _same_values(getattr(data, k), getattr(last, k)) else getattr(data, k)
+                for k in _MATRICES
+            }
+        else:
+            return None
         try:
             solver.update(
                 c=data.c,

@@ -17,7 +17,9 @@ whatever order the samples arrive in.
 - slow: the robot's step takes ``extra`` [s] more (compute fault, not a link fault).
 
 ``robots`` on a link event are the senders whose traffic is affected, ``to`` the
-receivers (empty: all); the key pattern is matched against the key relative to ``drhcc/<swarm>/``.
+receivers (empty: all); the key pattern is matched against the key relative to
+``drhcc/<swarm>/`` without its tile: ``agent/<id>/position`` for
+``agent/<id>/tile/<tx>/<ty>/position``.
 """
 
 from __future__ import annotations
@@ -33,22 +35,6 @@ from agents.node.bus import Event
 from faults.plan import FaultEvent, FaultPlan, plan_from_table
 
 Delivery = tuple[float, Event]  # (delay [s] wall time, the sample to deliver)
-
-
-def key_matches(pattern: str, key: str) -> bool:
-    """Zenoh-style match of a relative key: ``*`` one chunk, ``**`` any number."""
-    pat, parts = pattern.split("/"), key.split("/")
-
-    def match(i: int, j: int) -> bool:
-        if i == len(pat):
-            return j == len(parts)
-        if pat[i] == "**":
-            return any(match(i + 1, jj) for jj in range(j, len(parts) + 1))
-        if j == len(parts):
-            return False
-        return (pat[i] == "*" or pat[i] == parts[j]) and match(i + 1, j + 1)
-
-    return match(0, 0)
 
 
 def plan_to_table(plan: FaultPlan) -> dict[str, Any]:
@@ -129,13 +115,13 @@ class LinkFaults:
             return [(0.0, ev)]
         if parsed is None or parsed[1] is None or ev.key.split("/")[2] != "agent":
             return [(0.0, ev)]  # only agent traffic crosses links; the sim is the world
-        _, sender = parsed
+        kind, sender = parsed
         try:
             k = int(protocol.unpack(ev.payload)["k"])
         except (protocol.ProtocolError, KeyError, TypeError, ValueError):
             return [(0.0, ev)]  # malformed anyway: the decode will count it
         t = k * self.h_c
-        rel = ev.key.split("/", 2)[2]
+        rel = f"agent/{sender}/{kind}"  # the key without its tile: what patterns name
         me = min(self.hosts)
         groups = partition_at(self.plan, t)
         if groups is not None:
@@ -150,7 +136,7 @@ class LinkFaults:
             return (
                 (not e.robots or sender in e.robots)
                 and (not to or any(h in to for h in self.hosts))
-                and key_matches(e.params["keys"], rel)
+                and protocol.key_matches(e.params["keys"], rel)
             )
 
         out: list[Delivery] = [(0.0, ev)]

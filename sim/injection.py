@@ -43,7 +43,7 @@ def handle_request(sim: Simulator, payload: bytes) -> None:
     except (FaultPlanError, RuntimeError) as err:  # refused; or no free position left
         ok, text = False, str(err)
     h_c = sim.scenario.params.h_c
-    sim.bus.put(
+    sim.put(
         protocol.key(sim.swarm, "fault", "reply", msg["nonce"]),
         protocol.encode(
             "injected",

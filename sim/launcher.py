@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from agents.arrays import FloatArray
 from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
@@ -50,17 +52,37 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def agent_groups(ids: Sequence[int], max_processes: int = MAX_PROCESSES) -> list[list[int]]:
-    """Robots per agent process: one each up to max_processes, else balanced groups."""
+def agent_groups(
+    ids: Sequence[int], positions: FloatArray, max_processes: int = MAX_PROCESSES
+) -> list[list[int]]:
+    """Robots per agent process: one each up to max_processes, else balanced groups of
+    robots that start near each other (consecutive along a Z-order curve of the start
+    positions [m]), so that a process hears few tiles beyond its own robots'."""
     ids = list(ids)
     n_proc = min(len(ids), max(1, max_processes))
+    if n_proc < len(ids):
+        ids = [ids[i] for i in np.argsort(_z_order(positions), kind="stable")]
     size, extra = divmod(len(ids), n_proc)
     groups, start = [], 0
     for p in range(n_proc):
         end = start + size + (1 if p < extra else 0)
-        groups.append(ids[start:end])
+        groups.append(sorted(ids[start:end]))
         start = end
     return groups
+
+
+def _z_order(positions: FloatArray, bits: int = 16) -> NDArray[np.uint64]:
+    """Morton code of each point (n,2): the bits of its cell in a 2^bits grid over the
+    points' bounding box, interleaved."""
+    pts = np.asarray(positions, dtype=float).reshape(-1, 2)
+    lo, span = pts.min(axis=0), np.ptp(pts, axis=0)
+    cells = ((pts - lo) / np.where(span > 0, span, 1.0) * (2**bits - 1)).astype(np.uint64)
+    code = np.zeros(len(pts), dtype=np.uint64)
+    for b in range(bits):
+        for axis in (0, 1):
+            bit = (cells[:, axis] >> np.uint64(b)) & np.uint64(1)
+            code |= bit << np.uint64(2 * b + axis)
+    return code
 
 
 def spawn_agents(
@@ -197,7 +219,9 @@ def run_zenoh(
         if finish is not None:  # set from outside (a signal handler): end at the next step
             sim.finish = finish
         sim.start()
-        groups = agent_groups(scenario.ids, len(scenario.ids) if faults else max_processes)
+        groups = agent_groups(
+            scenario.ids, scenario.positions, len(scenario.ids) if faults else max_processes
+        )
         procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms)
         if on_started:
             on_started([p.pid for p in procs])

@@ -53,6 +53,9 @@ class RunResult:
     added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text)
     link: dict[str, int] = field(default_factory=dict)  # link-fault decisions by kind
+    #: samples (and bytes) an agent process received per step per hosted robot: median
+    #: and max over robots (networked runs)
+    received_per_robot_step: dict[str, float] = field(default_factory=dict)
 
     def step_ids(self, step: StepRecord) -> list[int]:
         """The robots of one step's rows (they change when robots leave or join)."""
@@ -76,3 +79,35 @@ class RunResult:
             for rid, p in zip(self.step_ids(s), s.positions, strict=True):
                 out[i, cols[rid]] = p
         return out
+
+
+@dataclass
+class RxMeter:
+    """What agent processes received, from the ``rx`` counters on their plans: samples
+    and bytes received so far divided by the robots the process hosts."""
+
+    first: dict[int, tuple[int, float, float]] = field(default_factory=dict)  # k, rx, bytes
+    last: dict[int, tuple[int, float, float]] = field(default_factory=dict)
+
+    def note(self, rid: int, k: int, rx: float, rx_bytes: float) -> None:
+        self.first.setdefault(rid, (k, rx, rx_bytes))
+        if k > self.last.get(rid, (-1, 0.0, 0.0))[0]:
+            self.last[rid] = (k, rx, rx_bytes)
+
+    def per_robot_step(self) -> dict[str, float]:
+        """Per robot and step: median and max over robots of
+        (rx_last - rx_first) / (k_last - k_first), samples and bytes."""
+        rates, byte_rates = [], []
+        for rid, (k0, rx0, b0) in self.first.items():
+            k1, rx1, b1 = self.last[rid]
+            if k1 > k0:
+                rates.append((rx1 - rx0) / (k1 - k0))
+                byte_rates.append((b1 - b0) / (k1 - k0))
+        if not rates:
+            return {}
+        return {
+            "median": float(np.median(rates)),
+            "max": float(np.max(rates)),
+            "bytes_median": float(np.median(byte_rates)),
+            "bytes_max": float(np.max(byte_rates)),
+        }

@@ -29,6 +29,7 @@ from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import Bus, Event
 from agents.tessellation import Tessellation, tessellate
+from agents.tiles import TileGrid
 from agents.voronoi import Cell, cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
@@ -38,7 +39,7 @@ from sim.record.foxglove import LOG_SCHEMA, log_message, write_foxglove
 from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due
 from sim.record.outputs import _step_messages as step_messages
 from sim.record.recording import Recorder
-from sim.records import RunResult, StepRecord
+from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario
 
 DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
@@ -72,9 +73,15 @@ def scenario_message(
         ids=list(scenario.ids) + [i for i in extra_ids if i not in scenario.ids],
         positions=np.asarray(scenario.positions).tolist(),
         step_timeout=step_timeout,
+        tiles=tile_grid(scenario).as_dict(),
         stale_limit=stale_limit,
         **({"faults": faults} if faults else {}),
     )
+
+
+def tile_grid(scenario: Scenario) -> TileGrid:
+    """The swarm's tiles (served to every agent with the scenario)."""
+    return TileGrid.for_swarm(scenario.region, len(scenario.ids))
 
 
 @dataclass(frozen=True)
@@ -99,6 +106,10 @@ class SimConfig:
         """Where ``drhcc faults`` sends its requests."""
         return protocol.key(self.swarm, "fault", "request")
 
+    @cached_property
+    def grid(self) -> TileGrid:
+        return tile_grid(self.scenario)
+
 
 @dataclass
 class Traffic:
@@ -109,6 +120,7 @@ class Traffic:
     agent_dropped: dict[int, int] = field(default_factory=dict)  # per robot
     agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
     agent_link: dict[int, dict[str, int]] = field(default_factory=dict)  # fault decisions
+    rx: RxMeter = field(default_factory=RxMeter)  # what the agents' processes received
 
     def dropped_counts(self) -> dict[str, int]:
         """Payloads the sim dropped, by reason, plus ``agents``: what agents reported."""
@@ -155,6 +167,7 @@ class Simulator:
     traffic: Traffic = field(default_factory=Traffic)
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text) markers
     k: int = 0  # the current update
+    handle_time: float = 0.0  # [s] spent handling samples, summed (the step's cost)
     plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
     reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
 
@@ -186,7 +199,8 @@ class Simulator:
     def start(self) -> None:
         """Subscribe, serve the scenario, declare the sim's token."""
         cfg = self.config
-        self.bus.subscribe(f"{self.prefix}/**")
+        # what the sim publishes itself is recorded as it goes out (put), not heard back
+        self.bus.subscribe(f"{self.prefix}/**", remote_only=True)
         self.bus.watch_liveliness(f"{self.prefix}/alive/**")
         self.bus.serve(  # built per query: runtime faults change ids and link faults
             f"{self.prefix}/sim/scenario",
@@ -203,11 +217,27 @@ class Simulator:
 
     # -- events ------------------------------------------------------------------------
 
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish one of the simulator's own samples, and record it (log time: now)."""
+        if self.recorder is not None:
+            self.recorder.write_raw(
+                key, payload, log_time_ns=time.time_ns(), publish_time_ns=self._sim_time_ns()
+            )
+        self.bus.put(key, payload)
+
     def _sim_time_ns(self) -> int:
         return int(round(self.k * self.scenario.params.h_c * 1e9))
 
     def handle(self, ev: Event) -> None:
-        """Record the sample, then use what the sim needs (plans, tokens)."""
+        """Record the sample, then use what the sim needs (plans, tokens); the time it
+        takes adds to ``handle_time`` [s]."""
+        t0 = time.perf_counter()
+        try:
+            self._handle(ev)
+        finally:
+            self.handle_time += time.perf_counter() - t0
+
+    def _handle(self, ev: Event) -> None:
         if ev.kind in ("alive", "gone"):
             self._token(ev)
             return
@@ -281,6 +311,8 @@ class Simulator:
         self.traffic.agent_stale[rid] = msg.get("stale", 0)
         if "faults" in msg:
             self.traffic.agent_link[rid] = msg["faults"]
+        if "rx" in msg:
+            self.traffic.rx.note(rid, msg["k"], msg["rx"], msg.get("rx_bytes", 0.0))
         if msg["k"] == self.k:
             self.plans[rid] = msg
 
@@ -322,7 +354,7 @@ class Simulator:
         """A new link-fault table (a runtime fault): the agents get it on ``sim/faults``
         before the next step's poses, late joiners with the scenario."""
         self.link_faults = table
-        self.bus.put(
+        self.put(
             f"{self.prefix}/sim/faults",
             protocol.encode("faults", self.k, self.k * self.scenario.params.h_c, faults=table),
         )
@@ -386,6 +418,7 @@ class Simulator:
         for k, t in lock.updates():
             self.k = k
             t0 = time.perf_counter()
+            handled_before = self.handle_time
             if self.before_step is not None:
                 self.before_step(self, t)
             self._drain()  # what came in since the last step, tokens too
@@ -421,9 +454,13 @@ class Simulator:
             self.members.move(ids, lock.advance(positions, plans))
             rec.timings["sim_publish"] = t_pub - t0
             rec.timings["sim_wait_plans"] = t_plans - t_cells
+            rec.timings["sim_handle"] = self.handle_time - handled_before
+            rec.timings["sim_finish"] = time.perf_counter() - t_plans
             lock.finish(rec, t0)
+            t_record = time.perf_counter()
             self._finish_step(rec, missed)
-        self.bus.put(
+            rec.timings["sim_record"] = time.perf_counter() - t_record
+        self.put(
             f"{self.prefix}/sim/control",
             protocol.encode("control", self.k, self.k * self.scenario.params.h_c, cmd="stop"),
         )
@@ -434,17 +471,23 @@ class Simulator:
             dropped=self.traffic.dropped_counts(),
             stale=sum(self.traffic.agent_stale.values()),
             link=self.traffic.link_decisions(),
+            received_per_robot_step=self.traffic.rx.per_robot_step(),
             removed=list(self.members.removed),
             added=list(self.members.added),
             events=list(self.events),
         )
 
     def _publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
-        """B1's input: every robot's sensed pose p_i(t_k) [m] and the robots in the world."""
+        """B1's input: the world of step k once (who is in it, and in which tile), then
+        every robot's sensed pose p_i(t_k) [m]."""
+        self.put(
+            f"{self.prefix}/sim/world",
+            protocol.encode("world", k, t, ids=ids, tiles=self.config.grid.indices(positions)),
+        )
         for i, rid in enumerate(ids):
-            self.bus.put(
+            self.put(
                 protocol.key(self.swarm, "robot", rid, "pose"),
-                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), ids=ids),
+                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist()),
             )
 
     @staticmethod
@@ -537,7 +580,7 @@ class Simulator:
                     region=self.scenario.region.vertices,
                     log_time_ns=time.time_ns(),
                 )
-        self.bus.put(
+        self.put(
             f"{self.prefix}/sim/metrics",
             protocol.encode(
                 "metrics",

@@ -9,7 +9,8 @@ import pytest
 
 from agents.node import protocol
 from agents.node.bus import Event
-from faults.link import LinkFaults, key_matches
+from agents.node.protocol import key_matches
+from faults.link import LinkFaults
 from faults.plan import load_plan, plan_from_table
 from sim.launcher import run_zenoh
 from sim.scenario import load_scenario, scenario_from_table
@@ -203,10 +204,12 @@ def _lossy_run(out: Path, seed: int) -> tuple[set, int]:
 
 
 def test_same_plan_and_seed_record_the_same_decisions_in_two_runs(tmp_path: Path) -> None:
-    """Two whole runs with the same plan and seed record the same link-fault decisions
-    (receiver, kind, key, step), every one of them; a third run with another seed
-    records others. Decisions up to two steps before the end are compared: the last
-    plans of a run carry the decisions made after them."""
+    """Two whole runs with the same plan and seed make the same link-fault decisions on
+    every sample (receiver, key, step) that reached the receiver in both; a third run
+    with another seed makes others. Which samples reach a process depends on the tiles
+    its robots hear, so on the run's own course: the test also checks that nearly all
+    decided samples are common to the two runs. Decisions up to two steps before the end
+    are compared: the last plans of a run carry the decisions made after them."""
     a, last_a = _lossy_run(tmp_path / "a", seed=5)
     b, last_b = _lossy_run(tmp_path / "b", seed=5)
     c, last_c = _lossy_run(tmp_path / "c", seed=6)
@@ -215,9 +218,18 @@ def test_same_plan_and_seed_record_the_same_decisions_in_two_runs(tmp_path: Path
     def upto(d: set) -> set:
         return {x for x in d if x[3] < end}
 
+    def by_sample(d: set) -> dict[tuple, set[str]]:
+        out: dict[tuple, set[str]] = {}
+        for receiver, kind, key, k in upto(d):
+            out.setdefault((receiver, key, k), set()).add(kind)
+        return out
+
     assert len(upto(a)) > 500
     assert {x[1] for x in a} == {"drop", "duplicate", "corrupt"}
     assert all(10 <= x[3] < 60 for x in a)  # only inside the window [0.1, 0.6) s
-    assert upto(a) == upto(b)
+    da, db = by_sample(a), by_sample(b)
+    common = da.keys() & db.keys()
+    assert len(common) >= 0.9 * max(len(da), len(db)), (len(common), len(da), len(db))
+    assert all(da[s] == db[s] for s in common)
     overlap = len(upto(a) & upto(c)) / len(upto(a))
     assert overlap < 0.5, overlap

@@ -16,6 +16,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sim.record.recording import read_messages
@@ -65,9 +66,20 @@ def _tail(path: Path, lines: int = 40) -> str:
     return "\n".join(line.rsplit("\r", 1)[-1] for line in text.splitlines()[-lines:])
 
 
+#: (scenario, robots of host A, of host B, simulated duration [s] or None: the file's)
+SWARMS = {
+    "20": (SCENARIO, "0-9", "10-19", None),
+    "200": ("swarm-200", "0-99", "100-199", 0.25),
+}
+
+
 @pytest.mark.timeout(180)
-def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> None:
-    """20 robots on two agent hosts converge; the sim host records every robot's plans."""
+@pytest.mark.parametrize("size", list(SWARMS))
+def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, size: str) -> None:
+    """20 robots on two agent hosts converge; 200 robots step in lockstep for 25 updates
+    and equal the in-process run to the bit. The sim host records every robot's plans."""
+    scenario, ids_a, ids_b, duration = SWARMS[size]
+    extra = ["--duration", str(duration)] if duration is not None else []
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -77,13 +89,13 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
         "sim": (
             "sim",
             [
-                "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
-                "--out", str(out), "--startup-timeout", "120",
+                "-m", "sim.cli", "sim", scenario, "--listen", endpoint, "--swarm", SWARM,
+                "--out", str(out), "--startup-timeout", "120", *extra,
             ],
         ),
-        "agent-a": ("a", ["-m", "agents.node.agent", "--ids", "0-9", "--connect", endpoint,
+        "agent-a": ("a", ["-m", "agents.node.agent", "--ids", ids_a, "--connect", endpoint,
                           "--swarm", SWARM]),
-        "agent-b": ("b", ["-m", "agents.node.agent", "--ids", "10-19", "--connect", endpoint,
+        "agent-b": ("b", ["-m", "agents.node.agent", "--ids", ids_b, "--connect", endpoint,
                           "--swarm", SWARM]),
     }  # fmt: skip
     procs: dict[str, subprocess.Popen[str]] = {}
@@ -135,11 +147,22 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path) -> 
         f"final residual {summary['final_residual']:.2e} (tol {summary['residual_tol']:.2e}), "
         f"missed {summary['missed']}, dropped {summary['dropped']}"
     )
-    ids = list(range(20))
+    ids = list(range(int(size)))
     assert summary["ids"] == ids
-    assert summary["converged"] is True
-    assert summary["final_residual"] < summary["residual_tol"]
     assert summary["missed"] == 0
+    if duration is None:
+        assert summary["converged"] is True
+        assert summary["final_residual"] < summary["residual_tol"]
+    else:  # lockstep over the bridge equals the in-process run, update for update
+        from sim.local import run_local
+        from sim.record.replay import load_recording
+        from sim.scenario import load_scenario
+
+        res, _ = load_recording(out / "run.mcap")
+        local = run_local(load_scenario(scenario, duration=duration))
+        assert len(res.steps) == len(local.steps)
+        for a, b in zip(res.steps, local.steps, strict=True):
+            assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
 
     messages, complete = read_messages(out / "run.mcap")
     assert complete, "run.mcap is not complete (no footer or a damaged chunk)"

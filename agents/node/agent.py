@@ -1,12 +1,15 @@
 """An agent process: one or more robots, each running the paper's Table I over Zenoh.
 
 Per update k, for each hosted robot (lockstep with the simulator):
-1. the simulator's ``robot/<id>/pose`` gives p_i(t_k) and the robots in the world;
-2. the robot publishes ``agent/<id>/position`` (B1) and waits for the positions of every
-   robot in the world (deadline: the scenario's step timeout);
-3. cell and centroid (B2, B3), published with the neighbour set on
-   ``agent/<id>/centroid`` (B4); it waits for its neighbours' centroids and their plans
-   of step k-1;
+1. the simulator's ``sim/world`` says who is in the world and in which tile, and
+   ``robot/<id>/pose`` gives p_i(t_k);
+2. the robot publishes its position under its tile (B1) and waits for the positions of
+   the robots in the tiles it hears (``agents.node.view``: those within its last cell's
+   reach plus a margin; deadline: the scenario's step timeout);
+3. cell and centroid (B2, B3), published with the neighbour set under its tile (B4). A
+   cell whose reach goes past the tiles heard is not trusted: the robot widens its view
+   (subscribes, asks for the new tiles' latest samples) and cuts again. It then waits
+   for its neighbours' centroids and their plans of step k-1;
 4. the controller step (B5-B7, the same code as the in-process runner) and
    ``agent/<id>/plan`` (C1-C3): the simulator applies it, neighbours estimate from it.
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import math
 import signal
 import sys
 import time
@@ -43,8 +47,10 @@ from agents.node.bus import (
     Event,
     make_config,
 )
+from agents.node.view import Members, TileView
 from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
+from agents.tiles import TileGrid
 from agents.values import integer, positive
 from agents.voronoi import cell_metrics, voronoi_cell
 
@@ -62,6 +68,12 @@ AGENT_WAITS = 3
 #: link-fault decisions per plan message at most (the rest ride on the next ones)
 FAULT_LOG_LIMIT = 1000
 SIM_GRACE = 3.0  # [s] the simulator's token may be missing this long (a reconnect)
+#: a robot hears the tiles within its cell's reach plus this many times the farthest any
+#: robot moves in one update, sqrt(2) u_max m dt [m] (it and its neighbours move, and the
+#: reach with them); a cell that still reaches farther widens the view mid-step
+VIEW_MARGIN_MOVES = 5.0
+#: [tile sides] the view of a robot whose first cell is not known (one added at run time)
+FIRST_VIEW_TILES = 3.0
 
 
 class LinkHook(Protocol):
@@ -88,11 +100,11 @@ class Stop(Exception):
 class World:
     """What the network told this process: per-step tables and the latest plans."""
 
-    ids: list[int] = field(default_factory=list)  # world order, from the last pose
+    members: dict[int, Members] = field(default_factory=dict)  # k -> sim/world of step k
     positions: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
     centroids: dict[int, dict[int, FloatArray]] = field(default_factory=dict)
     plans: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # id -> k -> u
-    poses: dict[int, tuple[int, FloatArray, list[int]]] = field(default_factory=dict)
+    poses: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id -> (k, p)
     raw: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)  # undecoded
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
@@ -127,8 +139,18 @@ class World:
         last = max(entry[0], since) if entry is not None else since
         return k - last > self.stale_limit
 
+    def members_at(self, k: int) -> Members | None:
+        """The world of step k, else the newest one before it (None: none yet)."""
+        if k in self.members:
+            return self.members[k]
+        earlier = [s for s in self.members if s < k]
+        return self.members[max(earlier)] if earlier else None
+
     def forget_before(self, k: int) -> None:
         """Drop step tables older than k, and plans older than needed for staleness."""
+        for old in sorted(self.members)[:-1]:
+            if old < k:
+                del self.members[old]
         for table in (self.positions, self.centroids):
             for old in [s for s in table if s < k]:
                 del table[old]
@@ -157,9 +179,13 @@ class Robot:
     k: int = -1
     t: float = 0.0
     position: FloatArray = field(default_factory=lambda: np.zeros(2))
-    world: list[int] = field(default_factory=list)
-    prev_world: list[int] = field(default_factory=list)
-    in_view: dict[int, int] = field(default_factory=dict)  # id -> step it entered world
+    view: float = math.inf  # [m] it hears the tiles within this distance
+    expected: list[int] = field(default_factory=list)  # robots in those tiles, world order
+    prev_expected: list[int] = field(default_factory=list)
+    in_view: dict[int, int] = field(default_factory=dict)  # id -> step it came into view
+    awaiting: set[int] = field(default_factory=set)  # expected, not heard yet this step
+    pose_seen: int = -1  # a pose whose world message has not come yet
+    exact_view: bool = True  # the world of this step was heard (not an older one)
     deadline: float = 0.0
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
@@ -201,6 +227,14 @@ class SwarmSetup:
     ids: list[int]
     step_timeout: float  # [s]
     stale_limit: int = STALE_LIMIT  # [steps]
+    grid: TileGrid = TileGrid(0.0, 0.0, 1.0, 1, 1)
+    positions: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # starts [m]
+
+    @property
+    def view_margin(self) -> float:
+        """[m] added to a cell's reach: VIEW_MARGIN_MOVES sqrt(2) u_max m dt."""
+        p = self.params
+        return VIEW_MARGIN_MOVES * math.sqrt(2.0) * p.u_max * p.update_every * p.dt
 
 
 def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
@@ -215,9 +249,22 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
         stale_limit = integer(msg.get("stale_limit", STALE_LIMIT), "stale_limit", ParamsError)
         if stale_limit < 0:
             raise ParamsError(f"stale_limit: must be >= 0 steps, got {stale_limit}")
-    except (RegionError, DensityError, ParamsError) as err:
+        grid = TileGrid.from_dict(msg["tiles"])
+    except (RegionError, DensityError, ParamsError, ValueError) as err:
         raise protocol.ProtocolError("schema", str(err)) from err
-    return SwarmSetup(region, density, params, list(msg["ids"]), step_timeout, stale_limit)
+    positions = np.array(msg["positions"], dtype=float).reshape(-1, 2)
+    if len(positions) > len(msg["ids"]):
+        raise protocol.ProtocolError("schema", "more start positions than robot ids")
+    return SwarmSetup(
+        region,
+        density,
+        params,
+        list(msg["ids"]),
+        step_timeout,
+        stale_limit,
+        grid,
+        positions,
+    )
 
 
 class AgentProcess:
@@ -241,6 +288,42 @@ class AgentProcess:
         self.setup = setup
         self.world = World(stale_limit=setup.stale_limit)
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
+        self.view = TileView(bus, swarm, setup.grid)
+        #: the latest sample each hosted robot published per kind: (key, payload), read
+        #: by zenoh's thread to answer other processes' gets
+        self.latest: dict[int, dict[str, tuple[str, bytes]]] = {}
+        self._pruned_at = -1  # the last step whose old tables were dropped
+        self.rx = 0  # samples received, all kinds
+        self.rx_bytes = 0
+        self._first_views()
+        bus.answer(protocol.key(swarm, "agent", "*", "tile", "**"), self._answer)
+
+    def _first_views(self) -> None:
+        """Each robot's view at step 0 from the scenario's start positions: the tiles
+        within its first cell's reach plus the margin, subscribed to before its token is
+        declared (so before the first step). A robot not among the starts (added at run
+        time) hears FIRST_VIEW_TILES tiles around it until its first cell is cut."""
+        setup = self.setup
+        starts = dict(zip(setup.ids, setup.positions, strict=False))
+        for rid, robot in self.robots.items():
+            if rid not in starts:
+                robot.view = FIRST_VIEW_TILES * setup.grid.side
+                continue
+            others = [j for j in starts if j != rid]
+            pts = np.array([starts[j] for j in others]).reshape(-1, 2)
+            cell = voronoi_cell(setup.region, rid, starts[rid], others, pts)
+            robot.view = cell.reach + setup.view_margin
+            self.view.want(rid, setup.grid.within(starts[rid], robot.view))
+
+    def _answer(self, selector: str) -> list[tuple[str, bytes]]:
+        """Another process asks for a tile: this process's latest samples that lie in it
+        (runs on zenoh's thread: reads only)."""
+        out = []
+        for samples in list(self.latest.values()):
+            for key, payload in list(samples.values()):
+                if protocol.key_matches(selector, key):
+                    out.append((key, payload))
+        return out
 
     # -- receiving -----------------------------------------------------------------------
 
@@ -253,9 +336,13 @@ class AgentProcess:
                 # only a simulator gone for SIM_GRACE ends the agent
                 self.world.sim_gone_since = time.monotonic() if ev.kind == "gone" else None
             elif len(parts) >= 5 and parts[3].isdigit():
-                (self.world.alive.add if ev.kind == "alive" else self.world.alive.discard)(
-                    int(parts[3])
-                )
+                token_id = int(parts[3])
+                if ev.kind == "alive":
+                    self.world.alive.add(token_id)
+                else:  # gone: nobody waits for it any more
+                    self.world.alive.discard(token_id)
+                    for robot in self.robots.values():
+                        robot.awaiting.discard(token_id)
             return
         if ev.kind != "put":
             return
@@ -266,12 +353,18 @@ class AgentProcess:
             kind, rid = parsed
             if kind == "pose" and rid in self.robots:
                 m = protocol.decode("pose", ev.payload, rid)
-                self.world.poses[rid] = (m["k"], np.array(m["p"]), m["ids"])
+                self.world.poses[rid] = (m["k"], np.array(m["p"]))
+            elif kind == "world":
+                m = protocol.decode("world", ev.payload)
+                self.world.members[m["k"]] = Members.of(m["k"], m["ids"], m["tiles"])
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
                 p = np.array(m["p"])
                 self.world.positions.setdefault(m["k"], {})[m["id"]] = p
                 self.world.remember(self.world.latest_pos, m["id"], m["k"], p)
+                for robot in self.robots.values():
+                    if robot.k == m["k"]:
+                        robot.awaiting.discard(m["id"])
                 if "u" in m:
                     u = np.array(m["u"], dtype=float).reshape(-1, 2)
                     if len(u) != self.setup.params.horizon:
@@ -332,6 +425,35 @@ class AgentProcess:
             protocol.encode(kind, k, t, id=rid, **fields),
         )
 
+    def _publish_in_tile(self, kind: str, robot: Robot, **fields: Any) -> None:
+        """A position or centroid, under the tile of the robot's position; kept as the
+        latest of its kind (for gets) before it goes out."""
+        key = protocol.tile_key(self.swarm, robot.id, self.setup.grid.xy(robot.position), kind)
+        payload = protocol.encode(kind, robot.k, robot.t, id=robot.id, **fields)
+        self.latest.setdefault(robot.id, {})[kind] = (key, payload)
+        self.bus.put(key, payload)
+
+    def _look(self, robot: Robot, members: Members) -> None:
+        """Hear the tiles within the robot's view (subscribing to new ones and asking for
+        their latest samples) and expect the world's robots in them."""
+        tiles = self.setup.grid.within(robot.position, robot.view)
+        new = self.view.want(robot.id, tiles)
+        if new:
+            for ev in self.view.fetch(new):
+                self._receive(ev)
+        expected = [j for j in members.in_tiles(tiles) if j != robot.id]
+        robot.in_view = {j: robot.in_view.get(j, robot.k) for j in expected}
+        robot.expected = expected
+        w = self.world
+        have = w.positions.get(robot.k, {})
+        robot.awaiting = {
+            j
+            for j in expected
+            if j not in have
+            and j in w.alive
+            and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
+        }
+
     def advance(self, robot: Robot, now: float) -> bool:
         """Move one robot through as many phases as its data allows; True if it moved."""
         moved = False
@@ -340,16 +462,26 @@ class AgentProcess:
             pose = w.poses.get(robot.id)
             if pose is None or pose[0] <= robot.k:
                 return False
-            robot.k, robot.position, ids = pose[0], pose[1], pose[2]
+            k = pose[0]
+            members = w.members.get(k)
+            if members is None:  # the world of step k is published just before its poses
+                if robot.pose_seen != k:
+                    robot.pose_seen = k
+                    robot.deadline = now + self.setup.step_timeout / AGENT_WAITS
+                if now < robot.deadline:
+                    return False
+                members = w.members_at(k)  # lost: the newest world before it
+            robot.exact_view = members is not None and members.k == k
+            robot.k, robot.position = k, pose[1]
             robot.t = robot.k * self.setup.params.h_c
-            robot.prev_world, robot.world = robot.world, list(ids)
-            robot.in_view = {j: robot.in_view.get(j, robot.k) for j in ids}
+            robot.prev_expected = robot.expected
+            self._look(robot, members or Members.of(k, [], []))
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
             w.remember(w.latest_pos, robot.id, robot.k, robot.position)
             plan: dict[str, Any] = {}
             if robot.own_plan is not None:
                 plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
-            self._publish("position", robot.id, robot.k, robot.t, p=robot.position.tolist(), **plan)
+            self._publish_in_tile("position", robot, p=robot.position.tolist(), **plan)
             robot.phase, robot.deadline, robot.t_phase = (
                 "positions",
                 now + self.setup.step_timeout / AGENT_WAITS,
@@ -357,22 +489,22 @@ class AgentProcess:
             )
             moved = True
         if robot.phase == "positions":
-            have = w.positions.get(robot.k, {})
-            missing = [
-                j
-                for j in robot.world
-                if j not in have
-                and j in w.alive
-                and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
-            ]
+            missing = robot.awaiting  # emptied as their positions come (handle)
             if missing and now < robot.deadline:
                 return moved
-            robot.stale += bool(missing)
             t0 = time.perf_counter()
-            known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.world if j != robot.id}
+            known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
             others = [j for j, p in known.items() if p is not None]
             pts = np.array([known[j] for j in others]).reshape(-1, 2)
             cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
+            certified = cell.reach <= robot.view
+            if not certified and now < robot.deadline:
+                # the cell may depend on robots in tiles not heard: widen, ask, cut again
+                robot.view = cell.reach + self.setup.view_margin
+                members = w.members_at(robot.k)
+                self._look(robot, members or Members.of(robot.k, [], []))
+                return True
+            robot.stale += bool(missing)
             t1 = time.perf_counter()
             met = cell_metrics(cell, self.setup.density)
             t2 = time.perf_counter()
@@ -384,17 +516,19 @@ class AgentProcess:
             robot.centroid, robot.neighbours = met.centroid, cell.neighbours
             w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
             w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
-            self._publish(
+            self._publish_in_tile(
                 "centroid",
-                robot.id,
-                robot.k,
-                robot.t,
+                robot,
                 c=robot.centroid.tolist(),
                 neighbours=list(cell.neighbours),
                 mass=met.mass,
                 cost=met.cost,
-                exact=not missing and len(others) == len(robot.world) - 1,
+                exact=robot.exact_view
+                and certified
+                and not missing
+                and len(others) == len(robot.expected),
             )
+            robot.view = cell.reach + self.setup.view_margin  # for the next step
             robot.phase, robot.deadline, robot.t_phase = (
                 "centroids",
                 now + self.setup.step_timeout / AGENT_WAITS,
@@ -415,7 +549,7 @@ class AgentProcess:
             waiting += [
                 j
                 for j in robot.neighbours
-                if j in robot.prev_world
+                if j in robot.prev_expected
                 and j in w.alive
                 and robot.k > 0
                 and (robot.k - 1) not in w.plans.get(j, {})
@@ -459,6 +593,9 @@ class AgentProcess:
             time.sleep(extra)  # the injected "slow" fault: this step takes longer
         compute = time.perf_counter() - t0
         robot.own_plan, robot.k_plan = res.plan, robot.k
+        # the next step's tiles, declared before the plan: the simulator steps on only
+        # once it has every plan, so they are heard before anyone publishes in them
+        self.view.want(robot.id, self.setup.grid.within(robot.position, robot.view))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
         self._publish(
@@ -482,6 +619,8 @@ class AgentProcess:
             ),
             compute=compute,
             timings=timings,
+            rx=self.rx / len(self.robots),
+            rx_bytes=self.rx_bytes / len(self.robots),
         )
 
     def _sim_lost(self) -> bool:
@@ -490,6 +629,9 @@ class AgentProcess:
 
     def _receive(self, ev: Event) -> None:
         """One incoming sample, through the link faults if any (a held one comes later)."""
+        if ev.kind == "put":
+            self.rx += 1
+            self.rx_bytes += len(ev.payload)
         if self.link is None:
             self.handle(ev)
             return
@@ -523,8 +665,10 @@ class AgentProcess:
                 while (ev := self.bus.next_event(0)) is not None:
                     self._receive(ev)
             ks = [r.k for r in self.robots.values()]
-            if ks:
+            if ks and min(ks) > self._pruned_at:
+                self._pruned_at = min(ks)
                 self.world.forget_before(min(ks) - 1)
+                self.view.prune()
 
 
 def _raise_stop(signum: int, _frame: object) -> None:
@@ -577,9 +721,9 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     try:
         bus = Bus(make_config("client", connect=connect, lease_ms=args.lease))
         prefix = protocol.key(args.swarm)
-        # neighbours' plans ride on their positions: agents never subscribe to plans
-        bus.subscribe(f"{prefix}/agent/*/position")
-        bus.subscribe(f"{prefix}/agent/*/centroid")
+        # positions and centroids come by tile (agents.node.view); neighbours' plans ride
+        # on their positions: agents never subscribe to plans
+        bus.subscribe(f"{prefix}/sim/world")
         bus.subscribe(f"{prefix}/sim/control")
         bus.subscribe(f"{prefix}/sim/faults")
         for rid in ids:

@@ -104,8 +104,10 @@ class Bus:
 
     # -- receiving ---------------------------------------------------------------------
 
-    def subscribe(self, key_expr: str) -> None:
-        """Queue every sample on key_expr as Event("put", ...)."""
+    def subscribe(self, key_expr: str, remote_only: bool = False) -> Any:
+        """Queue every sample on key_expr as Event("put", ...); returns the subscriber
+        (``undeclare`` it to stop, or let ``close`` do it). ``remote_only``: not the
+        samples this session publishes itself."""
         events = self.events
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -113,7 +115,49 @@ class Bus:
                 Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             )
 
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        sub = self.session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
+        self._declared.append(sub)
+        return sub
+
+    def undeclare(self, item: Any) -> None:
+        """Undeclare one subscriber, queryable or token declared on this bus."""
+        if item in self._declared:
+            self._declared.remove(item)
+        try:
+            item.undeclare()
+        except Exception:  # noqa: BLE001 - already gone with its session
+            pass
+
+    def answer(self, key_expr: str, replies: Callable[[str], list[tuple[str, bytes]]]) -> Any:
+        """Answer queries on key_expr with ``replies(query key expression)``: (key, payload)
+        pairs, called on zenoh's thread (it must only read). Returns the queryable."""
+
+        def on_query(query: zenoh.Query) -> None:
+            for key, payload in replies(str(query.key_expr)):
+                query.reply(key, payload)
+
+        queryable = self.session.declare_queryable(key_expr, on_query)
+        self._declared.append(queryable)
+        return queryable
+
+    def query(self, selector: str, timeout: float) -> list[Event]:
+        """Every reply to a query on selector from all matching queryables, as put events,
+        waiting at most timeout [s] (replies that are errors are left out)."""
+        out = []
+        replies = self.session.get(
+            selector,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                sample = reply.ok
+                out.append(
+                    Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+                )
+        return out
 
     def watch_liveliness(self, key_expr: str) -> None:
         """Queue Event("alive"/"gone", key) for tokens on key_expr, current ones first."""

@@ -6,13 +6,18 @@ lists of floats [m] or [m/s].
 
 | key (under drhcc/<swarm>/)     | from  | fields (besides v, k, t)                              |
 |--------------------------------|-------|-------------------------------------------------------|
-| ``robot/<id>/pose``            | sim   | id, p [m], ids (robots in the world at step k)        |
-| ``agent/<id>/position``        | agent | id, p [m]; u, uk: its plan of step uk (B1, C3)        |
-| ``agent/<id>/centroid``        | agent | id, c [m], neighbours, mass, cost   (B4)             |
+| ``robot/<id>/pose``            | sim   | id, p [m]                                             |
+| ``sim/world``                  | sim   | ids (robots in the world at step k, world order),     |
+|                                |       | tiles (the tile index of each one's position)         |
+| ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, p [m]; u, uk: its plan of step uk (B1, C3); under |
+| ``position``                   |       | the tile of p (``agents.tiles``)                      |
+| ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, c [m], neighbours, mass, cost   (B4); the tile of |
+| ``centroid``                   |       | its position                                          |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
 | ``agent/<id>/bye``             | agent | id: a graceful departure, just before the token goes  |
-| ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout |
+| ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout,|
+|                                |       | tiles (the grid: x0, y0 [m], side [m], nx, ny)        |
 | ``sim/control``                | sim   | cmd ("start" or "stop")                               |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
 | ``sim/faults``                 | sim   | faults: the link-fault table in force (runtime faults)|
@@ -114,6 +119,8 @@ def _points(v: Any, name: str) -> list[list[float]]:
 def _ids(v: Any, name: str) -> list[int]:
     if not isinstance(v, list):
         raise ProtocolError("schema", f"{name}: expected a list of ids")
+    if all(type(rid) is int for rid in v):  # fast path: a world's ids every step
+        return v
     return [_int(rid, f"{name}[{i}]") for i, rid in enumerate(v)]
 
 
@@ -146,7 +153,8 @@ Checker = Callable[[Any, str], Any]
 _HEAD: dict[str, Checker] = {"v": _int, "k": _int, "t": _num}
 
 SCHEMAS: dict[str, dict[str, Checker]] = {
-    "pose": {"id": _int, "p": _point, "ids": _ids},
+    "pose": {"id": _int, "p": _point},
+    "world": {"ids": _ids, "tiles": _ids},
     "position": {"id": _int, "p": _point},
     "centroid": {"id": _int, "c": _point, "neighbours": _ids, "mass": _num, "cost": _num},
     "plan": {
@@ -168,6 +176,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
         "ids": _ids,
         "positions": _points,
         "step_timeout": _num,
+        "tiles": _map,
     },
     "faults": {"faults": _map},
     "inject": {"event": _map, "after": _num, "nonce": _str},
@@ -182,7 +191,16 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
 }
 #: fields a sender may add that receivers ignore unless they know them
 OPTIONAL: dict[str, dict[str, Checker]] = {
-    "plan": {"timings": _timings, "stale": _int, "faults": _counts, "fault_log": _fault_log},
+    # rx, rx_bytes: samples and bytes the robot's process has received so far, divided
+    # by the robots it hosts (the simulator takes their rate per step)
+    "plan": {
+        "timings": _timings,
+        "stale": _int,
+        "faults": _counts,
+        "fault_log": _fault_log,
+        "rx": _num,
+        "rx_bytes": _num,
+    },
     # the window's length [s] from the stamped start (absent: to the end of the run)
     "inject": {"span": _num, "host": _str},  # host: the requester's (signals need it)
     # robot id -> [pid, host] of the process holding its token (process faults)
@@ -256,8 +274,31 @@ def decode(
     return msg
 
 
+def key_matches(pattern: str, key: str) -> bool:
+    """Zenoh-style match of a key against a key expression: ``*`` one chunk, ``**`` any
+    number of chunks."""
+    pat, parts = pattern.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(pat):
+            return j == len(parts)
+        if pat[i] == "**":
+            return any(match(i + 1, jj) for jj in range(j, len(parts) + 1))
+        if j == len(parts):
+            return False
+        return (pat[i] == "*" or pat[i] == parts[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+def tile_key(swarm: str, rid: int, tile: tuple[int, int], kind: str) -> str:
+    """Where robot rid publishes its ``position`` or ``centroid``: under its tile."""
+    return key(swarm, "agent", rid, "tile", tile[0], tile[1], kind)
+
+
 def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
-    """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3); None if foreign.
+    """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3),
+    ``agent/3/tile/1/2/position`` -> ("position", 3); None if foreign.
 
     Raises ProtocolError("bad_key") for a key under the swarm with a malformed id.
     """
@@ -265,6 +306,8 @@ def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
     if len(parts) < 3 or parts[0] != "drhcc" or parts[1] != swarm:
         return None
     rest = parts[2:]
+    if len(rest) == 6 and rest[0] == "agent" and rest[2] == "tile":
+        rest = [rest[0], rest[1], rest[5]]  # agent/<id>/tile/<tx>/<ty>/<kind>
     if len(rest) == 3 and rest[0] in ("agent", "robot"):
         try:
             rid = int(rest[1])

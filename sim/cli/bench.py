@@ -290,49 +290,65 @@ def _fixed_steps(sc: Scenario, updates: int) -> Scenario:
     return replace(sc, duration=updates * sc.params.h_c, residual_tol=1e-12)
 
 
+#: (robots, agent processes, updates) of ``drhcc bench net``; --quick takes a fifth of
+#: the updates
+NET_SIZES = ((20, 20, 150), (100, 20, 100), (1000, 20, 20))
+#: the simulator's own phases of a step (recording excluded): publish the world and the
+#: poses, cut the true cells, handle the agents' samples, trust or compute the centroids
+#: and integrate
+SIM_OWN = ("sim_publish", "sim_cells", "sim_handle", "sim_finish")
+
+
 def bench_net(
-    sizes: Sequence[tuple[int, int]] = ((20, 20), (100, 20)),
-    updates: int = 150,
+    sizes: Sequence[tuple[int, int, int]] = NET_SIZES,
+    quick: bool = False,
     out_root: Path | None = None,
 ) -> str:
-    """Lockstep rate over Zenoh, per-step latency by phase, traffic, in-process beside it.
+    """Lockstep rate over Zenoh beside the in-process rate of the same scenario (same
+    run), what each robot's process receives, and where a step's time goes.
 
-    sizes: (robots, agent processes). Returns the two tables as text.
+    sizes: (robots, agent processes, updates). A step's period is its wall time plus the
+    recording after it. Returns the tables as text.
     """
     import tempfile
 
     from sim.launcher import run_zenoh
-    from sim.record.recording import read_messages
 
     rate_rows, phase_rows = [], []
-    for n, procs in sizes:
+    for n, procs, updates in sizes:
+        updates = max(updates // 5, 6) if quick else updates
         sc = _fixed_steps(_swarm_scenario(n), updates)
-        local = run_local(sc)
+        local = run_local(_fixed_steps(sc, min(updates, 10)))
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
         out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
         net = run_zenoh(sc, out, max_processes=procs)
-        walls = np.array([s.wall for s in net.steps[1:-1]])
-        msgs, _ = read_messages(out / "run.mcap")
-        agent_msgs = [m for m in msgs if "/agent/" in m.topic]
-        steps = len(net.steps)
+        mid = net.steps[1:-1]
+        periods = np.array([s.wall + s.timings.get("sim_record", 0.0) for s in mid])
+        own = np.array([sum(s.timings.get(key, 0.0) for key in SIM_OWN) for s in mid])
+        record = np.array([s.timings.get("sim_record", 0.0) for s in mid])
+        rx = net.received_per_robot_step
+        rate = 1.0 / float(np.median(periods))
+        local_rate = 1.0 / float(np.median(local_walls))
         rate_rows.append(
             [
                 n,
                 procs,
-                1.0 / float(np.median(walls)),
-                float(np.median(walls)) * 1e3,
-                float(np.percentile(walls, 90)) * 1e3,
-                float(np.percentile(walls, 99)) * 1e3,
-                len(agent_msgs) / steps / n,
-                sum(len(m.data) for m in agent_msgs) / steps / n,
+                rate,
+                local_rate,
+                rate / local_rate,
+                rx.get("median", math.nan),
+                rx.get("max", math.nan),
+                rx.get("bytes_median", math.nan),
+                float(np.median(own)) * 1e3,
+                float(np.median(record)) * 1e3,
                 net.missed,
-                1.0 / float(np.median(local_walls)),
+                net.stale,
             ]
         )
-        keys = sorted({k for s in net.steps[1:-1] for k in s.timings})
+        keys = sorted({k for s in mid for k in s.timings})
         for key in keys:
-            vals = np.array([s.timings.get(key, 0.0) for s in net.steps[1:-1]])
-            per = 1 if key.startswith("sim") or key == "cells_centroids" else n
+            vals = np.array([s.timings.get(key, 0.0) for s in mid])
+            per = 1 if key.startswith("sim") else n
             phase_rows.append(
                 [
                     n,
@@ -347,20 +363,25 @@ def bench_net(
             "robots",
             "agent processes",
             "steps/s (median)",
-            "step med [ms]",
-            "p90 [ms]",
-            "p99 [ms]",
-            "agent msgs/step/robot",
-            "agent bytes/step/robot",
-            "missed",
             "in-process steps/s",
+            "ratio",
+            "samples rx/robot/step (median)",
+            "max",
+            "bytes rx/robot/step (median)",
+            "sim own [ms/step]",
+            "sim record [ms/step]",
+            "missed",
+            "stale waits",
         ],
         rate_rows,
     )
     phases = table(["robots", "phase", "who", "median [ms]", "p90 [ms]"], phase_rows)
     return (
         rates
-        + "\n\nPhase split per step (agent phases are each robot's own wall time):\n\n"
+        + "\n\nsim own = "
+        + " + ".join(SIM_OWN)
+        + " (recording excluded). "
+        + "Phase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
 

@@ -359,7 +359,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(bench_faults(quick=args.quick), flush=True)
     else:
         print("## Networked lockstep over Zenoh (loopback, this machine)\n")
-        print(bench_net(updates=40 if args.quick else 150), flush=True)
+        print(bench_net(quick=args.quick), flush=True)
     return 0
 
 

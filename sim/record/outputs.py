@@ -116,6 +116,7 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "missed": result.missed,
         "stale_waits": result.stale,
         "dropped": dict(result.dropped),
+        "received_per_robot_step": dict(result.received_per_robot_step),
     }
 
 

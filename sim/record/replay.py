@@ -58,7 +58,7 @@ from agents.node import protocol
 from sim.lockstep import integrate
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
-from sim.records import RunResult, StepRecord
+from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario, ScenarioError, scenario_from_table
 
 __all__ = [
@@ -318,7 +318,7 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     events, removed, added = _world_events(messages, swarm)
     # the simulator records running totals: the last update's are the run's
     dropped = {str(r): int(n) for r, n in (kept[-1][1]["metrics"].get("dropped") or {}).items()}
-    stale, link = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
+    stale, link, rx = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
     result = RunResult(
         scenario=scenario,
         controller=controller,
@@ -335,6 +335,7 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         added=added,
         events=events,
         link=link,
+        received_per_robot_step=rx.per_robot_step(),
     )
 
     channels = Counter(m.topic for m in messages)
@@ -487,10 +488,12 @@ def _left_region(scenario: Scenario, steps: list[StepRecord]) -> int:
 
 def _agent_reports(
     messages: list[RecordedMessage], swarm: str, scenario: Scenario, until_ns: int
-) -> tuple[int, dict[str, int]]:
-    """The agents' stale waits and link-fault decision counts, as the simulator summed
-    them: each robot's last valid plan sample (recorded up to sim time ``until_ns``)
-    gives its ``stale`` and, if it has them, its ``faults`` counts."""
+) -> tuple[int, dict[str, int], RxMeter]:
+    """The agents' stale waits, link-fault decision counts and receive counters, as the
+    simulator summed them: each robot's last valid plan sample (recorded up to sim time
+    ``until_ns``) gives its ``stale`` and, if it has them, its ``faults`` counts; every
+    valid plan its ``rx`` counters."""
+    rx = RxMeter()
     stale: dict[int, int] = {}
     link: dict[int, dict[str, int]] = {}
     for m in messages:
@@ -510,13 +513,15 @@ def _agent_reports(
         if len(msg["u"]) != scenario.params.horizon:
             continue  # refused by the simulator (schema)
         stale[rid] = int(msg.get("stale", 0))
+        if "rx" in msg:
+            rx.note(rid, msg["k"], msg["rx"], msg.get("rx_bytes", 0.0))
         if "faults" in msg:
             link[rid] = {str(kind): int(n) for kind, n in msg["faults"].items()}
     totals: dict[str, int] = {}
     for counts in link.values():
         for kind, n in counts.items():
             totals[kind] = totals.get(kind, 0) + n
-    return sum(stale.values()), dict(sorted(totals.items()))
+    return sum(stale.values()), dict(sorted(totals.items())), rx
 
 
 def _world_events(

@@ -1,0 +1,105 @@
+"""What an agent process hears: the tiles it subscribes to, and who it expects in them.
+
+Each hosted robot wants the tiles that meet the disc of radius ``Cell.reach`` plus a
+margin around it (``agents.tiles``); the process subscribes to the union. New tiles are
+declared before the robot's plan is published: the simulator starts the next step only
+once it has every plan, so every position of that step is published after the
+subscription reached the router, and arrives. A tile wanted mid-step (a cell that reaches
+past the view) is subscribed to and then asked for: a Zenoh ``get`` answered by the
+processes of the robots in that tile, from the latest samples they published there.
+
+Who is in which tile comes from the simulator's ``sim/world`` message, once per step:
+the robots a robot must hear are exactly the world's robots in its tiles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.node import protocol
+from agents.node.bus import Bus, Event
+from agents.tiles import TileGrid
+
+#: a tile nobody wanted for this many steps is undeclared (not at once: robots near a
+#: tile's edge would subscribe and unsubscribe every step)
+IDLE_STEPS = 20
+#: [s] a ``get`` for a tile waits at most this long for the other processes' replies
+QUERY_TIMEOUT = 0.1
+
+
+@dataclass(frozen=True)
+class Members:
+    """The ``sim/world`` message of one step: the robots in the world (world order) and
+    the tile of each one's position."""
+
+    k: int
+    ids: list[int]
+    tiles: list[int]
+    order: dict[int, int] = field(default_factory=dict)  # id -> world index
+    by_tile: dict[int, list[int]] = field(default_factory=dict)  # tile -> ids, world order
+
+    @classmethod
+    def of(cls, k: int, ids: Sequence[int], tiles: Sequence[int]) -> Members:
+        if len(ids) != len(tiles):
+            raise protocol.ProtocolError("schema", "world: ids and tiles differ in length")
+        by_tile: dict[int, list[int]] = {}
+        for rid, tile in zip(ids, tiles, strict=True):
+            by_tile.setdefault(tile, []).append(rid)
+        return cls(k, list(ids), list(tiles), {rid: n for n, rid in enumerate(ids)}, by_tile)
+
+    def in_tiles(self, tiles: Iterable[int]) -> list[int]:
+        """The world's robots in these tiles, in world order."""
+        found = [rid for t in tiles for rid in self.by_tile.get(t, ())]
+        return sorted(found, key=self.order.__getitem__)
+
+
+class TileView:
+    """The tile subscriptions of one agent process (see the module docstring)."""
+
+    def __init__(self, bus: Bus, swarm: str, grid: TileGrid) -> None:
+        self.bus = bus
+        self.swarm = swarm
+        self.grid = grid
+        self.subscribed: dict[int, Any] = {}  # tile -> subscriber
+        self.wanted: dict[int, set[int]] = {}  # hosted robot -> its tiles
+        self.idle: dict[int, int] = {}  # tile -> steps nobody wanted it
+        self.queries = 0  # tiles asked for with a get (a view widened mid-step)
+
+    def _selector(self, tile: int) -> str:
+        tx, ty = self.grid.split(tile)
+        return protocol.key(self.swarm, "agent", "*", "tile", tx, ty, "*")
+
+    def want(self, rid: int, tiles: set[int]) -> list[int]:
+        """Robot rid needs these tiles: subscribe to the ones not heard yet (returned)."""
+        self.wanted[rid] = tiles
+        new = [t for t in sorted(tiles) if t not in self.subscribed]
+        for t in new:
+            self.subscribed[t] = self.bus.subscribe(self._selector(t))
+        for t in tiles:
+            self.idle.pop(t, None)
+        return new
+
+    def fetch(self, tiles: Iterable[int]) -> list[Event]:
+        """The latest samples published in these (just subscribed) tiles, asked for."""
+        out: list[Event] = []
+        for t in tiles:
+            self.queries += 1
+            out += self.bus.query(self._selector(t), QUERY_TIMEOUT)
+        return out
+
+    def prune(self) -> None:
+        """One step passed: undeclare the tiles nobody has wanted for IDLE_STEPS steps."""
+        needed = set().union(*self.wanted.values()) if self.wanted else set()
+        for t in list(self.subscribed):
+            if t in needed:
+                continue
+            self.idle[t] = self.idle.get(t, 0) + 1
+            if self.idle[t] > IDLE_STEPS:
+                self.bus.undeclare(self.subscribed.pop(t))
+                del self.idle[t]
+
+    def heard(self, tiles: Iterable[int]) -> bool:
+        """Whether every one of these tiles is subscribed to."""
+        return all(t in self.subscribed for t in tiles)
