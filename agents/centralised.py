@@ -1,4 +1,4 @@
-"""CRHCC: Problem 1, one sparse QP over all robots (ALGORITHM.md section 5).
+"""CRHCC: Problem 1, one sparse QP over all robots (docs/algorithm.md section 5).
 
     H = sum_{k=1..N} dt [ sum_{(i,j) in E} xi ||p_i(k) - p_j(k) + d_ij||^2
                           + sum_i xi ||p_i(k) - C_i||^2 ]

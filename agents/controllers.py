@@ -3,7 +3,7 @@
 The same code runs in the in-process runner and in a networked agent. A controller
 object holds only what must persist for one robot between steps (its set-up QP solver).
 
-- ``drhcc``: Problem 2 with every constraint, solved with PIQP (ALGORITHM.md section 4);
+- ``drhcc``: Problem 2 with every constraint, solved with PIQP (docs/algorithm.md section 4);
   Algorithm 1 initialisation (first step: kappa = inf, all estimated controls zero);
   fallback to the estimated control uhat_i when the QP is infeasible or fails.
 - ``lqr``: the same per-robot problem with no constraint, in closed form (section 6).

@@ -1,4 +1,4 @@
-"""Event densities phi: S -> R+ (ALGORITHM.md section 1), vectorised over points.
+"""Event densities phi: S -> R+ (docs/algorithm.md section 1), vectorised over points.
 
 Every density is called as ``phi(x, y)`` with arrays of coordinates [m] of one shape and
 returns an array of that shape. ``density_from_table`` builds one from a scenario's

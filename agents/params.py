@@ -1,4 +1,4 @@
-"""Controller parameters shared by every controller (ALGORITHM.md sections 3-6)."""
+"""Controller parameters shared by every controller (docs/algorithm.md sections 3-6)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Problem 2 of one robot, as data (ALGORITHM.md section 4), and its two QP forms.
+"""Problem 2 of one robot, as data (docs/algorithm.md section 4), and its two QP forms.
 
 Predicted positions p(k) = p0 + dt sum_{l<k} u(l), k = 1..N. The cost
 

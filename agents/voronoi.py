@@ -4,7 +4,7 @@ V_i = {s in S : ||s - p_i|| <= ||s - p_j|| for all j} is S clipped by one half-p
 other robot, ``(p_j - p_i) . s <= (||p_j||^2 - ||p_i||^2) / 2``. Robots are taken nearest
 first; once the next one is farther than twice the cell's circumradius R around p_i its
 bisector (at distance > R from p_i) cannot cut the cell, nor can anyone farther, so the
-cell is certain (ALGORITHM.md section 2).
+cell is certain (docs/algorithm.md section 2).
 
 Each edge of the cell remembers which robot's bisector made it (or -1 for the region's
 boundary). Neighbours are the robots owning an edge of positive length: the Delaunay

@@ -1,4 +1,4 @@
-"""Fault plans: timed process, link and compute faults for a run (issue 4).
+"""Fault plans: timed process, link and compute faults for a run.
 
 A plan is a bundled name (``drhcc faults plans`` lists them; the files live in
 ``faults/plans/<name>.toml``) or the path of a ``.toml`` file, given with

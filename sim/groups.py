@@ -5,7 +5,7 @@ algorithm as if it were the whole swarm: it drifts towards a centroidal Voronoi
 configuration *of its own robots* over all of S. ``group_course`` measures exactly
 that on a recorded run: per group and step, the group's own residual
 max_i ||p_i - C_i|| and cost J = sum_i J_i, with the cells V_i cut from the group's
-positions alone (ALGORITHM.md section 3 applied to the group).
+positions alone (docs/algorithm.md section 3 applied to the group).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
 """``drhcc run --transport zenoh``: embedded router + simulator here, agents as processes.
 
 The simulator's session is the Zenoh router (``tcp/127.0.0.1:<free port>``); agents are
-spawned (never forked: RELIABILITY.md) as ``python -m agents.node.agent`` clients of it. Up to
-``max_processes`` robots get a process each; a larger swarm is split into that many
-host processes of consecutive robots (``--ids``), since each Python process with the
-numeric stack and zenoh costs about 76 MB. Every child is stopped by PID on the way out:
+spawned (never forked: docs/reliability.md) as ``python -m faults.agent`` clients of it.
+Up to ``max_processes`` robots get a process each; a larger swarm is split into that many
+host processes of robots that start near each other (``--ids``), since each Python
+process with the numeric stack and zenoh costs about 76 MB. Every child is stopped by PID on the way out:
 the ``stop`` message first, then SIGTERM, then SIGKILL.
 """
 

@@ -1,4 +1,4 @@
-"""Scenario files: one TOML file says where, what, who and how (ALGORITHM.md sections 1, 3, 8).
+"""Scenario files: one TOML file says where, what, who and how (docs/algorithm.md sections 1, 3, 8).
 
 A scenario is a bundled name (``drhcc scenarios`` lists them; the files live in
 ``sim/scenarios/<name>.toml``) or the path of a ``.toml`` file. Every key is checked before

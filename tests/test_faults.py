@@ -1,4 +1,4 @@
-"""Process faults on a real swarm: kill, pause and resume, add (issue 4)."""
+"""Process faults on a real swarm: kill, pause and resume, add."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Centroid accuracy per density kind against a converged reference (ALGORITHM.md section 2)."""
+"""Centroid accuracy per density kind against a converged reference (docs/algorithm.md,
+section 2)."""
 
 import numpy as np
 import pytest

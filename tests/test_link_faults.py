@@ -1,4 +1,4 @@
-"""Link faults in the message path (issue 4): decisions, partitions, and real runs."""
+"""Link faults in the message path: decisions, partitions, and real runs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The paper's claims on whole in-process runs (ALGORITHM.md section 7)."""
+"""The paper's claims on whole in-process runs (docs/algorithm.md section 7)."""
 
 from __future__ import annotations
 

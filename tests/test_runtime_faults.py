@@ -1,4 +1,4 @@
-"""Faults injected into a running swarm from another terminal (issue 4):
+"""Faults injected into a running swarm from another terminal:
 ``drhcc faults drop|delay|partition|heal|add|kill ... --swarm NAME --connect EP``."""
 
 from __future__ import annotations

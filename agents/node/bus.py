@@ -1,6 +1,6 @@
 """The one module that imports zenoh: sessions, a FIFO of incoming samples, tokens.
 
-Settings follow RELIABILITY.md: agents are clients of a router (the simulator's
+Settings follow docs/reliability.md: agents are clients of a router (the simulator's
 embedded one or any zenohd), every session has a 1 s lease so a frozen or cut-off
 process is noticed in about a second, multicast scouting is off (explicit endpoints
 only), publications use DROP congestion control, and callbacks do no work but append

@@ -1,8 +1,8 @@
 """Foxglove channels: JSON messages with Foxglove's schemas, so a recording draws itself.
 
 A run's ``run.mcap`` carries, next to the msgpack world channels, one
-``foxglove.SceneUpdate`` per update on ``drhcc/<swarm>/foxglove/scene`` (ARCHITECTURE.md,
-"Recording and replay"). Opened in Foxglove's 3D panel (fixed frame ``world``) it shows
+``foxglove.SceneUpdate`` per scene update on ``drhcc/<swarm>/foxglove/scene``
+(docs/architecture.md, "Recording"). Opened in Foxglove's 3D panel (fixed frame ``world``) it shows
 per robot a sphere at its position, its Voronoi cell as a closed line, a small cube at
 the cell's centroid and its id; plus the region's boundary when it is known.
 

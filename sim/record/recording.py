@@ -1,7 +1,7 @@
 """MCAP recording: a thin chunked writer and a reader that survives a crashed writer.
 
-This is the only module of the project that imports ``mcap`` (ARCHITECTURE.md,
-"Recording and replay"; RELIABILITY.md, "MCAP after a crash").
+This is the only module of the project that imports ``mcap`` (docs/architecture.md,
+"Recording"; docs/reliability.md, "Failure modes the code relies on").
 
 Writing: :class:`Recorder` keeps one channel per topic, registered on first use.
 Messages are msgpack maps (``message_encoding = "msgpack"``, no schema), already-encoded
@@ -19,7 +19,7 @@ same for metadata records.
 
 Decoding (:meth:`RecordedMessage.decode`) trusts the file: it is for our own
 recordings. Payloads taken from the network must go through the hardened decoder of
-the protocol module (RELIABILITY.md, "msgpack from the network is untrusted").
+the protocol module (docs/reliability.md, "Failure modes the code relies on").
 """
 
 from __future__ import annotations

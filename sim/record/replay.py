@@ -1,6 +1,6 @@
 """Replay: rebuild a run from its ``run.mcap`` alone, describe it, re-publish it.
 
-ARCHITECTURE.md, "Recording and replay". Works on recordings of both transports:
+docs/architecture.md, "Recording" and "Replay". Works on recordings of both transports:
 
 - ``local`` runs (sim/outputs.write_mcap): the world channels and the Foxglove scene;
 - ``zenoh`` runs: the same world channels (their metrics also carry ``missed`` and
