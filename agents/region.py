@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,7 +74,7 @@ class ConvexRegion:
         """Area [m^2]."""
         return polygon_area(self.vertices)
 
-    @property
+    @cached_property
     def diameter(self) -> float:
         """Largest distance between two points of S [m] (attained at two vertices)."""
         d = self.vertices[:, None, :] - self.vertices[None, :, :]

@@ -170,14 +170,7 @@ def cell_metrics(cell: Cell, density: Density) -> CellMetrics:
     """M_i, C_i = L_i / M_i and J_i = 1/2 (Q - 2 p.L + ||p||^2 M) over the cell."""
     if len(cell.vertices) < 3:
         return CellMetrics(0.0, cell.position.copy(), 0.0, 0.0, True)
-    mom = polygon_moments(cell.vertices, density)
-    p = cell.position
-    if mom.mass <= MASS_EPS * mom.area:
-        area_mom = polygon_moments_uniform(cell.vertices)
-        return CellMetrics(mom.mass, area_mom.first / area_mom.mass, mom.area, 0.0, True)
-    centroid = mom.first / mom.mass
-    cost = 0.5 * (mom.second - 2.0 * float(p @ mom.first) + float(p @ p) * mom.mass)
-    return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)
+    return _metrics_of(cell, polygon_moments(cell.vertices, density))
 
 
 def all_cell_metrics(cells: Sequence[Cell], density: Density) -> list[CellMetrics]:
@@ -192,7 +185,9 @@ def all_cell_metrics(cells: Sequence[Cell], density: Density) -> list[CellMetric
 
 
 def _metrics_of(cell: Cell, mom: Moments) -> CellMetrics:
-    """cell_metrics of a cell of 3 or more vertices from its moments ``mom``."""
+    """cell_metrics of a cell of 3 or more vertices from its moments ``mom``: the
+    centroid C = L / M, and J = 1/2 (Q - 2 p.L + ||p||^2 M) (the area centroid and J = 0
+    where the density vanished)."""
     p = cell.position
     if mom.mass <= MASS_EPS * mom.area:
         area_mom = polygon_moments_uniform(cell.vertices)

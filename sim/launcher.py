@@ -4,8 +4,8 @@ The simulator's session is the Zenoh router (``tcp/127.0.0.1:<free port>``); age
 spawned (never forked: docs/reliability.md) as ``python -m faults.agent`` clients of it.
 Up to ``max_processes`` robots get a process each; a larger swarm is split into that many
 host processes of robots that start near each other (``--ids``), since each Python
-process with the numeric stack and zenoh costs about 76 MB. Every child is stopped by PID on the way out:
-the ``stop`` message first, then SIGTERM, then SIGKILL.
+process with the numeric stack and zenoh costs about 76 MB. Every child is stopped by
+PID on the way out: the ``stop`` message first, then SIGTERM, then SIGKILL.
 """
 
 from __future__ import annotations
