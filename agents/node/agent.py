@@ -719,7 +719,9 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
     try:
-        bus = Bus(make_config("client", connect=connect, lease_ms=args.lease))
+        bus = Bus(
+            make_config("client", connect=connect, lease_ms=args.lease), inline_callbacks=True
+        )
         prefix = protocol.key(args.swarm)
         # positions and centroids come by tile (agents.node.view); neighbours' plans ride
         # on their positions: agents never subscribe to plans

@@ -94,8 +94,15 @@ class Bus:
     exit, also on an exception.
     """
 
-    def __init__(self, config: zenoh.Config) -> None:
+    def __init__(self, config: zenoh.Config, inline_callbacks: bool = False) -> None:
+        """``inline_callbacks``: subscriber callbacks run on zenoh's own threads (they only
+        queue the sample) instead of on a Python thread of their own each, which
+        zenoh-python starts per callback by default: an agent that hears a hundred tiles
+        would run a hundred threads (measured: 14 -> 21 steps/s at n = 20, 4 -> 6.7 at
+        n = 100). The router's session keeps them off zenoh's threads, so that a callback
+        waiting for the GIL never holds up the routing."""
         self.session = zenoh.open(config)
+        self.inline_callbacks = inline_callbacks
         self.events: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self._declared: list[Any] = []
         self._publishers: dict[str, Any] = {}
@@ -116,7 +123,8 @@ class Bus:
             )
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        sub = self.session.declare_subscriber(key_expr, on_sample, allowed_origin=origin)
+        handler = zenoh.handlers.Callback(on_sample, indirect=not self.inline_callbacks)
+        sub = self.session.declare_subscriber(key_expr, handler, allowed_origin=origin)
         self._declared.append(sub)
         return sub
 

@@ -70,6 +70,21 @@ def _swarm_scenario(n: int, seed: int = 11, density: str = "gaussian") -> Scenar
     return scenario_from_table(tab, f"bench-{n}")
 
 
+def _swarm_at_scale(n: int) -> Scenario:
+    """swarm-1000's world for n robots at its density (10 robots per m^2): the box and
+    the mixture shrunk by sqrt(n / 1000), so a robot has the same neighbourhood at any n."""
+    tab = copy.deepcopy(load_scenario("swarm-1000").table)
+    f = math.sqrt(n / 1000)
+    side = tab["region"]["box"][2] * f
+    tab["region"] = {"box": [0.0, 0.0, side, side]}
+    tab["density"]["components"] = [
+        {**c, "mean": [m * f for m in c["mean"]], "cov": [[v * f * f for v in r] for r in c["cov"]]}
+        for c in tab["density"]["components"]
+    ]
+    tab.update({"name": f"swarm-at-scale-{n}", "robots": {"count": n, "seed": 7}})
+    return scenario_from_table(tab, f"swarm-at-scale-{n}")
+
+
 def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) -> str:
     """Table 1: one robot's step split into cell, centroid, QP build, QP solve."""
     sc = _swarm_scenario(60)
@@ -305,7 +320,8 @@ def bench_net(
     out_root: Path | None = None,
 ) -> str:
     """Lockstep rate over Zenoh beside the in-process rate of the same scenario (same
-    run), what each robot's process receives, and where a step's time goes.
+    run), what each robot's process receives, and where a step's time goes. The swarm
+    keeps swarm-1000's density at every size (_swarm_at_scale).
 
     sizes: (robots, agent processes, updates). A step's period is its wall time plus the
     recording after it. Returns the tables as text.
@@ -317,7 +333,7 @@ def bench_net(
     rate_rows, phase_rows = [], []
     for n, procs, updates in sizes:
         updates = max(updates // 5, 6) if quick else updates
-        sc = _fixed_steps(_swarm_scenario(n), updates)
+        sc = _fixed_steps(_swarm_at_scale(n), updates)
         local = run_local(_fixed_steps(sc, min(updates, 10)))
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
         out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
