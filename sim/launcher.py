@@ -39,7 +39,13 @@ from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 from sim.startup import agent_failures
-from sim.world import DEFAULT_STEP_TIMEOUT, SimConfig, Simulator, open_recorder
+from sim.world import (
+    DEFAULT_STEP_TIMEOUT,
+    STARTUP_TIMEOUT,
+    SimConfig,
+    Simulator,
+    open_recorder,
+)
 
 MAX_PROCESSES = 20
 STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
@@ -185,6 +191,7 @@ def run_zenoh(
     stale_limit: int = STALE_LIMIT,
     finish: threading.Event | None = None,
     scene_hz: float = SCENE_HZ,
+    startup_timeout: float = STARTUP_TIMEOUT,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap
     (the Foxglove scene and the cells at ``scene_hz`` [1/s of sim time]).
@@ -241,7 +248,9 @@ def run_zenoh(
             )
             sim.before_step = partial(_inject, injector, faults.seed)
             sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
-        sim.wait_for_robots(failed=agent_failures(groups, procs, log_dir, lambda: sim.alive))
+        sim.wait_for_robots(
+            startup_timeout, failed=agent_failures(groups, procs, log_dir, lambda: sim.alive)
+        )
         return sim.run()
     finally:
         if injector is not None:

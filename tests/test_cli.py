@@ -172,3 +172,12 @@ def test_replay_of_a_missing_file_exits_2(tmp_path: Path) -> None:
     assert out.returncode == 2 and "nope.mcap" in out.stderr
     out = drhcc("inspect", str(tmp_path / "nope.mcap"))
     assert out.returncode == 2
+
+
+@pytest.mark.parametrize("command", ["run", "sim"])
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "soon"])
+def test_a_bad_startup_timeout_is_refused(command: str, value: str) -> None:
+    """--startup-timeout must be a positive number of seconds: exit 2, naming the option,
+    before anything starts."""
+    out = drhcc(command, "paper-uniform-20", "--startup-timeout", value)
+    assert out.returncode == 2 and "--startup-timeout" in out.stderr

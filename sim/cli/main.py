@@ -221,6 +221,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "use --transport local or another controller"
                 )
             from sim.launcher import run_zenoh
+            from sim.world import STARTUP_TIMEOUT
 
             finish = _finish_on_ctrl_c() if args.hold else None
             result = run_zenoh(
@@ -239,6 +240,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 finish=finish,
                 on_router=partial(_announce_router, args.swarm),
                 scene_hz=scene_hz,
+                startup_timeout=args.startup_timeout or STARTUP_TIMEOUT,
             )
     finally:
         progress.close()
@@ -251,7 +253,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
-    from sim.world import DEFAULT_STEP_TIMEOUT, SimConfig, open_recorder
+    from sim.world import DEFAULT_STEP_TIMEOUT, STARTUP_TIMEOUT, SimConfig, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     scene_hz = _scene_hz(args)
@@ -281,7 +283,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             flush=True,
         )
         try:
-            sim.wait_for_robots(args.startup_timeout)
+            sim.wait_for_robots(args.startup_timeout or STARTUP_TIMEOUT)
             result = sim.run()
         finally:
             progress.close()
@@ -379,12 +381,25 @@ def _net_options(p: argparse.ArgumentParser) -> None:
         f"robot's step and no longer waited for (default {STALE_LIMIT})",
     )
     p.add_argument(
+        "--startup-timeout",
+        type=_positive_seconds,
+        default=None,
+        help="how long to wait for every robot's agent [s] (default 120)",
+    )
+    p.add_argument(
         "--step-timeout",
         type=float,
         default=None,
         help="lockstep deadline of a step [s]; a late robot holds still "
         "(default 2, or 0.3 with link faults or --hold, where waiting out losses is normal)",
     )
+
+
+def _positive_seconds(text: str) -> float:
+    value = float(text)
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError("must be a positive number of seconds")
+    return value
 
 
 def _lease(text: str) -> int:
@@ -472,12 +487,6 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", choices=CONTROLLERS, help="override the controller")
     sim.add_argument("--out", help="output folder")
     sim.add_argument("--duration", type=float, help="override the duration [s]")
-    sim.add_argument(
-        "--startup-timeout",
-        type=float,
-        default=120.0,
-        help="how long to wait for every robot's agent [s]",
-    )
     _net_options(sim)
     _hold_option(sim)
     _scene_option(sim)
