@@ -109,7 +109,10 @@ class World:
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
-    alive: set[int] = field(default_factory=set)  # robots whose token is alive
+    #: robots whose token vanished (and has not come back): not waited for. A robot of the
+    #: world whose token this process has not seen yet is waited for: its token and its
+    #: first position race each other on the way here
+    gone: set[int] = field(default_factory=set)
     latest_pos: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, p)
     latest_cen: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, c)
     stale_limit: int = STALE_LIMIT  # [steps] the staleness rule's limit, from the sim
@@ -338,9 +341,9 @@ class AgentProcess:
             elif len(parts) >= 5 and parts[3].isdigit():
                 token_id = int(parts[3])
                 if ev.kind == "alive":
-                    self.world.alive.add(token_id)
+                    self.world.gone.discard(token_id)
                 else:  # gone: nobody waits for it any more
-                    self.world.alive.discard(token_id)
+                    self.world.gone.add(token_id)
                     for robot in self.robots.values():
                         robot.awaiting.discard(token_id)
             return
@@ -450,7 +453,7 @@ class AgentProcess:
             j
             for j in expected
             if j not in have
-            and j in w.alive
+            and j not in w.gone
             and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
         }
 
@@ -543,14 +546,14 @@ class AgentProcess:
                 j
                 for j in robot.neighbours
                 if j not in cens
-                and j in w.alive
+                and j not in w.gone
                 and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
             ]
             waiting += [
                 j
                 for j in robot.neighbours
                 if j in robot.prev_expected
-                and j in w.alive
+                and j not in w.gone
                 and robot.k > 0
                 and (robot.k - 1) not in w.plans.get(j, {})
             ]
