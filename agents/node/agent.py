@@ -457,6 +457,12 @@ class AgentProcess:
             and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
         }
 
+    def _enter(self, robot: Robot, phase: str, now: float) -> None:
+        """The robot starts waiting in ``phase``: for at most a third of the step deadline
+        (AGENT_WAITS), from monotonic time ``now`` [s]."""
+        robot.phase, robot.t_phase = phase, now
+        robot.deadline = now + self.setup.step_timeout / AGENT_WAITS
+
     def advance(self, robot: Robot, now: float) -> bool:
         """Move one robot through as many phases as its data allows; True if it moved."""
         moved = False
@@ -485,11 +491,7 @@ class AgentProcess:
             if robot.own_plan is not None:
                 plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
             self._publish_in_tile("position", robot, p=robot.position.tolist(), **plan)
-            robot.phase, robot.deadline, robot.t_phase = (
-                "positions",
-                now + self.setup.step_timeout / AGENT_WAITS,
-                now,
-            )
+            self._enter(robot, "positions", now)
             moved = True
         if robot.phase == "positions":
             missing = robot.awaiting  # emptied as their positions come (handle)
@@ -532,11 +534,7 @@ class AgentProcess:
                 and len(others) == len(robot.expected),
             )
             robot.view = cell.reach + self.setup.view_margin  # for the next step
-            robot.phase, robot.deadline, robot.t_phase = (
-                "centroids",
-                now + self.setup.step_timeout / AGENT_WAITS,
-                now,
-            )
+            self._enter(robot, "centroids", now)
             moved = True
         if robot.phase == "centroids":
             for j in robot.neighbours:
