@@ -113,9 +113,8 @@ class SimConfig:
 
 @dataclass
 class Traffic:
-    """What the simulator heard: samples, drops by reason, and what agents reported."""
+    """What the simulator heard: drops by reason, and what agents reported."""
 
-    samples: int = 0
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     agent_dropped: dict[int, int] = field(default_factory=dict)  # per robot
     agent_stale: dict[int, int] = field(default_factory=dict)  # deadline hits per robot
@@ -241,7 +240,6 @@ class Simulator:
         if ev.kind in ("alive", "gone"):
             self._token(ev)
             return
-        self.traffic.samples += 1
         if self.recorder is not None:
             self.recorder.write_raw(
                 ev.key,

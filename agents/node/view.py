@@ -65,7 +65,6 @@ class TileView:
         self.subscribed: dict[int, Any] = {}  # tile -> subscriber
         self.wanted: dict[int, set[int]] = {}  # hosted robot -> its tiles
         self.idle: dict[int, int] = {}  # tile -> steps nobody wanted it
-        self.queries = 0  # tiles asked for with a get (a view widened mid-step)
 
     def _selector(self, tile: int) -> str:
         tx, ty = self.grid.split(tile)
@@ -85,7 +84,6 @@ class TileView:
         """The latest samples published in these (just subscribed) tiles, asked for."""
         out: list[Event] = []
         for t in tiles:
-            self.queries += 1
             out += self.bus.query(self._selector(t), QUERY_TIMEOUT)
         return out
 
@@ -99,7 +97,3 @@ class TileView:
             if self.idle[t] > IDLE_STEPS:
                 self.bus.undeclare(self.subscribed.pop(t))
                 del self.idle[t]
-
-    def heard(self, tiles: Iterable[int]) -> bool:
-        """Whether every one of these tiles is subscribed to."""
-        return all(t in self.subscribed for t in tiles)
