@@ -234,10 +234,15 @@ class SwarmSetup:
     positions: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # starts [m]
 
     @property
-    def view_margin(self) -> float:
-        """[m] added to a cell's reach: VIEW_MARGIN_MOVES sqrt(2) u_max m dt."""
+    def step_move(self) -> float:
+        """[m] the farthest a robot moves in one update: sqrt(2) u_max m dt (input box)."""
         p = self.params
-        return VIEW_MARGIN_MOVES * math.sqrt(2.0) * p.u_max * p.update_every * p.dt
+        return math.sqrt(2.0) * p.u_max * p.update_every * p.dt
+
+    @property
+    def view_margin(self) -> float:
+        """[m] added to a cell's reach: VIEW_MARGIN_MOVES step moves."""
+        return VIEW_MARGIN_MOVES * self.step_move
 
 
 def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
@@ -595,8 +600,12 @@ class AgentProcess:
         compute = time.perf_counter() - t0
         robot.own_plan, robot.k_plan = res.plan, robot.k
         # the next step's tiles, declared before the plan: the simulator steps on only
-        # once it has every plan, so they are heard before anyone publishes in them
-        self.view.want(robot.id, self.setup.grid.within(robot.position, robot.view))
+        # once it has every plan, so they are heard before anyone publishes in them. They
+        # cover the view from wherever the robot is next (one step move away): a tile
+        # first wanted at the next pose would be asked for with a get, which a busy
+        # process may not answer in time
+        reach = robot.view + self.setup.step_move
+        self.view.want(robot.id, self.setup.grid.within(robot.position, reach))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
         self._publish(
