@@ -22,6 +22,7 @@ from typing import Any
 from agents.errors import DrhccError
 from agents.node import protocol
 from agents.node.bus import AGENT_RUNTIME, Bus, host_name, make_config
+from agents.node.tls import OPERATOR, SecureDir
 from faults.process import send
 
 REPLY_TIMEOUT = 5.0  # [s] for the simulator to answer a request
@@ -45,13 +46,19 @@ def request(
     after: float = 0.0,
     span: float | None = None,
     timeout: float = REPLY_TIMEOUT,
+    secure: SecureDir | None = None,
 ) -> dict[str, Any]:
     """Send one fault request to the swarm's simulator; returns its ``injected`` reply.
+    ``secure``: as the operator identity over mutual TLS (on a secure swarm the router
+    lets only that identity put fault requests).
 
     Raises RemoteError if no router or simulator answers, or the simulator refuses it."""
     nonce = uuid.uuid4().hex
     try:
-        bus = Bus(make_config("client", connect=connect, connect_timeout_ms=5000))
+        config = make_config(
+            "client", connect=connect, connect_timeout_ms=5000, secure=secure, identity=OPERATOR
+        )
+        bus = Bus(config)
     except Exception as err:  # zenoh raises its own ZError
         raise RemoteError(f"no router answered at {', '.join(connect)} ({err})") from err
     with bus:
@@ -112,12 +119,20 @@ def signal_holders(action: str, pids: Mapping[str, Any]) -> list[tuple[int, int]
     return done
 
 
-def spawn_agent(rid: int, connect: Sequence[str], swarm: str, log: Path | None) -> int:
+def spawn_agent(
+    rid: int,
+    connect: Sequence[str],
+    swarm: str,
+    log: Path | None,
+    secure: SecureDir | None = None,
+) -> int:
     """Start robot rid's agent process here, in its own session so that it outlives this
     command; it leaves by itself when the simulator stops. Returns its pid."""
     cmd = [sys.executable, "-m", "faults.agent", "--id", str(rid), "--swarm", swarm]
     for ep in connect:
         cmd += ["--connect", ep]
+    if secure is not None:
+        cmd += ["--secure", str(secure.root)]
     err: Any = subprocess.DEVNULL if log is None else open(log, "ab")  # noqa: SIM115
     env = {"ZENOH_RUNTIME": AGENT_RUNTIME, **os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(

@@ -29,9 +29,11 @@ from agents.arrays import FloatArray
 from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
+from agents.node.tls import SIM, SecureDir, SecureDirError
 from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, random_free_position
+from sim.access import access_control
 from sim.injection import handle_request
 from sim.membership import Membership
 from sim.record.outputs import SCENE_HZ
@@ -98,10 +100,12 @@ def spawn_agents(
     log_dir: Path | None = None,
     module: str = "faults.agent",
     lease_ms: int = LEASE_MS,
+    secure: SecureDir | None = None,
 ) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned). Each is its own process group, so a
     Ctrl-C at the terminal reaches only this process, which then stops them: a held run
-    can finish its last step with every robot still there."""
+    can finish its last step with every robot still there. ``secure``: each connects
+    with mutual TLS as the identity that speaks for its robots."""
     procs = []
     env = {"ZENOH_RUNTIME": AGENT_RUNTIME, **os.environ, "PYTHONUNBUFFERED": "1"}
     for group in groups:
@@ -118,6 +122,8 @@ def spawn_agents(
             "--lease",
             str(lease_ms),
         ]
+        if secure is not None:
+            cmd += ["--secure", str(secure.root)]
         err: Any = subprocess.DEVNULL
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
@@ -133,6 +139,21 @@ def spawn_agents(
             )
         )
     return procs
+
+
+def secure_groups(secure: SecureDir, ids: Sequence[int]) -> list[list[int]]:
+    """Robots per agent process of a secure run: one process per identity of the secure
+    directory (its robots in this world); raises SecureDirError for a robot none
+    speaks for."""
+    groups = [sorted(set(i.robots) & set(ids)) for i in secure.agents()]
+    covered = {r for g in groups for r in g}
+    missing = [r for r in ids if r not in covered]
+    if missing:
+        raise SecureDirError(
+            f"no identity in {secure.root} speaks for robots {missing}: make keys with "
+            f"--robots covering the scenario's ids"
+        )
+    return [g for g in groups if g]
 
 
 def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace: float = STOP_GRACE) -> None:
@@ -192,16 +213,33 @@ def run_zenoh(
     finish: threading.Event | None = None,
     scene_hz: float = SCENE_HZ,
     startup_timeout: float = STARTUP_TIMEOUT,
+    secure: SecureDir | None = None,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap
     (the Foxglove scene and the cells at ``scene_hz`` [1/s of sim time]).
 
     With a fault plan every robot gets a process of its own (a signal hits one robot),
-    and the plan's process events fire between steps at their sim times.
+    and the plan's process events fire between steps at their sim times. ``secure``:
+    every link is mutual TLS, the router enforces the directory's access control
+    (``sim.access``), and there is one agent process per identity.
     """
-    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    groups = agent_groups(
+        scenario.ids, scenario.positions, len(scenario.ids) if faults else max_processes
+    )
+    if secure is not None and faults is None:
+        groups = secure_groups(secure, scenario.ids)
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port or free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
-    bus = Bus(make_config("router", listen=[endpoint], lease_ms=lease_ms))
+    bus = Bus(
+        make_config(
+            "router",
+            listen=[endpoint],
+            lease_ms=lease_ms,
+            secure=secure,
+            identity=SIM,
+            access=access_control(secure) if secure else None,
+        )
+    )
     recorder = None
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
@@ -226,10 +264,7 @@ def run_zenoh(
         if finish is not None:  # set from outside (a signal handler): end at the next step
             sim.finish = finish
         sim.start()
-        groups = agent_groups(
-            scenario.ids, scenario.positions, len(scenario.ids) if faults else max_processes
-        )
-        procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms)
+        procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms, secure=secure)
         if on_started:
             on_started([p.pid for p in procs])
         if on_router:
@@ -237,7 +272,9 @@ def run_zenoh(
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
-                proc = spawn_agents([[rid]], endpoint, swarm, log_dir, lease_ms=lease_ms)[0]
+                proc = spawn_agents(
+                    [[rid]], endpoint, swarm, log_dir, lease_ms=lease_ms, secure=secure
+                )[0]
                 procs.append(proc)
                 return proc.pid
 

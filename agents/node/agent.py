@@ -47,6 +47,7 @@ from agents.node.bus import (
     Event,
     make_config,
 )
+from agents.node.tls import SecureDir, SecureDirError
 from agents.node.view import Members, TileView
 from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
@@ -708,12 +709,30 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         default=LEASE_MS,
         help=f"Zenoh lease [ms]: a freeze or cut link is noticed after it (default {LEASE_MS})",
     )
+    parser.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="mutual TLS with a certificate of DIR (made by drhcc keys)",
+    )
+    parser.add_argument(
+        "--identity",
+        help="which identity of --secure DIR (default: the one that speaks for these robots)",
+    )
     args = parser.parse_args(argv)
     try:
         ids = [args.id] if args.id is not None else parse_ids(args.ids)
     except ValueError as err:
         print(f"drhcc agent: {err}", file=sys.stderr)
         return 2
+    secure, identity = None, ""
+    if args.secure:
+        try:
+            secure = SecureDir.load(args.secure)
+            identity = args.identity or secure.for_robots(ids).name
+            secure.files(identity)
+        except SecureDirError as err:
+            print(f"drhcc agent: {err}", file=sys.stderr)
+            return 2
     if args.id is not None and args.id < 0:
         print("drhcc agent: --id must be non-negative", file=sys.stderr)
         return 2
@@ -730,7 +749,10 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     bus: Bus | None = None
     try:
         bus = Bus(
-            make_config("client", connect=connect, lease_ms=args.lease), inline_callbacks=True
+            make_config(
+                "client", connect=connect, lease_ms=args.lease, secure=secure, identity=identity
+            ),
+            inline_callbacks=True,
         )
         prefix = protocol.key(args.swarm)
         # positions and centroids come by tile (agents.node.view); neighbours' plans ride

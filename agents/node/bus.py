@@ -21,6 +21,8 @@ from typing import Any
 
 import zenoh
 
+from agents.node.tls import SecureDir, apply_tls, tls_endpoint
+
 LEASE_MS = 1000
 MIN_LEASE_MS, MAX_LEASE_MS = 100, 600_000  # below 100 ms a busy machine gives false alarms
 KEEP_ALIVE = 4  # keep-alives per lease
@@ -61,10 +63,20 @@ def make_config(
     listen: Sequence[str] = (),
     lease_ms: int = LEASE_MS,
     connect_timeout_ms: int = -1,
+    secure: SecureDir | None = None,
+    identity: str = "",
+    access: dict[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A zenoh.Config: mode "client", "peer" or "router"; endpoints like tcp/127.0.0.1:7447."""
+    """A zenoh.Config: mode "client", "peer" or "router"; endpoints like tcp/127.0.0.1:7447.
+
+    ``secure``: every link is mutual TLS as ``identity`` of that secure directory
+    (endpoints move to ``tls/``); ``access``: a router's access control (``sim.access``).
+    """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    if secure is not None:
+        connect = [tls_endpoint(ep) for ep in connect]
+        listen = [tls_endpoint(ep) for ep in listen]
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -84,6 +96,10 @@ def make_config(
         # agents retry forever at start-up (the router may come up after them);
         # one-shot tools pass a bound and fail with a clear error instead
         cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
+    if secure is not None:
+        apply_tls(cfg, secure, identity, listen=bool(listen))
+    if access is not None:
+        cfg.insert_json5("access_control", json.dumps(access))
     return cfg
 
 

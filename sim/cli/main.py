@@ -31,12 +31,54 @@ from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
+    from agents.node.tls import SecureDir
     from faults.plan import FaultPlan
     from sim.records import RunResult
     from sim.scenario import Scenario
 
 EXIT_USAGE = 2
 LINK_FAULT_STEP_TIMEOUT = 0.3  # [s]
+
+
+def _secure(args: argparse.Namespace) -> SecureDir | None:
+    """The --secure directory, read and checked (a SecureDirError exits 2)."""
+    from agents.node.tls import SecureDir
+
+    return SecureDir.load(args.secure) if getattr(args, "secure", None) else None
+
+
+def _warn_if_open(listen: list[str]) -> None:
+    """One line when an insecure router listens beyond loopback."""
+    for ep in listen:
+        host = ep.partition("/")[2].rpartition(":")[0].strip("[]")
+        if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
+            print(
+                f"drhcc sim: warning: {ep} is not loopback and the swarm is not --secure: "
+                f"anyone who reaches the port can steer the swarm (make keys with drhcc keys)",
+                file=sys.stderr,
+            )
+            return
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from agents.node.agent import parse_ids
+    from sim.keys import DEFAULT_ROUTER_NAMES, make_keys
+
+    try:
+        robots = parse_ids(args.robots)
+    except ValueError as err:
+        print(f"drhcc keys: --robots: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    root = Path(args.dir)
+    made = make_keys(root, robots, args.hosts or (), args.router_name or DEFAULT_ROUTER_NAMES)
+    for ident in made:
+        what = f"robots {','.join(map(str, ident.robots))}" if ident.robots else ident.role
+        print(f"{ident.name:<12} {what}")
+    print(
+        f"keys in {root}/: give each host ca.pem, identities.json and its identity's folder; "
+        f"keep ca.key off the robots"
+    )
+    return 0
 
 
 def _cmd_scenarios(_: argparse.Namespace) -> int:
@@ -102,8 +144,11 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         print(f"{name}: {err}", file=sys.stderr)
         return EXIT_USAGE
     connect = args.connect or [DEFAULT_ENDPOINT]
+    secure = _secure(args)
     try:
-        reply = request(args.swarm, connect, entry, after=args.after or 0.0, span=args.span)
+        reply = request(
+            args.swarm, connect, entry, after=args.after or 0.0, span=args.span, secure=secure
+        )
         stamped = reply["event"]
         if args.action in SIGNALS:
             for rid, pid in signal_holders(args.action, reply.get("pids", {})):
@@ -111,7 +156,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         elif args.action == "add":
             rid = int(stamped["id"])
             log = Path(args.log) if args.log else None
-            pid = spawn_agent(rid, connect, args.swarm, log)
+            pid = spawn_agent(rid, connect, args.swarm, log, secure)
             x, y = stamped["position"]
             print(f"add: robot {rid} at ({x:.4g}, {y:.4g}), agent pid {pid}")
         else:
@@ -208,6 +253,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     plan = _fault_plan(args, scenario)
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
+    secure = _secure(args)
+    if secure is not None and args.transport == "local":
+        print(
+            "drhcc run: --secure needs --transport zenoh (a local run has no links)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     progress = Progress(scenario.duration)
     try:
         if args.transport == "local":
@@ -241,6 +293,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 on_router=partial(_announce_router, args.swarm),
                 scene_hz=scene_hz,
                 startup_timeout=args.startup_timeout or STARTUP_TIMEOUT,
+                secure=secure,
             )
     finally:
         progress.close()
@@ -250,6 +303,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from agents.node.bus import Bus, make_config
+    from agents.node.tls import SIM
+    from sim.access import access_control
     from sim.cli.progress import Progress
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
@@ -258,11 +313,24 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
+    secure = _secure(args)
     if args.connect:
-        config = make_config("client", connect=args.connect, lease_ms=args.lease)
+        config = make_config(
+            "client", connect=args.connect, lease_ms=args.lease, secure=secure, identity=SIM
+        )
     else:
         listen = args.listen or [DEFAULT_ENDPOINT]
-        config = make_config("router", listen=listen, lease_ms=args.lease)
+        if secure is None:
+            _warn_if_open(listen)
+        access = access_control(secure) if secure is not None else None
+        config = make_config(
+            "router",
+            listen=listen,
+            lease_ms=args.lease,
+            secure=secure,
+            identity=SIM,
+            access=access,
+        )
     progress = Progress(scenario.duration)
     sim_config = SimConfig(
         scenario,
@@ -310,7 +378,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         if not (args.speed > 0 and args.speed < float("inf")):
             print("drhcc replay: --speed must be a positive number", file=sys.stderr)
             return EXIT_USAGE
-        sent = republish(path, args.connect or [DEFAULT_ENDPOINT], args.speed)
+        sent = republish(path, args.connect or [DEFAULT_ENDPOINT], args.speed, _secure(args))
         print(f"republished {sent} samples")
         return 0
     out_dir = Path(args.out) if args.out else path.parent / "replay"
@@ -444,6 +512,15 @@ def _hold_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _secure_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="mutual TLS and the router's access control, with the keys of DIR "
+        "(drhcc keys DIR --robots ...); endpoints become tls/",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drhcc",
@@ -469,6 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     _net_options(run)
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     run.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    _secure_option(run)
     _hold_option(run)
     _scene_option(run)
     run.add_argument(
@@ -487,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", choices=CONTROLLERS, help="override the controller")
     sim.add_argument("--out", help="output folder")
     sim.add_argument("--duration", type=float, help="override the duration [s]")
+    _secure_option(sim)
     _net_options(sim)
     _hold_option(sim)
     _scene_option(sim)
@@ -499,6 +578,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="--id I | --ids 0-9, --connect EP, --swarm NAME (see --help)",
     )
     agent.set_defaults(func=_cmd_agent)
+
+    keys = sub.add_parser(
+        "keys",
+        help="a certificate authority and certificates for a secure swarm (--secure DIR)",
+        description="Make DIR: a certificate authority, the simulator's and router's "
+        "certificate, an operator certificate (drhcc faults), and one certificate per robot "
+        "or, with --hosts, per agent host. The router allows each identity to speak only "
+        "for its own robots.",
+    )
+    keys.add_argument("dir", help="a new directory for the keys")
+    keys.add_argument("--robots", required=True, help="the robots' ids, e.g. 0-19 or 0-4,7")
+    keys.add_argument(
+        "--hosts",
+        nargs="+",
+        help="one identity per agent host: NAME=IDS speaks for IDS; a bare NAME takes a "
+        "share of the robots no host names (default: one identity per robot)",
+    )
+    keys.add_argument(
+        "--router-name",
+        action="append",
+        help="a DNS name or IP address agents dial the router by (repeat; default "
+        "localhost and 127.0.0.1): clients check the router's certificate against it",
+    )
+    keys.set_defaults(func=_cmd_keys)
 
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
@@ -522,6 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     flt.add_argument("--swarm", default="default", help="swarm name")
     flt.add_argument("--connect", action="append", help="router endpoint")
+    _secure_option(flt)
     flt.add_argument("--rate", type=float, help="drop/duplicate/reorder/corrupt probability")
     flt.add_argument("--mean", type=float, help="delay: mean [s]")
     flt.add_argument("--jitter", type=float, help="delay: +- jitter [s]")
@@ -548,6 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--speed", type=float, default=1.0, help="republish speed factor")
     rep.add_argument("--connect", action="append", help="router endpoint for --republish")
+    _secure_option(rep)
     rep.set_defaults(func=_cmd_replay)
 
     ins = sub.add_parser("inspect", help="channels, counts, robots, time span of a recording")

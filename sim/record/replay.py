@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from agents.node import protocol
+from agents.node.tls import SIM, SecureDir
 from sim.lockstep import integrate
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
@@ -430,7 +431,9 @@ def _channel_groups(channels: dict[str, int]) -> dict[str, tuple[int, int]]:
 # -- republish ---------------------------------------------------------------------------
 
 
-def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
+def republish(
+    path: Path, swarm_connect: list[str], speed: float = 1.0, secure: SecureDir | None = None
+) -> int:
     """Publish every recorded network sample again on Zenoh, paced like the recording.
 
     Raw samples only (topics outside ``/world/``, ``/foxglove/`` and ``/fault/``: a
@@ -442,6 +445,8 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
     :param swarm_connect: Zenoh endpoints to connect to as a client, e.g.
         ``["tcp/127.0.0.1:7447"]``.
     :param speed: playback speed, > 0 (1 = real time, 10 = ten times faster).
+    :param secure: connect with mutual TLS as the simulator's identity (it speaks for the
+        world, and a recording is the world's).
     :returns: the number of samples published.
     """
     if not (math.isfinite(speed) and speed > 0.0):
@@ -456,7 +461,7 @@ def republish(path: Path, swarm_connect: list[str], speed: float = 1.0) -> int:
         return 0
     from agents.node.bus import Bus, make_config  # the only module importing zenoh
 
-    bus = Bus(make_config("client", connect=list(swarm_connect)))
+    bus = Bus(make_config("client", connect=list(swarm_connect), secure=secure, identity=SIM))
     try:
         start = time.monotonic()
         t0 = samples[0].log_time_ns
