@@ -359,13 +359,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_agent(args: argparse.Namespace) -> int:
-    from agents.node.agent import main as agent_main
-    from faults.agent import link_factory
-
-    return agent_main(args.agent_args, link_factory=link_factory)
-
-
 def _cmd_replay(args: argparse.Namespace) -> int:
     from sim.record.outputs import summary_table
     from sim.record.replay import load_recording, replay, republish
@@ -577,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=argparse.REMAINDER,
         help="--id I | --ids 0-9, --connect EP, --swarm NAME (see --help)",
     )
-    agent.set_defaults(func=_cmd_agent)
+    # main() hands `drhcc agent ...` to the agent's own parser before this one runs
 
     keys = sub.add_parser(
         "keys",
@@ -697,6 +690,12 @@ def _terminate(signum: int, _frame: object) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["agent"]:  # its own parser: argparse's REMAINDER drops a leading --id
+        from agents.node.agent import main as agent_main
+        from faults.agent import link_factory
+
+        return agent_main(argv[1:], link_factory=link_factory)
     args = build_parser().parse_args(argv)
     if args.command != "agent":  # the agent installs its own handlers
         signal.signal(signal.SIGTERM, _terminate)

@@ -1,0 +1,304 @@
+"""Secure mode: certificates (``drhcc keys``), mutual TLS, and the router's access control.
+
+The router here is the product's: a router-mode session with ``sim.access``'s rules,
+on loopback; the clients hold the certificates ``drhcc keys`` made. A message that the
+router should drop is followed by a legitimate one from the same session on the same
+link (a sentinel): links deliver in order, so once the sentinel is in, the forged one
+would have been too.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.node.bus import Bus, make_config
+from agents.node.tls import SecureDir, SecureDirError, common_name
+from sim.access import access_control
+from sim.keys import make_keys, plan_identities
+from sim.launcher import free_port, run_zenoh
+from sim.scenario import load_scenario
+from tests.processes import drhcc
+
+SWARM = "drhcc/s"
+WAIT = 5.0  # [s] at most, for an event that must come
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory: pytest.TempPathFactory) -> SecureDir:
+    root = tmp_path_factory.mktemp("keys") / "k"
+    make_keys(root, list(range(6)))
+    return SecureDir.load(root)
+
+
+class Router:
+    """The secure router on loopback, and clients of it by identity."""
+
+    def __init__(self, keys: SecureDir) -> None:
+        self.keys = keys
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.bus = Bus(
+            make_config(
+                "router",
+                listen=[self.endpoint],
+                secure=keys,
+                identity="sim",
+                access=access_control(keys),
+            )
+        )
+        self.clients: list[Bus] = []
+
+    def client(self, identity: str, secure: SecureDir | None = None) -> Bus:
+        bus = Bus(
+            make_config(
+                "client",
+                connect=[self.endpoint],
+                connect_timeout_ms=3000,
+                secure=secure or self.keys,
+                identity=identity,
+            )
+        )
+        self.clients.append(bus)
+        return bus
+
+    def close(self) -> None:
+        for bus in self.clients:
+            bus.close()
+        self.bus.close()
+
+
+@pytest.fixture
+def router(keys: SecureDir) -> Iterator[Router]:
+    r = Router(keys)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _keys_until(bus: Bus, sentinel: str, kind: str = "put") -> list[str]:
+    """The keys of the events on bus up to and including the sentinel's."""
+    seen: list[str] = []
+    while True:
+        ev = bus.next_event(WAIT)
+        assert ev is not None, f"the sentinel {sentinel} never came; saw {seen}"
+        if ev.kind == kind or ev.kind == "put":
+            seen.append(ev.key)
+        if ev.key == sentinel:
+            return seen
+
+
+def _route_up(sender: Bus, key: str, *receivers: Bus) -> None:
+    """Put on key until every receiver has it: the route from sender is up (a client's
+    publisher sends only once it has heard of a subscriber). Then drain them."""
+    waiting = list(receivers)
+    while waiting:
+        sender.put(key, b"warm-up")
+        for bus in list(waiting):
+            ev = bus.next_event(0.2)
+            if ev is not None and ev.key == key:
+                waiting.remove(bus)
+    for bus in receivers:
+        while bus.next_event(0.05) is not None:
+            pass
+
+
+def test_an_agent_speaks_only_for_its_own_robots(router: Router) -> None:
+    """Robot 3's certificate may put on agent/3/**; its puts on another robot's keys, on
+    the world's keys and on fault requests reach neither robot 4 nor the simulator."""
+    robot3, robot4 = router.client("robot-3"), router.client("robot-4")
+    router.bus.subscribe(f"{SWARM}/**", remote_only=True)
+    robot4.subscribe(f"{SWARM}/**")
+    sentinel = f"{SWARM}/agent/3/tile/0/0/position"
+    _route_up(robot3, sentinel, robot4, router.bus)
+    forged = [
+        f"{SWARM}/agent/4/tile/0/0/position",
+        f"{SWARM}/agent/4/plan",
+        f"{SWARM}/robot/4/pose",
+        f"{SWARM}/sim/control",
+        f"{SWARM}/sim/world",
+        f"{SWARM}/fault/request",
+    ]
+    for key in forged:
+        robot3.put(key, b"forged")
+    robot3.put(sentinel, b"own")
+    at_robot4 = _keys_until(robot4, sentinel)
+    at_sim = _keys_until(router.bus, sentinel)
+    assert not set(forged) & set(at_robot4), at_robot4
+    assert not set(forged) & set(at_sim), at_sim
+
+
+def test_only_the_operator_requests_faults(router: Router) -> None:
+    operator, robot0 = router.client("operator"), router.client("robot-0")
+    router.bus.subscribe(f"{SWARM}/**", remote_only=True)
+    request = f"{SWARM}/fault/request"
+    _route_up(operator, request, router.bus)
+    _route_up(robot0, f"{SWARM}/agent/0/plan", router.bus)
+    robot0.put(request, b"from a robot")
+    robot0.put(f"{SWARM}/agent/0/plan", b"sentinel")
+    operator.put(f"{SWARM}/robot/1/pose", b"forged")  # the operator is not the world
+    operator.put(request, b"from the operator")
+    got = []
+    while len(got) < 2:
+        ev = router.bus.next_event(WAIT)
+        assert ev is not None, got
+        got.append((ev.key, ev.payload))
+    assert sorted(got) == [
+        (f"{SWARM}/agent/0/plan", b"sentinel"),
+        (request, b"from the operator"),
+    ]
+
+
+def test_a_forged_liveliness_token_is_seen_by_nobody(router: Router) -> None:
+    robot3, watcher = router.client("robot-3"), router.client("robot-5")
+    robot3.token(f"{SWARM}/alive/4/forged")
+    robot3.token(f"{SWARM}/alive/sim/forged")
+    robot3.token(f"{SWARM}/alive/3/own")  # declared last: the sentinel
+    watcher.watch_liveliness(f"{SWARM}/alive/**")
+    seen = _keys_until(watcher, f"{SWARM}/alive/3/own", kind="alive")
+    assert seen == [f"{SWARM}/alive/3/own"]
+
+
+def test_a_reply_with_another_robots_sample_is_dropped(router: Router) -> None:
+    """Agents answer tile queries; one may answer only with its own robots' samples."""
+    robot3, asker = router.client("robot-3"), router.client("robot-5")
+
+    def replies(_selector: str) -> list[tuple[str, bytes]]:
+        return [
+            (f"{SWARM}/agent/4/tile/0/0/position", b"forged"),
+            (f"{SWARM}/agent/3/tile/0/0/position", b"own"),
+        ]
+
+    robot3.answer(f"{SWARM}/agent/*/tile/**", replies)
+    got: list[str] = []
+    while not got:  # until the queryable's declaration has reached the router
+        got = [ev.key for ev in asker.query(f"{SWARM}/agent/*/tile/0/0/**", 1.0)]
+    assert got == [f"{SWARM}/agent/3/tile/0/0/position"]
+
+
+def test_strangers_cannot_connect(router: Router, tmp_path: Path) -> None:
+    """No certificate, a certificate of another authority, or plain TCP: refused."""
+    make_keys(tmp_path / "other", [3])
+    other = SecureDir.load(tmp_path / "other")
+    with pytest.raises(Exception, match="Unable to connect"):
+        router.client("robot-3", secure=other)
+    no_cert = make_config("client", connect=[router.endpoint], connect_timeout_ms=2000)
+    no_cert.insert_json5(
+        "transport/link/tls", json.dumps({"root_ca_certificate": str(router.keys.ca)})
+    )
+    with pytest.raises(Exception, match="Unable to connect"):
+        Bus(no_cert)
+    plain = router.endpoint.replace("tls/", "tcp/")
+    with pytest.raises(Exception, match="Unable to connect"):
+        Bus(make_config("client", connect=[plain], connect_timeout_ms=2000))
+
+
+def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
+    """Same scenario over mutual TLS and access control, and over plain TCP: the same
+    trajectory to the bit, nothing dropped."""
+    scenario = load_scenario("triangle-uniform-10", duration=0.3)
+    make_keys(tmp_path / "keys", scenario.ids)
+    secure = run_zenoh(scenario, tmp_path / "secure", secure=SecureDir.load(tmp_path / "keys"))
+    plain = run_zenoh(scenario, tmp_path / "plain")
+    assert secure.missed == 0 and secure.stale == 0
+    assert len(secure.steps) == len(plain.steps) > 0
+    for a, b in zip(secure.steps, plain.steps, strict=True):
+        assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
+    assert (tmp_path / "secure" / "run.mcap").stat().st_size > 0
+
+
+def test_identities_per_robot_and_per_host() -> None:
+    per_robot = plan_identities([0, 1, 2])
+    assert [(i.name, i.robots) for i in per_robot if i.role == "agent"] == [
+        ("robot-0", (0,)),
+        ("robot-1", (1,)),
+        ("robot-2", (2,)),
+    ]
+    hosts = plan_identities(list(range(10)), ["a", "b=0,1", "c"])
+    agents = {i.name: i.robots for i in hosts if i.role == "agent"}
+    assert agents == {"a": (2, 3, 4, 5), "b": (0, 1), "c": (6, 7, 8, 9)}
+    assert sorted(r for ids in agents.values() for r in ids) == list(range(10))
+
+
+@pytest.mark.parametrize(
+    ("hosts", "says"),
+    [
+        (["a=0-3"], "have no host"),
+        (["a=0-4", "a"], "taken"),
+        (["sim=0-4"], "taken"),
+        (["a=9"], "not in --robots"),
+        (["a/b"], "a name is"),
+    ],
+)
+def test_bad_hosts_are_refused(hosts: list[str], says: str) -> None:
+    with pytest.raises(SecureDirError, match=says):
+        plan_identities(list(range(5)), hosts)
+
+
+def test_the_agent_picks_the_identity_that_speaks_for_its_robots(tmp_path: Path) -> None:
+    make_keys(tmp_path / "k", list(range(6)), ["left=0-2", "right=3-5"])
+    keys = SecureDir.load(tmp_path / "k")
+    assert keys.for_robots([4, 5]).name == "right"
+    assert keys.for_robots([0]).cn == common_name("left")
+    with pytest.raises(SecureDirError, match=r"speaks for robots \[2, 3\]"):
+        keys.for_robots([2, 3])
+
+
+def test_keys_cli_makes_the_directory_and_refuses_bad_input(tmp_path: Path) -> None:
+    out = drhcc("keys", str(tmp_path / "k"), "--robots", "0-2", timeout=60)
+    assert out.returncode == 0, out.stderr
+    keys = SecureDir.load(tmp_path / "k")
+    assert [i.name for i in keys.agents()] == ["robot-0", "robot-1", "robot-2"]
+    for name in ("sim", "operator", "robot-1"):
+        cert, key = keys.files(name)
+        assert key.stat().st_mode & 0o077 == 0, f"{key} is readable by others"
+    again = drhcc("keys", str(tmp_path / "k"), "--robots", "0-2", timeout=60)
+    assert again.returncode == 2 and "already holds keys" in again.stderr
+    bad = drhcc("keys", str(tmp_path / "k2"), "--robots", "zero", timeout=60)
+    assert bad.returncode == 2 and "--robots" in bad.stderr
+
+
+def test_secure_options_refuse_bad_input(tmp_path: Path) -> None:
+    missing = drhcc("run", "paper-lqr-3-near", "--secure", str(tmp_path / "none"), timeout=60)
+    assert missing.returncode == 2 and "drhcc keys" in missing.stderr
+    make_keys(tmp_path / "k", [0, 1, 2])
+    local = drhcc(
+        "run", "paper-lqr-3-near", "--secure", str(tmp_path / "k"), "--transport", "local"
+    )
+    assert local.returncode == 2 and "--transport zenoh" in local.stderr
+    agent = drhcc("agent", "--ids", "5", "--secure", str(tmp_path / "k"), timeout=60)
+    assert agent.returncode == 2 and "speaks for robots [5]" in agent.stderr
+
+
+def test_an_open_insecure_router_says_so(tmp_path: Path) -> None:
+    """drhcc sim listening beyond loopback without --secure warns in one line."""
+    port = free_port()
+    out = drhcc(
+        "sim",
+        "paper-lqr-3-near",
+        "--listen",
+        f"tcp/0.0.0.0:{port}",
+        "--out",
+        str(tmp_path),
+        "--startup-timeout",
+        "0.5",
+        timeout=60,
+    )
+    warnings = [line for line in out.stderr.splitlines() if "anyone who reaches" in line]
+    assert len(warnings) == 1, out.stderr
+    quiet = drhcc(
+        "sim",
+        "paper-lqr-3-near",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--out",
+        str(tmp_path / "b"),
+        "--startup-timeout",
+        "0.5",
+        timeout=60,
+    )
+    assert "anyone who reaches" not in quiet.stderr
