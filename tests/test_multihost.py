@@ -70,6 +70,9 @@ def _tail(path: Path, lines: int = 40) -> str:
 SWARMS = {
     "20": (SCENARIO, "0-9", "10-19", None),
     "200": ("swarm-200", "0-99", "100-199", 0.25),
+    # mutual TLS and the router's access control, one identity per host: the same
+    # trajectory as in process (which the plain run equals too)
+    "20-secure": (SCENARIO, "0-9", "10-19", 0.5),
 }
 
 
@@ -77,7 +80,9 @@ SWARMS = {
 @pytest.mark.parametrize("size", list(SWARMS))
 def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, size: str) -> None:
     """20 robots on two agent hosts converge; 200 robots step in lockstep for 25 updates
-    and equal the in-process run to the bit. The sim host records every robot's plans."""
+    and equal the in-process run to the bit, and so do 20 robots of a secure swarm (each
+    host with its own certificate, the router's name its address on the bridge). The sim
+    host records every robot's plans."""
     scenario, ids_a, ids_b, duration = SWARMS[size]
     extra = ["--duration", str(duration)] if duration is not None else []
     out = tmp_path / "run"
@@ -85,18 +90,27 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     logs.mkdir()
     env = _env()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
+    secure: list[str] = []
+    if size.endswith("secure"):
+        from sim.keys import make_keys
+
+        hosts_ids = [f"host-a={ids_a}", f"host-b={ids_b}"]
+        ids = list(range(int(size.split("-")[0])))
+        make_keys(tmp_path / "keys", ids, hosts_ids, router_names=[hosts.addr["sim"]])
+        secure = ["--secure", str(tmp_path / "keys")]
+        endpoint = f"tls/{hosts.addr['sim']}:{PORT}"
     commands = {
         "sim": (
             "sim",
             [
                 "-m", "sim.cli", "sim", scenario, "--listen", endpoint, "--swarm", SWARM,
-                "--out", str(out), "--startup-timeout", "120", *extra,
+                "--out", str(out), "--startup-timeout", "120", *extra, *secure,
             ],
         ),
         "agent-a": ("a", ["-m", "agents.node.agent", "--ids", ids_a, "--connect", endpoint,
-                          "--swarm", SWARM]),
+                          "--swarm", SWARM, *secure]),
         "agent-b": ("b", ["-m", "agents.node.agent", "--ids", ids_b, "--connect", endpoint,
-                          "--swarm", SWARM]),
+                          "--swarm", SWARM, *secure]),
     }  # fmt: skip
     procs: dict[str, subprocess.Popen[str]] = {}
     files = []
@@ -147,7 +161,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
         f"final residual {summary['final_residual']:.2e} (tol {summary['residual_tol']:.2e}), "
         f"missed {summary['missed']}, dropped {summary['dropped']}"
     )
-    ids = list(range(int(size)))
+    ids = list(range(int(size.split("-")[0])))
     assert summary["ids"] == ids
     assert summary["missed"] == 0
     if duration is None:
