@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from agents.controllers import RobotView, build_local_problem
+from agents.node.tls import SecureDir
 from agents.qp import QPSolver
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.local import run_local
@@ -314,6 +315,23 @@ NET_SIZES = ((20, 20, 150), (100, 20, 100), (1000, 20, 20))
 SIM_OWN = ("sim_publish", "sim_cells", "sim_handle", "sim_finish")
 
 
+def _median_period(res: RunResult) -> float:
+    """Median wall time [s] of a step and its recording, first and last left out."""
+    mid = res.steps[1:-1]
+    return float(np.median([s.wall + s.timings.get("sim_record", 0.0) for s in mid]))
+
+
+def _keys_for(sc: Scenario, procs: int, root: Path) -> SecureDir:
+    """A secure directory with one agent identity per process of a plain run of sc with
+    ``procs`` processes, so that both runs group the robots alike."""
+    from sim.keys import make_keys
+    from sim.launcher import agent_groups
+
+    groups = agent_groups(sc.ids, sc.positions, procs)
+    make_keys(root, sc.ids, [f"p{i}={','.join(map(str, g))}" for i, g in enumerate(groups)])
+    return SecureDir.load(root)
+
+
 def bench_net(
     sizes: Sequence[tuple[int, int, int]] = NET_SIZES,
     quick: bool = False,
@@ -330,7 +348,7 @@ def bench_net(
 
     from sim.launcher import run_zenoh
 
-    rate_rows, phase_rows = [], []
+    rate_rows, phase_rows, secure_rows = [], [], []
     for n, procs, updates in sizes:
         updates = max(updates // 5, 6) if quick else updates
         sc = _fixed_steps(_swarm_at_scale(n), updates)
@@ -338,12 +356,12 @@ def bench_net(
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
         out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
         net = run_zenoh(sc, out, max_processes=procs)
+        secure = run_zenoh(sc, out / "secure", secure=_keys_for(sc, procs, out / "keys"))
         mid = net.steps[1:-1]
-        periods = np.array([s.wall + s.timings.get("sim_record", 0.0) for s in mid])
         own = np.array([sum(s.timings.get(key, 0.0) for key in SIM_OWN) for s in mid])
         record = np.array([s.timings.get("sim_record", 0.0) for s in mid])
         rx = net.received_per_robot_step
-        rate = 1.0 / float(np.median(periods))
+        rate = 1.0 / _median_period(net)
         local_rate = 1.0 / float(np.median(local_walls))
         rate_rows.append(
             [
@@ -361,6 +379,8 @@ def bench_net(
                 net.stale,
             ]
         )
+        secure_rate = 1.0 / _median_period(secure)
+        secure_rows.append([n, procs, rate, secure_rate, secure_rate / rate, secure.missed])
         keys = sorted({k for s in mid for k in s.timings})
         for key in keys:
             vals = np.array([s.timings.get(key, 0.0) for s in mid])
@@ -392,8 +412,23 @@ def bench_net(
         rate_rows,
     )
     phases = table(["robots", "phase", "who", "median [ms]", "p90 [ms]"], phase_rows)
+    secured = table(
+        [
+            "robots",
+            "agent processes",
+            "plain steps/s",
+            "secure steps/s",
+            "secure/plain",
+            "secure missed",
+        ],
+        secure_rows,
+    )
     return (
-        rates
+        "Secure (mutual TLS, one certificate per agent process, the router's access "
+        "control) against plain TCP, back to back:\n\n"
+        + secured
+        + "\n\n"
+        + rates
         + "\n\nsim own = "
         + " + ".join(SIM_OWN)
         + " (recording excluded). "
