@@ -10,19 +10,24 @@ would have been too.
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.node.tls import SecureDir, SecureDirError, common_name
 from sim.access import access_control
 from sim.keys import make_keys, plan_identities
 from sim.launcher import free_port, run_zenoh
 from sim.scenario import load_scenario
-from tests.processes import drhcc
+from tests.processes import ROOT, drhcc, pid_gone
 
 SWARM = "drhcc/s"
 WAIT = 5.0  # [s] at most, for an event that must come
@@ -302,3 +307,74 @@ def test_an_open_insecure_router_says_so(tmp_path: Path) -> None:
         timeout=60,
     )
     assert "anyone who reaches" not in quiet.stderr
+
+
+def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -> None:
+    """A held 5-robot secure run: the operator's certificate kills robot 3 and adds
+    robot 5 (whose agent connects with its own certificate); robot 0's certificate puts
+    a kill of robot 1 and garbage on fault/request, and neither reaches the simulator."""
+    make_keys(tmp_path / "k", list(range(6)))
+    keys = SecureDir.load(tmp_path / "k")
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    scenario = tmp_path / "held.toml"
+    scenario.write_text(
+        '[region]\nbox = [0, 0, 1, 1]\n[density]\nkind = "uniform"\n'
+        "[robots]\ncount = 5\nseed = 1\n[timing]\nduration = 60.0\n"
+    )
+    out_dir = tmp_path / "out"
+    swarm = "sec"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "run", str(scenario), "--hold", "--port", str(port)]
+        + ["--swarm", swarm, "--out", str(out_dir), "--secure", str(keys.root)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    added_pid = None
+    try:
+        assert run.stderr is not None
+        lines = [run.stderr.readline() for _ in range(3)]  # agents, router, stepping
+        assert ep in lines[1] and "residual" in lines[2], lines
+
+        def operator(*args: str) -> subprocess.CompletedProcess[str]:
+            return drhcc("faults", *args, "--swarm", swarm, "--connect", ep, "--secure",
+                         str(keys.root))  # fmt: skip
+
+        plain = drhcc(
+            "faults", "kill", "2", "--swarm", swarm, "--connect", ep.replace("tls", "tcp")
+        )
+        assert plain.returncode == 1 and "no router answered" in plain.stderr
+        robot0 = Bus(make_config("client", connect=[ep], secure=keys, identity="robot-0"))
+        with robot0:
+            request = {"event": {"kind": "kill", "robots": [1]}, "after": 0.0}
+            robot0.put(
+                protocol.key(swarm, "fault", "request"),
+                protocol.encode("inject", 0, 0, **request, nonce="n", host="h"),
+            )
+            robot0.put(protocol.key(swarm, "fault", "request"), b"\xc1 not msgpack")
+        add = operator("add", "--id", "5", "--position", "0.5,0.5", "--log",
+                       str(tmp_path / "added.log"))  # fmt: skip
+        assert add.returncode == 0 and "robot 5" in add.stdout, add.stderr
+        added_pid = int(add.stdout.split("agent pid")[1].split()[0])
+        kill = operator("kill", "3")
+        assert kill.returncode == 0 and "robot 3" in kill.stdout, kill.stderr
+        run.send_signal(signal.SIGINT)
+        _, stderr = run.communicate(timeout=240)
+        assert run.returncode == 0, stderr[-2000:]
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait(timeout=30)
+        if added_pid is not None and not pid_gone(added_pid, 15.0):
+            os.kill(added_pid, signal.SIGKILL)
+            pytest.fail(f"the added agent (pid {added_pid}) outlived the swarm")
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert [(a["id"], a["cause"]) for a in summary["added"]] == [(5, "added")]
+    assert [(r["id"], r["cause"]) for r in summary["removed"]] == [(3, "lost")]
+    assert sorted(summary["ids"]) == [0, 1, 2, 4, 5]  # robot 1 was never killed
+    assert summary["dropped"].get("not_msgpack", 0) == 0  # the garbage reached nobody
+    runtime = [e["text"] for e in summary["events"] if e["text"].endswith("(runtime)")]
+    assert [t.split()[1] for t in runtime] == ["add", "kill"]
