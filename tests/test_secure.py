@@ -26,6 +26,7 @@ from agents.node.tls import SecureDir, SecureDirError, common_name
 from sim.access import access_control
 from sim.keys import make_keys, plan_identities
 from sim.launcher import free_port, run_zenoh
+from sim.record.replay import republish
 from sim.scenario import load_scenario
 from tests.processes import ROOT, drhcc, pid_gone
 
@@ -204,7 +205,8 @@ def test_strangers_cannot_connect(router: Router, tmp_path: Path) -> None:
 
 def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
     """Same scenario over mutual TLS and access control, and over plain TCP: the same
-    trajectory to the bit, nothing dropped."""
+    trajectory to the bit, nothing dropped; the secure recording republishes onto a
+    secure router (replay --republish --secure) sample for sample."""
     scenario = load_scenario("triangle-uniform-10", duration=0.3)
     make_keys(tmp_path / "keys", scenario.ids)
     secure = run_zenoh(scenario, tmp_path / "secure", secure=SecureDir.load(tmp_path / "keys"))
@@ -213,7 +215,18 @@ def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
     assert len(secure.steps) == len(plain.steps) > 0
     for a, b in zip(secure.steps, plain.steps, strict=True):
         assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
-    assert (tmp_path / "secure" / "run.mcap").stat().st_size > 0
+    # the recording republishes onto a secure router, as the simulator's identity
+    keys = SecureDir.load(tmp_path / "keys")
+    router = Router(keys)
+    try:
+        router.bus.subscribe("drhcc/default/**", remote_only=True)  # within the rules
+        sent = republish(tmp_path / "secure" / "run.mcap", [router.endpoint], 20.0, keys)
+        got = 0
+        while got < sent and router.bus.next_event(WAIT) is not None:
+            got += 1
+    finally:
+        router.close()
+    assert sent > 0 and got == sent
 
 
 def test_identities_per_robot_and_per_host() -> None:
