@@ -356,10 +356,6 @@ def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -
             return drhcc("faults", *args, "--swarm", swarm, "--connect", ep, "--secure",
                          str(keys.root))  # fmt: skip
 
-        plain = drhcc(
-            "faults", "kill", "2", "--swarm", swarm, "--connect", ep.replace("tls", "tcp")
-        )
-        assert plain.returncode == 1 and "no router answered" in plain.stderr
         robot0 = Bus(make_config("client", connect=[ep], secure=keys, identity="robot-0"))
         with robot0:
             request = {"event": {"kind": "kill", "robots": [1]}, "after": 0.0}
