@@ -325,7 +325,8 @@ def test_an_open_insecure_router_says_so(tmp_path: Path) -> None:
 def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -> None:
     """A held 5-robot secure run: the operator's certificate kills robot 3 and adds
     robot 5 (whose agent connects with its own certificate); robot 0's certificate puts
-    a kill of robot 1 and garbage on fault/request, and neither reaches the simulator."""
+    a kill of robot 1 and garbage on fault/request, and neither reaches the simulator,
+    while garbage it puts next on its own key does."""
     make_keys(tmp_path / "k", list(range(6)))
     keys = SecureDir.load(tmp_path / "k")
     port = free_port()
@@ -358,12 +359,17 @@ def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -
 
         robot0 = Bus(make_config("client", connect=[ep], secure=keys, identity="robot-0"))
         with robot0:
+            # the simulator's token seen: the router has told robot 0 what it routes
+            robot0.watch_liveliness(protocol.key(swarm, "alive", "sim", "**"))
+            assert robot0.next_event(WAIT) is not None
             request = {"event": {"kind": "kill", "robots": [1]}, "after": 0.0}
             robot0.put(
                 protocol.key(swarm, "fault", "request"),
                 protocol.encode("inject", 0, 0, **request, nonce="n", host="h"),
             )
             robot0.put(protocol.key(swarm, "fault", "request"), b"\xc1 not msgpack")
+            # the sentinel: garbage on robot 0's own key does reach the simulator
+            robot0.put(protocol.key(swarm, "agent", 0, "plan"), b"\xc1 not msgpack")
         add = operator("add", "--id", "5", "--position", "0.5,0.5", "--log",
                        str(tmp_path / "added.log"))  # fmt: skip
         assert add.returncode == 0 and "robot 5" in add.stdout, add.stderr
@@ -384,6 +390,7 @@ def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -
     assert [(a["id"], a["cause"]) for a in summary["added"]] == [(5, "added")]
     assert [(r["id"], r["cause"]) for r in summary["removed"]] == [(3, "lost")]
     assert sorted(summary["ids"]) == [0, 1, 2, 4, 5]  # robot 1 was never killed
-    assert summary["dropped"].get("not_msgpack", 0) == 0  # the garbage reached nobody
+    # the sentinel only: the garbage on fault/request reached nobody
+    assert summary["dropped"].get("not_msgpack", 0) == 1, summary["dropped"]
     runtime = [e["text"] for e in summary["events"] if e["text"].endswith("(runtime)")]
     assert [t.split()[1] for t in runtime] == ["add", "kill"]
