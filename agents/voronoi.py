@@ -67,7 +67,7 @@ class CellMetrics:
     centroid: FloatArray
     area: float
     cost: float
-    massless: bool  # density vanished on the cell: centroid is the area centroid
+    massless: bool  # density vanished on the cell: the area centroid (flat: the generator)
 
 
 def _clip(
@@ -186,12 +186,15 @@ def all_cell_metrics(cells: Sequence[Cell], density: Density) -> list[CellMetric
 
 def _metrics_of(cell: Cell, mom: Moments) -> CellMetrics:
     """cell_metrics of a cell of 3 or more vertices from its moments ``mom``: the
-    centroid C = L / M, and J = 1/2 (Q - 2 p.L + ||p||^2 M) (the area centroid and J = 0
-    where the density vanished)."""
+    centroid C = L / M, and J = 1/2 (Q - 2 p.L + ||p||^2 M) (J = 0 and the area centroid
+    where the density vanished; a flat cell, of no area, has none: the generator, as a
+    cell of fewer than 3 vertices)."""
     p = cell.position
     if mom.mass <= MASS_EPS * mom.area:
         area_mom = polygon_moments_uniform(cell.vertices)
-        return CellMetrics(mom.mass, area_mom.first / area_mom.mass, mom.area, 0.0, True)
+        flat = not area_mom.mass > 0.0  # two robots at one point on S's boundary, say
+        centroid = p.copy() if flat else area_mom.first / area_mom.mass
+        return CellMetrics(mom.mass, centroid, mom.area, 0.0, True)
     centroid = mom.first / mom.mass
     cost = 0.5 * (mom.second - 2.0 * float(p @ mom.first) + float(p @ p) * mom.mass)
     return CellMetrics(mom.mass, centroid, mom.area, max(cost, 0.0), False)

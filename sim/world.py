@@ -12,8 +12,10 @@ to the per-update ``world/*`` channels that the in-process runner writes too.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import cached_property, partial
@@ -25,7 +27,7 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.errors import DrhccError
-from agents.node import protocol
+from agents.node import protocol, trust
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import Bus, Event
 from agents.tessellation import Tessellation, tessellate
@@ -41,6 +43,7 @@ from sim.record.outputs import _step_messages as step_messages
 from sim.record.recording import Recorder
 from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario
+from sim.truth import Truth
 
 DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
 STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
@@ -168,7 +171,14 @@ class Simulator:
     k: int = 0  # the current update
     handle_time: float = 0.0  # [s] spent handling samples, summed (the step's cost)
     plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
-    reported: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's centroids
+    #: step k's centroids, each as vetted: its ``exact`` says whether it may stand for
+    #: the true one (sim/truth.py)
+    reported: dict[int, dict[str, Any]] = field(default_factory=dict)
+    truth: Truth = field(init=False)  # what the agents' messages are checked against
+    _finish_at: int | None = field(default=None, init=False)  # the last step, once finish
+
+    def __post_init__(self) -> None:
+        self.truth = Truth.of(self.config.scenario, self.config.stale_limit)
 
     @property
     def scenario(self) -> Scenario:
@@ -264,16 +274,27 @@ class Simulator:
         try:
             if kind not in protocol.SCHEMAS:
                 raise protocol.ProtocolError("bad_key", ev.key)
-            # everything is decoded, so malformed traffic is counted where it is seen
-            msg = protocol.decode(kind, ev.payload, rid)
+            # everything is decoded, so malformed traffic is counted where it is seen,
+            # and checked against the truth, so are lies (sim/truth.py)
+            self._take(kind, rid, protocol.decode(kind, ev.payload, rid))
         except protocol.ProtocolError as err:
             self.dropped.drop(err.reason)
-            return
+
+    def _take(self, kind: str, rid: int, msg: dict[str, Any]) -> None:
+        """A decoded message of robot rid, used once it agrees with the truth (else
+        ProtocolError with the reason it is dropped for)."""
         if kind == "bye":
+            if rid not in self.members.world and rid not in self.members.absent:
+                raise trust.refuse(trust.NOT_MEMBER, f"robot {rid} says bye")
             self.members.said_bye(rid)
-        elif kind == "centroid" and msg["k"] == self.k:
-            self.reported[rid] = msg
+        elif kind == "position":
+            self.truth.vet_position(rid, msg)
+        elif kind == "centroid":
+            exact = self.truth.vet_centroid(rid, msg)
+            if msg["k"] == self.k:
+                self.reported[rid] = {**msg, "exact": exact}
         elif kind == "plan":
+            self.truth.vet_plan(rid, msg)
             self._plan(rid, msg)
 
     def _token(self, ev: Event) -> None:
@@ -301,10 +322,7 @@ class Simulator:
             )
 
     def _plan(self, rid: int, msg: dict[str, Any]) -> None:
-        """A decoded ``agent/<rid>/plan``: its counters, and the plan if of this step."""
-        if len(msg["u"]) != self.scenario.params.horizon:
-            self.dropped.drop("schema")  # plan length != horizon
-            return
+        """A vetted ``agent/<rid>/plan``: its counters, and the plan if of this step."""
         self.traffic.agent_dropped[rid] = msg["dropped"]
         self.traffic.agent_stale[rid] = msg.get("stale", 0)
         if "faults" in msg:
@@ -409,55 +427,21 @@ class Simulator:
     # -- the run -----------------------------------------------------------------------
 
     def run(self) -> RunResult:
-        """Step the world to the end (the lockstep core's stop rule) and say stop."""
+        """Step the world to the end (the lockstep core's stop rule) and say stop.
+
+        A step that raises ends the run cleanly: the error is a world event (recorded,
+        and in the result's events, so in summary.json), the agents are told to stop,
+        and the result holds every update finished before it."""
         lock = Lockstep(self.scenario)
         previous_neighbours: dict[int, tuple[int, ...]] = {}
-        finish_at: int | None = None  # the step the run ends at, once finish is set
         for k, t in lock.updates():
             self.k = k
-            t0 = time.perf_counter()
-            handled_before = self.handle_time
-            if self.before_step is not None:
-                self.before_step(self, t)
-            self._drain()  # what came in since the last step, tokens too
-            self._update_membership(t)
-            ids, positions = self.members.ids(), self.members.positions()
-            self.plans, self.reported = {}, {}
-            self._publish_poses(k, t, ids, positions)
-            # while the agents work the sim cuts the cells for the record
-            t_pub = time.perf_counter()
-            cells = tessellate(self.scenario.region, ids, positions)
-            t_cells = time.perf_counter()
-            self._pump(
-                time.monotonic() + self.config.step_timeout, partial(self._step_complete, ids)
-            )
-            t_plans = time.perf_counter()
-            centroids, costs = self._centroids(cells)
-            rec = lock.measure(
-                k, t, ids, positions, cells, centroids, costs, {"sim_cells": t_cells - t_pub}
-            )
-            self._neighbour_events(t, cells, previous_neighbours)
-            if self.finish.is_set() and finish_at is None:
-                finish_at = k + 1  # one more step: it takes in what was noticed until now
-            forced = (finish_at is not None and k >= finish_at) or (
-                self.config.wall_limit is not None
-                and time.perf_counter() - lock.start > self.config.wall_limit
-            )
-            if lock.is_last(rec, settled=self.settled(t), forced=forced):
-                lock.finish(rec, t0)
-                self._finish_step(rec, [])
+            try:
+                if self._step(lock, k, t, previous_neighbours):
+                    break
+            except Exception as err:  # noqa: BLE001 - any error: recorded, the run ends
+                self._failed(lock, k, t, err)
                 break
-            missed = [rid for rid in ids if rid not in self.plans]
-            plans = lock.take_plans(rec, [self._result(self.plans.get(rid)) for rid in ids])
-            self.members.move(ids, lock.advance(positions, plans))
-            rec.timings["sim_publish"] = t_pub - t0
-            rec.timings["sim_wait_plans"] = t_plans - t_cells
-            rec.timings["sim_handle"] = self.handle_time - handled_before
-            rec.timings["sim_finish"] = time.perf_counter() - t_plans
-            lock.finish(rec, t0)
-            t_record = time.perf_counter()
-            self._finish_step(rec, missed)
-            rec.timings["sim_record"] = time.perf_counter() - t_record
         self.put(
             f"{self.prefix}/sim/control",
             protocol.encode("control", self.k, self.k * self.scenario.params.h_c, cmd="stop"),
@@ -475,9 +459,80 @@ class Simulator:
             events=list(self.events),
         )
 
+    def _step(
+        self, lock: Lockstep, k: int, t: float, previous_neighbours: dict[int, tuple[int, ...]]
+    ) -> bool:
+        """Update k at t [s]: pose, collect, measure, integrate, record. True: it was the
+        last (the stop rule), and it is recorded as the final update."""
+        t0 = time.perf_counter()
+        handled_before = self.handle_time
+        if self.before_step is not None:
+            self.before_step(self, t)
+        self._drain()  # what came in since the last step, tokens too
+        self._update_membership(t)
+        ids, positions = self.members.ids(), self.members.positions()
+        self.plans, self.reported = {}, {}
+        self._publish_poses(k, t, ids, positions)
+        # while the agents work the sim cuts the cells for the record
+        t_pub = time.perf_counter()
+        cells = tessellate(self.scenario.region, ids, positions)
+        self.truth.cut(cells)
+        t_cells = time.perf_counter()
+        self._pump(time.monotonic() + self.config.step_timeout, partial(self._step_complete, ids))
+        t_plans = time.perf_counter()
+        timings = {"sim_cells": t_cells - t_pub}
+        centroids, costs, borrowed = self._centroids(cells)
+        rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
+        self._neighbour_events(t, cells, previous_neighbours)
+        if self.finish.is_set() and self._finish_at is None:
+            self._finish_at = k + 1  # one more step: it takes in what was noticed until now
+        forced = (self._finish_at is not None and k >= self._finish_at) or (
+            self.config.wall_limit is not None
+            and time.perf_counter() - lock.start > self.config.wall_limit
+        )
+        last = lock.is_last(rec, settled=self.settled(t), forced=forced)
+        if last and lock.converged and borrowed:
+            # converged on the agents' word: a run stops as converged on its own centroids
+            centroids, costs, _ = self._centroids(cells, borrow=False)
+            rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
+            last = lock.is_last(rec, settled=self.settled(t), forced=forced)
+        if last:
+            lock.finish(rec, t0)
+            self._finish_step(rec, [])
+            return True
+        missed = [rid for rid in ids if rid not in self.plans]
+        plans = lock.take_plans(rec, [self._result(self.plans.get(rid)) for rid in ids])
+        self.members.move(ids, lock.advance(positions, plans))
+        rec.timings["sim_publish"] = t_pub - t0
+        rec.timings["sim_wait_plans"] = t_plans - t_cells
+        rec.timings["sim_handle"] = self.handle_time - handled_before
+        rec.timings["sim_finish"] = time.perf_counter() - t_plans
+        lock.finish(rec, t0)
+        t_record = time.perf_counter()
+        self._finish_step(rec, missed)
+        rec.timings["sim_record"] = time.perf_counter() - t_record
+        return False
+
+    def _failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
+        """Update k raised: the error as a world event (and on stderr). A run that failed
+        before finishing any update gets one of the world as it is, measured by the
+        simulator alone, so that it still has a summary."""
+        traceback.print_exception(err, file=sys.stderr)
+        self._event(t, f"step {k} failed: {type(err).__name__}: {err}", kind="error")
+        if lock.steps:
+            return
+        ids, positions = self.members.ids(), self.members.positions()
+        cells = tessellate(self.scenario.region, ids, positions)
+        centroids, costs, _ = self._centroids(cells, borrow=False)
+        rec = lock.measure(k, t, ids, positions, cells, centroids, costs)
+        lock.finish(rec, time.perf_counter())
+        self._finish_step(rec, [])
+
     def _publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
         """B1's input: the world of step k once (who is in it, and in which tile), then
-        every robot's sensed pose p_i(t_k) [m]."""
+        every robot's sensed pose p_i(t_k) [m]; the truth the agents' messages of step k
+        are checked against."""
+        self.truth.pose(k, ids, positions)
         self.put(
             f"{self.prefix}/sim/world",
             protocol.encode("world", k, t, ids=ids, tiles=self.config.grid.indices(positions)),
@@ -524,31 +579,31 @@ class Simulator:
         """Every robot in the world has sent its centroid and plan, or is gone."""
         return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
 
-    def _centroids(self, cells: Tessellation) -> tuple[FloatArray, list[float]]:
-        """The true C_i and J_i per robot: as an agent reported them when it cut its cell
-        from exact data (the same function on the same cell, so the same numbers);
-        computed here where missing or made from partial data.
+    def _centroids(
+        self, cells: Tessellation, borrow: bool = True
+    ) -> tuple[FloatArray, list[float], int]:
+        """The true C_i and J_i per robot, and how many were the agents' (``borrow``): as
+        an agent reported them when it cut its cell from exact data (the same function on
+        the same cell, so the same numbers); computed here where missing, made from
+        partial data, or not consistent with the truth.
 
-        ``cells`` are the vectorised cut's. A robot whose agent reported exact data with
-        the same neighbours keeps its cell; every other robot's cell is cut again by the
-        reference (voronoi_cell, what the agents run) for the record, and its report is
-        taken only if it has that cell's neighbours."""
-        centroids, costs = [], []
+        ``cells`` are the vectorised cut's. A report stands for the true centroid only as
+        vetted on arrival (``Truth.vet_centroid``: exact, with the neighbours of the cell,
+        inside it), which also replaced the cell by the reference's where the vectorised
+        one had other neighbours; every other robot's cell is cut again by the reference
+        (voronoi_cell, what the agents run) for the record, and its centroid computed."""
+        centroids, costs, borrowed = [], [], 0
         for row, cell in enumerate(cells):
-            msg = self.reported.get(cell.owner)
-            exact = msg is not None and msg.get("exact") is True
-            said = None if msg is None else tuple(msg["neighbours"])
-            if not exact or said != cell.neighbours:
-                cell = cells.exact(row)
-            # an agent that missed someone's position (loss, partition) cut another cell
-            if msg is not None and exact and said == cell.neighbours:
+            msg = self.reported.get(cell.owner) if borrow else None
+            if msg is not None and msg["exact"]:
                 centroids.append(np.array(msg["c"], dtype=float))
                 costs.append(float(msg["cost"]))
+                borrowed += 1
             else:
-                met = cell_metrics(cell, self.scenario.density)
+                met = cell_metrics(cells.exact(row), self.scenario.density)
                 centroids.append(met.centroid)
                 costs.append(met.cost)
-        return np.array(centroids).reshape(-1, 2), costs
+        return np.array(centroids).reshape(-1, 2), costs, borrowed
 
     def _finish_step(self, rec: StepRecord, missed: list[int]) -> None:
         """Record update ``rec`` (world/*; the cells and the Foxglove scene at the scene's

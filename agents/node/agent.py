@@ -14,10 +14,11 @@ Per update k, for each hosted robot (lockstep with the simulator):
    ``agent/<id>/plan`` (C1-C3): the simulator applies it, neighbours estimate from it.
 
 A robot whose message misses the deadline is used with its last known data (a plan is
-shifted by its age); payloads that fail ``agents.node.protocol.decode`` are dropped and
-counted, and the count travels in every plan. The process holds one liveliness token
-per robot, exits on the simulator's ``stop`` or when the simulator's token disappears,
-and closes its session in ``finally`` on SIGINT / SIGTERM.
+shifted by its age); payloads that fail ``agents.node.protocol.decode``, or contradict
+the step's world (``agents.node.trust``), are dropped and counted, and the count travels
+in every plan. The process holds one liveliness token per robot, exits on the
+simulator's ``stop`` or when the simulator's token disappears, and closes its session in
+``finally`` on SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.controllers import Controller, RobotView, make_controller
 from agents.density import Density, DensityError, density_from_table
-from agents.node import protocol
+from agents.node import protocol, trust
 from agents.node.bus import (
     DEFAULT_ENDPOINT,
     LEASE_MS,
@@ -235,6 +236,11 @@ class SwarmSetup:
     positions: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # starts [m]
 
     @property
+    def input_bound(self) -> float:
+        """[m/s] the largest input a neighbour's plan may hold (agents.node.trust)."""
+        return trust.input_bound(self.params, self.region)
+
+    @property
     def step_move(self) -> float:
         """[m] the farthest a robot moves in one update: sqrt(2) u_max m dt (input box)."""
         p = self.params
@@ -369,15 +375,13 @@ class AgentProcess:
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
                 p = np.array(m["p"])
+                u = self._vet_position(m, p)
                 self.world.positions.setdefault(m["k"], {})[m["id"]] = p
                 self.world.remember(self.world.latest_pos, m["id"], m["k"], p)
                 for robot in self.robots.values():
                     if robot.k == m["k"]:
                         robot.awaiting.discard(m["id"])
-                if "u" in m:
-                    u = np.array(m["u"], dtype=float).reshape(-1, 2)
-                    if len(u) != self.setup.params.horizon:
-                        raise protocol.ProtocolError("schema", "plan length != horizon")
+                if u is not None:
                     self.world.plans.setdefault(m["id"], {})[m["uk"]] = u
             elif kind in ("centroid", "plan") and rid is not None:
                 # decoded only when a hosted robot needs it (most are not neighbours)
@@ -390,6 +394,33 @@ class AgentProcess:
                 self._new_link_table(protocol.decode("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
+
+    def _world_of(self, rid: int, k: int) -> Members | None:
+        """The world of step k, for a sample robot rid sent at step k: ``wrong_step`` if
+        that world has not come (the simulator publishes a step's world before its poses,
+        and a robot's samples of the step follow its pose, so through the router the
+        world arrives first), ``not_member`` if rid is not in it; None for a step whose
+        world is forgotten already (a late sample, not checked against it)."""
+        if k > max(self.world.members, default=-1):
+            raise trust.refuse(trust.WRONG_STEP, f"robot {rid}'s step {k} has no world yet")
+        members = self.world.members.get(k)
+        if members is not None and rid not in members.order:
+            raise trust.refuse(trust.NOT_MEMBER, f"robot {rid} is not in the world of step {k}")
+        return members
+
+    def _vet_position(self, m: dict[str, Any], p: FloatArray) -> FloatArray | None:
+        """A decoded position p [m] checked against what this agent knows (its world's
+        step, members and tiles: ``wrong_step``, ``not_member``, ``wrong_position``),
+        and the plan it carries (``infeasible_plan``); returns that plan (N,2) [m/s]."""
+        rid, k = m["id"], m["k"]
+        members = self._world_of(rid, k)
+        if members is not None and members.tiles[members.order[rid]] != self.setup.grid.index(p):
+            raise trust.refuse(trust.WRONG_POSITION, f"robot {rid} is not in that tile")
+        if "u" not in m:
+            return None
+        if m["uk"] >= k:
+            raise trust.refuse(trust.WRONG_STEP, f"a plan of step {m['uk']} sent at step {k}")
+        return trust.check_plan(m["u"], self.setup.params.horizon, self.setup.input_bound)
 
     def _new_link_table(self, table: dict[str, Any]) -> None:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
@@ -414,14 +445,17 @@ class AgentProcess:
         for kind, payload in pending:
             try:
                 m = protocol.decode(kind, payload, rid)
+                self._world_of(rid, m["k"])
                 if kind == "centroid":
                     c = np.array(m["c"])
+                    own = self.world.positions.get(m["k"], {}).get(rid)
+                    trust.check_centroid_point(c, self.setup.region, own)
                     self.world.centroids.setdefault(m["k"], {})[rid] = c
                     self.world.remember(self.world.latest_cen, rid, m["k"], c)
                 else:
-                    u = np.array(m["u"], dtype=float).reshape(-1, 2)
-                    if len(u) != self.setup.params.horizon:
-                        raise protocol.ProtocolError("schema", "plan length != horizon")
+                    u = trust.check_plan(
+                        m["u"], self.setup.params.horizon, self.setup.input_bound, m["cost"]
+                    )
                     self.world.plans.setdefault(rid, {})[m["k"]] = u
             except protocol.ProtocolError as err:
                 self.world.dropped.drop(err.reason)

@@ -28,7 +28,9 @@ lists of floats [m] or [m/s].
 Everything from the network is untrusted: ``decode`` refuses payloads over
 ``MAX_PAYLOAD`` bytes, unpacks with msgpack's size limits, checks the schema and that
 every number is finite, and that the id in the payload is the one in the key. A refused
-payload raises ``ProtocolError`` with a short ``reason`` that callers count.
+payload raises ``ProtocolError`` with a short ``reason`` that callers count. A
+well-formed message is then checked against what the receiver knows
+(``agents.node.trust``: its reasons, such as ``wrong_position``).
 """
 
 from __future__ import annotations

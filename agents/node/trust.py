@@ -1,0 +1,108 @@
+"""What a well-formed message may claim: the plausibility rules and their drop reasons.
+
+``protocol.decode`` makes sure a payload is well formed; that does not make it true. In
+insecure mode any client that reaches the router can publish well-formed messages on
+any key, with the id in the payload matching the key. So whoever knows better checks:
+the simulator owns the true positions and cells (``sim/truth.py``); an agent knows the
+world of each step. A message that fails a check is dropped and counted under its reason, as a
+malformed one is (docs/reliability.md, "What is checked against what is known").
+``REASONS`` lists these reasons, in this one place (the decode's own are in
+``protocol.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from agents.arrays import FloatArray
+from agents.node.protocol import ProtocolError
+from agents.params import ControllerParams
+from agents.region import ConvexRegion
+
+WRONG_STEP = "wrong_step"
+NOT_MEMBER = "not_member"
+WRONG_POSITION = "wrong_position"
+WRONG_CENTROID = "wrong_centroid"
+INFEASIBLE_PLAN = "infeasible_plan"
+
+#: every reason a plausibility check drops a message for, and what it means
+REASONS: dict[str, str] = {
+    WRONG_STEP: "a step k not posed yet (from the future), or older than the staleness "
+    "rule uses (k < newest - stale_limit)",
+    NOT_MEMBER: "the sender is not in the world of that step",
+    WRONG_POSITION: "not the robot's true position of that step (simulator), or not in "
+    "the tile the step's world names for the robot (agents)",
+    WRONG_CENTROID: "a centroid, mass or cost no cell can have: outside S, a negative "
+    "mass or cost, a mass above S's, a cost above 1/2 R^2 M; or, claimed exact, not in "
+    "the robot's true cell or not with the simulator's neighbours",
+    INFEASIBLE_PLAN: "a plan of the wrong length, with an input beyond the bound the "
+    "controller obeys, or with a negative or overflowing cost",
+}
+
+#: [1/m * diam(S)] how far a point may lie outside S, a centroid outside its cell (the
+#: integration's centroid accuracy), and still be plausible
+CENTROID_TOL = 1e-6
+#: relative slack on a cell's mass against S's (two integrations, each to 1e-6 of its mass)
+MASS_TOL = 1e-3
+#: relative slack on the input bound: a QP solution meets its box to the solver's tolerance
+INPUT_TOL = 1e-6
+#: a plan's cost H_i* at most: n such costs still add up to a finite H*
+MAX_PLAN_COST = 1e300
+#: the controllers whose plans obey the input box |u|_inf <= u_max
+BOXED = ("drhcc", "lloyd")
+
+
+def refuse(reason: str, detail: str) -> ProtocolError:
+    """The error a failed check raises: dropped and counted under ``reason``."""
+    return ProtocolError(reason, detail)
+
+
+def input_bound(params: ControllerParams, region: ConvexRegion) -> float:
+    """[m/s] the largest |u|_inf a plan may hold: u_max for the controllers that obey the
+    input box (drhcc, lloyd); lqr has none, so diam(S) / dt: no plan may carry a robot
+    across S within one dt step."""
+    if params.kind in BOXED:
+        return params.u_max * (1.0 + INPUT_TOL)
+    return region.diameter / params.dt
+
+
+def check_plan(u: Any, horizon: int, bound: float, cost: float | None = None) -> FloatArray:
+    """A plan (N,2) [m/s] as an array, or ``infeasible_plan``: N != horizon, an input with
+    |u|_inf > bound [m/s], or a cost H_i* (a sum of squares) below 0 or above
+    MAX_PLAN_COST."""
+    plan = np.asarray(u, dtype=float).reshape(-1, 2)
+    if len(plan) != horizon:
+        raise refuse(INFEASIBLE_PLAN, f"{len(plan)} inputs, the horizon is {horizon}")
+    if len(plan) and float(np.max(np.abs(plan))) > bound:
+        raise refuse(INFEASIBLE_PLAN, f"an input beyond {bound:g} m/s")
+    if cost is not None and not 0.0 <= cost <= MAX_PLAN_COST:
+        raise refuse(INFEASIBLE_PLAN, f"cost {cost:g}")
+    return plan
+
+
+def check_centroid_point(
+    c: FloatArray, region: ConvexRegion, position: FloatArray | None = None
+) -> None:
+    """``wrong_centroid`` unless the centroid c [m] is a point of S, up to CENTROID_TOL
+    diam(S), or the robot's own ``position`` [m] (if known): the centroid of a flat or
+    empty cell, which a robot outside S may have."""
+    tol = CENTROID_TOL * region.diameter
+    if position is not None and float(np.hypot(*(c - position))) <= tol:
+        return
+    outside = float(region.distance_outside(c))
+    if outside > tol:
+        raise refuse(WRONG_CENTROID, f"centroid {outside:.3g} m outside S")
+
+
+def check_mass_cost(
+    mass: float, cost: float, position: FloatArray, region: ConvexRegion, total_mass: float
+) -> None:
+    """``wrong_centroid`` unless 0 <= M_i <= M(S) and 0 <= J_i <= 1/2 R^2 M_i, with R [m]
+    the farthest a point of S lies from the robot's position: what any cell of S has."""
+    if not 0.0 <= mass <= total_mass * (1.0 + MASS_TOL):
+        raise refuse(WRONG_CENTROID, f"mass {mass:g} (S has {total_mass:g})")
+    far2 = float(np.max(np.sum((region.vertices - position) ** 2, axis=1)))
+    if not 0.0 <= cost <= 0.5 * far2 * mass * (1.0 + MASS_TOL):
+        raise refuse(WRONG_CENTROID, f"cost {cost:g} for mass {mass:g}")

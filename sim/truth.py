@@ -1,0 +1,156 @@
+"""What the simulator knows for sure, and the checks of what agents say against it.
+
+The simulator owns the true positions and cuts every cell from them. So it checks every
+``agent/<id>/...`` message it hears (``agents.node.trust`` has the reasons):
+
+- its step k: posed already, and not older than the staleness rule uses
+  (``wrong_step``); its sender: in the world of step k (``not_member``);
+- a position: the robot's true position of step k (``wrong_position``);
+- a centroid: a mass and cost some cell can have and a point of S (``wrong_centroid``);
+  claimed ``exact`` for the current step, also the simulator's neighbours and a point
+  of the robot's true cell, else it is not exact (``wrong_centroid``);
+- a plan (and the plan a position carries): the horizon's length, inputs within the
+  controller's bound, a cost that is a cost (``infeasible_plan``).
+
+What fails is dropped; the simulator uses its own values instead (it computes the
+centroid itself; a robot without a plan holds still).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents.arrays import FloatArray
+from agents.integrate import polygon_moments
+from agents.node import trust
+from agents.node.trust import NOT_MEMBER, WRONG_CENTROID, WRONG_POSITION, WRONG_STEP, refuse
+from agents.region import ConvexRegion
+from agents.tessellation import Tessellation
+from agents.voronoi import Cell
+from sim.scenario import Scenario
+
+#: [1/m * diam(S)] a reported position differs from the true one by at most this (the
+#: agent sends back the very floats it was posed at)
+POSITION_TOL = 1e-12
+
+
+@dataclass
+class Truth:
+    """The true positions of the last ``stale_limit + 1`` posed steps and the current
+    step's cells: what the simulator checks the agents' messages against."""
+
+    region: ConvexRegion
+    horizon: int  # [steps] N
+    bound: float  # [m/s] the input bound plans obey (trust.input_bound)
+    stale_limit: int  # [steps] how late a message may legitimately be
+    total_mass: float  # M(S), the density's mass over all of S
+    k: int = -1  # the newest posed step
+    posed: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
+    cells: Tessellation | None = None  # step k's cells, once cut
+    rows: dict[int, int] = field(default_factory=dict)  # id -> row of ``cells``
+
+    @classmethod
+    def of(cls, scenario: Scenario, stale_limit: int) -> Truth:
+        region, params = scenario.region, scenario.params
+        return cls(
+            region,
+            params.horizon,
+            trust.input_bound(params, region),
+            stale_limit,
+            polygon_moments(region.vertices, scenario.density).mass,
+        )
+
+    # -- what the simulator tells it -------------------------------------------------------
+
+    def pose(self, k: int, ids: list[int], positions: FloatArray) -> None:
+        """Step k is posed: robots ``ids`` at ``positions`` (n,2) [m]; its cells follow."""
+        self.k = k
+        self.posed[k] = {rid: positions[i] for i, rid in enumerate(ids)}
+        for old in [s for s in self.posed if s < k - self.stale_limit]:
+            del self.posed[old]
+        self.cells, self.rows = None, {}
+
+    def cut(self, cells: Tessellation) -> None:
+        """Step k's true cells (rows in world order)."""
+        self.cells = cells
+        self.rows = {rid: row for row, rid in enumerate(cells.ids)}
+
+    # -- the checks ----------------------------------------------------------------------
+
+    def true_position(self, rid: int, k: int) -> FloatArray:
+        """rid's true position at step k [m]; ``wrong_step`` for a step not posed or too
+        old, ``not_member`` for a robot not in that step's world."""
+        if k > self.k:
+            raise refuse(WRONG_STEP, f"step {k} is not posed yet (now {self.k})")
+        if k not in self.posed:
+            raise refuse(WRONG_STEP, f"step {k} is older than the staleness rule uses")
+        p = self.posed[k].get(rid)
+        if p is None:
+            raise refuse(NOT_MEMBER, f"robot {rid} is not in the world of step {k}")
+        return p
+
+    def vet_position(self, rid: int, msg: dict[str, Any]) -> None:
+        """A decoded ``position``: of a posed step, at the robot's true position, and its
+        plan (if any) feasible."""
+        p = self.true_position(rid, msg["k"])
+        if float(np.max(np.abs(np.asarray(msg["p"]) - p))) > POSITION_TOL * self.region.diameter:
+            raise refuse(WRONG_POSITION, f"robot {rid} at step {msg['k']} is at {p.tolist()}")
+        if "u" in msg:
+            if msg["uk"] >= msg["k"]:
+                raise refuse(WRONG_STEP, f"a plan of step {msg['uk']} sent at {msg['k']}")
+            trust.check_plan(msg["u"], self.horizon, self.bound)
+
+    def vet_plan(self, rid: int, msg: dict[str, Any]) -> None:
+        """A decoded ``plan``: of a posed step and a member, and feasible."""
+        self.true_position(rid, msg["k"])
+        trust.check_plan(msg["u"], self.horizon, self.bound, msg["cost"])
+
+    def vet_centroid(self, rid: int, msg: dict[str, Any]) -> bool:
+        """A decoded ``centroid``: a plausible one, else ``wrong_centroid``. Returns whether
+        it may stand for the true one: claimed exact, of the current step, with the
+        simulator's neighbours and inside the robot's true cell. Its cell may be replaced
+        by the reference's (``Tessellation.exact``) on the way, as ``_centroids`` would."""
+        k = msg["k"]
+        p = self.true_position(rid, k)
+        c = np.asarray(msg["c"], dtype=float)
+        trust.check_centroid_point(c, self.region, p)
+        trust.check_mass_cost(msg["mass"], msg["cost"], p, self.region, self.total_mass)
+        if msg.get("exact") is not True or k != self.k or self.cells is None:
+            return False
+        row = self.rows[rid]
+        said = tuple(msg["neighbours"])
+        if said != self.cells[row].neighbours:
+            self.cells.exact(row)  # the vectorised cut may differ where rounding decides
+        cell = self.cells[row]
+        if said != cell.neighbours:
+            raise refuse(WRONG_CENTROID, f"neighbours {list(said)}, not {list(cell.neighbours)}")
+        tol = trust.CENTROID_TOL * self.region.diameter
+        if not in_cell(c, cell, tol):
+            raise refuse(WRONG_CENTROID, f"{c.tolist()} is not in robot {rid}'s cell")
+        return True
+
+
+def in_cell(point: FloatArray, cell: Cell, tol: float) -> bool:
+    """Whether a point [m] lies in a (convex, counter-clockwise) cell, up to tol [m]; the
+    centroid of a flat or empty cell is its generator (agents.voronoi), so there the
+    point must be the robot's position, up to tol."""
+    v = cell.vertices
+    if _area(v) <= 0.0:
+        return float(np.hypot(*(point - cell.position))) <= tol
+    edges = np.roll(v, -1, axis=0) - v
+    length = np.hypot(edges[:, 0], edges[:, 1])
+    rel = point - v
+    cross = edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0]  # length x signed distance
+    keep = length > 0.0
+    return bool(np.all(cross[keep] >= -tol * length[keep]))
+
+
+def _area(vertices: FloatArray) -> float:
+    """The shoelace area [m^2] of a polygon (0 for fewer than 3 vertices)."""
+    if len(vertices) < 3:
+        return 0.0
+    x, y = vertices[:, 0], vertices[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
