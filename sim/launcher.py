@@ -26,7 +26,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.arrays import FloatArray
-from agents.node import protocol
 from agents.node.agent import STALE_LIMIT
 from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from agents.node.tls import SIM, SecureDir, SecureDirError
@@ -241,6 +240,7 @@ def run_zenoh(
         )
     )
     recorder = None
+    sim: Simulator | None = None
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
     try:
@@ -293,7 +293,8 @@ def run_zenoh(
         if injector is not None:
             injector.resume_all()
         try:  # interrupted: tell the agents, so they leave at once (stop_processes waits)
-            bus.put(f"drhcc/{swarm}/sim/control", protocol.encode("control", 0, 0.0, cmd="stop"))
+            if sim is not None:  # agents obey the simulator's own stop only
+                bus.put(f"drhcc/{swarm}/sim/control", sim.stop_payload())
         except Exception:  # noqa: BLE001 - the session may be gone already
             pass
         stop_processes(procs)

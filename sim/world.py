@@ -62,8 +62,10 @@ def scenario_message(
     extra_ids: tuple[int, ...] = (),
     faults: dict[str, Any] | None = None,
     stale_limit: int = STALE_LIMIT,
+    sim: str | None = None,
 ) -> bytes:
-    """The ``sim/scenario`` payload agents fetch at start."""
+    """The ``sim/scenario`` payload agents fetch at start; ``sim`` names the simulator
+    (the nonce of its token ``alive/sim/<sim>``), whose controls alone agents obey."""
     params = asdict(scenario.params)
     return protocol.encode(
         "scenario",
@@ -79,7 +81,14 @@ def scenario_message(
         tiles=tile_grid(scenario).as_dict(),
         stale_limit=stale_limit,
         **({"faults": faults} if faults else {}),
+        **({"sim": sim} if sim is not None else {}),
     )
+
+
+def stop_message(sim: str, k: int, h_c: float) -> bytes:
+    """The ``sim/control`` ``stop`` of the simulator ``sim`` (its token's nonce) at step
+    k (t = k h_c [s]): agents leave on it, and on no one else's (docs/reliability.md)."""
+    return protocol.encode("control", k, k * h_c, cmd="stop", sim=sim)
 
 
 def tile_grid(scenario: Scenario) -> TileGrid:
@@ -220,6 +229,7 @@ class Simulator:
                 self.members.extra_ids,
                 self.link_faults,
                 cfg.stale_limit,
+                self.bus.nonce,
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
@@ -270,6 +280,8 @@ class Simulator:
             return
         kind, rid = parsed if parsed is not None else ("", None)
         if rid is None:
+            if kind == "control":  # the simulator's own controls are not heard back
+                self.dropped.drop(trust.FORGED_CONTROL)
             return
         try:
             if kind not in protocol.SCHEMAS:
@@ -442,10 +454,7 @@ class Simulator:
             except Exception as err:  # noqa: BLE001 - any error: recorded, the run ends
                 self._failed(lock, k, t, err)
                 break
-        self.put(
-            f"{self.prefix}/sim/control",
-            protocol.encode("control", self.k, self.k * self.scenario.params.h_c, cmd="stop"),
-        )
+        self.put(f"{self.prefix}/sim/control", self.stop_payload())
         steps = lock.steps
         return lock.result(
             steps[-1].ids if steps else list(self.scenario.ids),
@@ -458,6 +467,10 @@ class Simulator:
             added=list(self.members.added),
             events=list(self.events),
         )
+
+    def stop_payload(self) -> bytes:
+        """This simulator's ``stop`` at the current step (agents check who sends it)."""
+        return stop_message(self.bus.nonce, self.k, self.scenario.params.h_c)
 
     def _step(
         self, lock: Lockstep, k: int, t: float, previous_neighbours: dict[int, tuple[int, ...]]

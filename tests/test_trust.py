@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -29,7 +30,7 @@ from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.scenario import load_scenario
 from sim.truth import Truth
-from sim.world import SimConfig, open_recorder, scenario_message
+from sim.world import SimConfig, open_recorder, scenario_message, stop_message
 from tests.problems import unit_square
 from tests.processes import ROOT, pid_gone
 
@@ -60,6 +61,7 @@ class Stranger:
         self.params = ControllerParams.from_mapping(scenario["params"])
         self.victims = set(scenario["ids"][::3])
         self.sent: dict[str, int] = {}
+        self.token: Any = None
 
     def put(self, reason: str, key: str, payload: bytes) -> None:
         self.bus.put(key, payload)
@@ -71,7 +73,7 @@ class Stranger:
 
     def forge(self, k: int, ids: list[int], tiles: list[int]) -> None:
         """Forgeries of step k, each published under the victim's own tile (so the agents
-        that hear the victim hear them too)."""
+        that hear the victim hear them too), and the forged controls."""
         t, horizon = k * self.params.h_c, self.params.horizon
         for rid, tile in zip(ids, tiles, strict=True):
             if rid not in self.victims:
@@ -95,6 +97,14 @@ class Stranger:
                     "plan", k, t, id=rid, **plan, cost=0.0, status="ok", dropped=0, compute=0.0
                 ),
             )
+        control = protocol.key(SWARM, "sim", "control")
+        if k == 2:  # a simulator's token that comes and goes must not end the agents
+            self.token = self.bus.token(protocol.key(SWARM, "alive", "sim", "1-2-stranger"))
+            forged = msgpack.packb({"v": 1, "k": 0, "t": 0.0, "cmd": "stop"})
+            self.put("forged_control", control, forged)  # the measured one
+        if k == 4:
+            self.bus.undeclare(self.token)
+            self.put("forged_control", control, stop_message("1-2-stranger", k, t))
 
     def echo(self, key: str, payload: bytes) -> None:
         """A victim's genuine position or centroid: the same, 1 km off, right after it."""
@@ -127,11 +137,11 @@ class Stranger:
 def test_a_stranger_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     """A stranger publishes, for every step, positions 1 km off, positions of a future
     step, positions of a robot that is not in the world, centroids 1 km off claimed exact
-    and plans beyond the input box. The run ends with summary.json, finite metrics,
-    every forgery counted under its reason, the trajectory of the in-process run to the
-    bit (the agents drop what contradicts their world, the simulator what contradicts
-    the truth) and no robot leaving before the simulator's stop, on which every agent
-    leaves at once."""
+    and plans beyond the input box; two forged stops and a simulator token that comes and
+    goes. The run ends with summary.json, finite metrics, every forgery counted under its
+    reason, the trajectory of the in-process run to the bit (the agents drop what
+    contradicts their world, the simulator what contradicts the truth) and no robot
+    leaving before the simulator's own stop, on which every agent leaves at once."""
     import time
 
     port = free_port()
@@ -272,10 +282,30 @@ def test_plans_must_be_feasible() -> None:
     assert trust.input_bound(lqr, sc.region) == pytest.approx(sc.region.diameter / 0.01)
 
 
+def test_a_control_counts_only_from_the_simulator_joined() -> None:
+    sim = "41-7-host"
+    ok = {"k": 10, "cmd": "stop", "sim": sim}
+    check = trust.check_control
+    check(ok, sim, {sim}, newest=10, stale_limit=3)
+    check({**ok, "k": 11}, sim, {sim}, newest=10, stale_limit=3)  # interrupted before posing
+    check({**ok, "k": 50}, sim, {sim}, newest=-1, stale_limit=3)  # before any step heard
+    forged = [
+        ({"k": 10, "cmd": "stop"}, sim, {sim}, 10),  # the measured forgery: no sim at all
+        ({**ok, "sim": "1-2-stranger"}, sim, {sim, "1-2-stranger"}, 10),  # not the scenario's
+        (ok, sim, set(), 10),  # its token never seen
+        (ok, None, {sim}, 10),  # a scenario that named no simulator
+        ({**ok, "k": 12}, sim, {sim}, 10),  # from the future
+        ({**ok, "k": 6}, sim, {sim}, 10),  # older than the staleness rule
+    ]
+    for msg, named, seen, newest in forged:
+        assert _reason(check, msg, named, seen, newest, 3) == "forged_control", msg
+
+
 class _Bus:
     """What AgentProcess needs of a Bus, offline: every put is kept."""
 
     def __init__(self) -> None:
+        self.nonce = "5-6-agent"
         self.sent: list[tuple[str, bytes]] = []
 
     def subscribe(self, *_: Any, **__: Any) -> object:
@@ -294,10 +324,10 @@ class _Bus:
         self.sent.append((key, payload))
 
 
-def _agent() -> AgentProcess:
-    """An agent of robot 0 of paper-uniform-20, offline."""
+def _agent(sim: str | None = None) -> AgentProcess:
+    """An agent of robot 0 of paper-uniform-20, offline, that joined simulator ``sim``."""
     sc = load_scenario("paper-uniform-20")
-    raw = scenario_message(sc, SWARM, 2.0)
+    raw = scenario_message(sc, SWARM, 2.0, sim=sim)
     setup = setup_from_message(protocol.decode("scenario", raw))
     return AgentProcess(_Bus(), SWARM, [0], setup)  # type: ignore[arg-type]
 
@@ -336,6 +366,31 @@ def test_an_agent_drops_what_contradicts_its_world() -> None:
     _sample(agent, f"agent/3/tile/{tx}/{ty}/centroid", far_c)
     agent._decode_pending(3)
     assert w.dropped["wrong_centroid"] == 1 and 3 not in w.centroids.get(0, {})
+
+
+def test_an_agent_obeys_only_its_simulator() -> None:
+    """Only the scenario's simulator, once its token was seen, stops the agent, and only
+    its token's loss counts."""
+    sim = "41-7-host"
+    agent = _agent(sim)
+    w = agent.world
+
+    def token(nonce: str, kind: str) -> None:
+        agent.handle(Event(kind, protocol.key(SWARM, "alive", "sim", nonce), b"", 0))
+
+    control = "sim/control"
+    _sample(agent, control, msgpack.packb({"v": 1, "k": 0, "t": 0.0, "cmd": "stop"}))
+    _sample(agent, control, stop_message(sim, 0, 0.0))  # its token not seen yet
+    token("1-2-stranger", "alive")
+    token("1-2-stranger", "gone")
+    assert w.sim_gone_since is None  # a stranger's token does not count
+    _sample(agent, control, stop_message("1-2-stranger", 0, 0.0))
+    assert w.dropped["forged_control"] == 3 and not w.stop
+    token(sim, "alive")
+    _sample(agent, control, stop_message(sim, 0, 0.0))
+    assert w.stop
+    token(sim, "gone")
+    assert w.sim_gone_since is not None  # its own token's loss does
 
 
 # -- degenerate geometry: no warning, no nan ---------------------------------------------------

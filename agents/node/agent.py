@@ -16,9 +16,9 @@ Per update k, for each hosted robot (lockstep with the simulator):
 A robot whose message misses the deadline is used with its last known data (a plan is
 shifted by its age); payloads that fail ``agents.node.protocol.decode``, or contradict
 the step's world (``agents.node.trust``), are dropped and counted, and the count travels
-in every plan. The process holds one liveliness token per robot, exits on the
-simulator's ``stop`` or when the simulator's token disappears, and closes its session in
-``finally`` on SIGINT / SIGTERM.
+in every plan. The process holds one liveliness token per robot, exits on its
+simulator's ``stop`` (the one the scenario names, no one else's) or when that
+simulator's token disappears, and closes its session in ``finally`` on SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -111,6 +111,7 @@ class World:
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
+    sim_seen: set[str] = field(default_factory=set)  # nonces of the sim tokens seen alive
     #: robots whose token vanished (and has not come back): not waited for. A robot of the
     #: world whose token this process has not seen yet is waited for: its token and its
     #: first position race each other on the way here
@@ -143,6 +144,12 @@ class World:
         entry = table.get(rid)
         last = max(entry[0], since) if entry is not None else since
         return k - last > self.stale_limit
+
+    @property
+    def newest(self) -> int:
+        """The newest step the simulator has told of (a world or a pose), -1 before any."""
+        steps = [*self.members, *(k for k, _ in self.poses.values())]
+        return max(steps, default=-1)
 
     def members_at(self, k: int) -> Members | None:
         """The world of step k, else the newest one before it (None: none yet)."""
@@ -234,6 +241,9 @@ class SwarmSetup:
     stale_limit: int = STALE_LIMIT  # [steps]
     grid: TileGrid = TileGrid(0.0, 0.0, 1.0, 1, 1)
     positions: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # starts [m]
+    #: the simulator, as the nonce of its token alive/sim/<sim> (None: the scenario named
+    #: none; then any simulator's token counts and no control does)
+    sim: str | None = None
 
     @property
     def input_bound(self) -> float:
@@ -279,6 +289,7 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
         stale_limit,
         grid,
         positions,
+        msg.get("sim"),
     )
 
 
@@ -347,9 +358,7 @@ class AgentProcess:
         if ev.kind in ("alive", "gone"):
             parts = ev.key.split("/")
             if len(parts) >= 5 and parts[3] == "sim":
-                # a cut link makes every remote token vanish and come back on reconnect:
-                # only a simulator gone for SIM_GRACE ends the agent
-                self.world.sim_gone_since = time.monotonic() if ev.kind == "gone" else None
+                self._sim_token(parts[4], ev.kind)
             elif len(parts) >= 5 and parts[3].isdigit():
                 token_id = int(parts[3])
                 if ev.kind == "alive":
@@ -388,12 +397,25 @@ class AgentProcess:
                 self.world.raw.setdefault(rid, []).append((kind, ev.payload))
             elif kind == "control":
                 m = protocol.decode("control", ev.payload)
+                w = self.world
+                trust.check_control(m, self.setup.sim, w.sim_seen, w.newest, w.stale_limit)
                 if m["cmd"] == "stop":
-                    self.world.stop = True
+                    w.stop = True
             elif kind == "faults":
                 self._new_link_table(protocol.decode("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
+
+    def _sim_token(self, nonce: str, kind: str) -> None:
+        """The simulator's token ``alive/sim/<nonce>`` came (``alive``) or went. Only the
+        token of the simulator the scenario names counts: a stranger's token that comes
+        and goes must not end the agent. A cut link makes every remote token vanish and
+        come back on reconnect: only a simulator gone for SIM_GRACE ends the agent."""
+        if self.setup.sim is not None and nonce != self.setup.sim:
+            return
+        if kind == "alive":
+            self.world.sim_seen.add(nonce)
+        self.world.sim_gone_since = time.monotonic() if kind == "gone" else None
 
     def _world_of(self, rid: int, k: int) -> Members | None:
         """The world of step k, for a sample robot rid sent at step k: ``wrong_step`` if

@@ -17,8 +17,10 @@ lists of floats [m] or [m/s].
 |                                |       | compute [s], stale, timings     (C2, C3)              |
 | ``agent/<id>/bye``             | agent | id: a graceful departure, just before the token goes  |
 | ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout,|
-|                                |       | tiles (the grid: x0, y0 [m], side [m], nx, ny)        |
-| ``sim/control``                | sim   | cmd ("start" or "stop")                               |
+|                                |       | tiles (the grid: x0, y0 [m], side [m], nx, ny); sim:  |
+|                                |       | the nonce of the simulator's token alive/sim/<nonce>  |
+| ``sim/control``                | sim   | cmd ("stop"), sim: the sender's token nonce; agents   |
+|                                |       | obey only the scenario's simulator, at a plausible k  |
 | ``sim/metrics``                | sim   | residual [m], J, H_star, missed, dropped              |
 | ``sim/faults``                 | sim   | faults: the link-fault table in force (runtime faults)|
 | ``fault/request``              | any   | event (a plan entry), after [s], span [s], nonce      |
@@ -30,7 +32,7 @@ Everything from the network is untrusted: ``decode`` refuses payloads over
 every number is finite, and that the id in the payload is the one in the key. A refused
 payload raises ``ProtocolError`` with a short ``reason`` that callers count. A
 well-formed message is then checked against what the receiver knows
-(``agents.node.trust``: its reasons, such as ``wrong_position``).
+(``agents.node.trust``: its reasons, such as ``wrong_position`` and ``forged_control``).
 """
 
 from __future__ import annotations
@@ -207,7 +209,9 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     "inject": {"span": _num, "host": _str},  # host: the requester's (signals need it)
     # robot id -> [pid, host] of the process holding its token (process faults)
     "injected": {"pids": _map},
-    "scenario": {"faults": _map, "stale_limit": _int},
+    # sim: the nonce of the simulator's token (alive/sim/<sim>), whose controls count
+    "scenario": {"faults": _map, "stale_limit": _int, "sim": _str},
+    "control": {"sim": _str},
     # the cell was cut from this step's position of every robot in the world
     "centroid": {"exact": _bool},
     # a position also carries the robot's latest plan (made at step uk), so neighbours

@@ -4,7 +4,8 @@
 insecure mode any client that reaches the router can publish well-formed messages on
 any key, with the id in the payload matching the key. So whoever knows better checks:
 the simulator owns the true positions and cells (``sim/truth.py``); an agent knows the
-world of each step. A message that fails a check is dropped and counted under its reason, as a
+simulator's identity (its liveliness token, named in the scenario) and the world of each
+step. A message that fails a check is dropped and counted under its reason, as a
 malformed one is (docs/reliability.md, "What is checked against what is known").
 ``REASONS`` lists these reasons, in this one place (the decode's own are in
 ``protocol.py``).
@@ -12,6 +13,8 @@ malformed one is (docs/reliability.md, "What is checked against what is known").
 
 from __future__ import annotations
 
+import math
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
@@ -26,6 +29,7 @@ NOT_MEMBER = "not_member"
 WRONG_POSITION = "wrong_position"
 WRONG_CENTROID = "wrong_centroid"
 INFEASIBLE_PLAN = "infeasible_plan"
+FORGED_CONTROL = "forged_control"
 
 #: every reason a plausibility check drops a message for, and what it means
 REASONS: dict[str, str] = {
@@ -39,6 +43,8 @@ REASONS: dict[str, str] = {
     "the robot's true cell or not with the simulator's neighbours",
     INFEASIBLE_PLAN: "a plan of the wrong length, with an input beyond the bound the "
     "controller obeys, or with a negative or overflowing cost",
+    FORGED_CONTROL: "a sim/control not from the simulator this agent joined (its token "
+    "not seen, not the scenario's), or of an implausible step",
 }
 
 #: [1/m * diam(S)] how far a point may lie outside S, a centroid outside its cell (the
@@ -106,3 +112,21 @@ def check_mass_cost(
     far2 = float(np.max(np.sum((region.vertices - position) ** 2, axis=1)))
     if not 0.0 <= cost <= 0.5 * far2 * mass * (1.0 + MASS_TOL):
         raise refuse(WRONG_CENTROID, f"cost {cost:g} for mass {mass:g}")
+
+
+def check_control(
+    msg: dict[str, Any], sim: str | None, seen: Collection[str], newest: int, stale_limit: int
+) -> None:
+    """``forged_control`` unless a decoded ``sim/control`` names the simulator this agent
+    joined (``sim``: the nonce of the scenario it fetched, ``<pid>-<nonce>-<host>``) and
+    whose token ``alive/sim/<sim>`` it has seen (``seen``), and its step k is plausible:
+    within [newest - stale_limit, newest + 1] of the newest step the agent has heard of
+    (any k >= 0 before it heard one). Blind forgery only: the nonce is readable by anyone
+    who can read the tokens (docs/reliability.md)."""
+    said = msg.get("sim")
+    if sim is None or said != sim or said not in seen:
+        raise refuse(FORGED_CONTROL, f"from {said!r}, the simulator is {sim!r}")
+    k = msg["k"]
+    lo, hi = (newest - stale_limit, newest + 1) if newest >= 0 else (0, math.inf)
+    if not lo <= k <= hi:
+        raise refuse(FORGED_CONTROL, f"step {k}, the newest is {newest}")
