@@ -367,6 +367,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not path.is_file():
         print(f"drhcc replay: {path} does not exist (give a run.mcap file)", file=sys.stderr)
         return EXIT_USAGE
+    if args.movie:  # a bad --movie, --fps or --frames exits 2 before anything is done
+        from sim.record.movie import check_movie
+
+        check_movie(args.movie, args.fps, args.frames)
     if args.republish:
         if not (args.speed > 0 and args.speed < float("inf")):
             print("drhcc replay: --speed must be a positive number", file=sys.stderr)
@@ -387,6 +391,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not info.complete:
         print(f"(the file is truncated: {info.updates} complete updates recovered)")
     print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
+    if args.movie:
+        from sim.record.movie import write_movie
+
+        movie = write_movie(result, args.movie, fps=args.fps, max_frames=args.frames)
+        print(f"movie in {movie.path} ({len(movie.steps)} frames at {args.fps} frames/s)")
     return 0
 
 
@@ -645,6 +654,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--speed", type=float, default=1.0, help="republish speed factor")
     rep.add_argument("--connect", action="append", help="router endpoint for --republish")
+    from sim.record.movie import FPS, MAX_FRAMES
+
+    rep.add_argument(
+        "--movie",
+        metavar="FILE",
+        help="also draw the run frame by frame into FILE: .gif, or .mp4 with ffmpeg on PATH",
+    )
+    rep.add_argument(
+        "--fps", type=int, default=FPS, help=f"movie frames per second [1/s] (default {FPS})"
+    )
+    rep.add_argument(
+        "--frames",
+        type=int,
+        default=MAX_FRAMES,
+        help=f"movie: at most this many frames, updates evenly spaced (default {MAX_FRAMES})",
+    )
     _secure_option(rep)
     rep.set_defaults(func=_cmd_replay)
 
