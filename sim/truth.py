@@ -18,6 +18,7 @@ centroid itself; a robot without a plan holds still).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -136,21 +137,16 @@ class Truth:
 def in_cell(point: FloatArray, cell: Cell, tol: float) -> bool:
     """Whether a point [m] lies in a (convex, counter-clockwise) cell, up to tol [m]; the
     centroid of a flat or empty cell is its generator (agents.voronoi), so there the
-    point must be the robot's position, up to tol."""
-    v = cell.vertices
-    if _area(v) <= 0.0:
-        return float(np.hypot(*(point - cell.position))) <= tol
-    edges = np.roll(v, -1, axis=0) - v
-    length = np.hypot(edges[:, 0], edges[:, 1])
-    rel = point - v
-    cross = edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0]  # length x signed distance
-    keep = length > 0.0
-    return bool(np.all(cross[keep] >= -tol * length[keep]))
-
-
-def _area(vertices: FloatArray) -> float:
-    """The shoelace area [m^2] of a polygon (0 for fewer than 3 vertices)."""
-    if len(vertices) < 3:
-        return 0.0
-    x, y = vertices[:, 0], vertices[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    point must be the robot's position, up to tol. (Python floats: a cell has a handful
+    of vertices, and this runs for every centroid the simulator hears.)"""
+    px, py = float(point[0]), float(point[1])
+    v = cell.vertices.tolist()
+    edges = list(zip(v, v[1:] + v[:1], strict=True))
+    if not sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in edges) > 0.0:  # no area
+        gx, gy = cell.position.tolist()
+        return math.hypot(px - gx, py - gy) <= tol
+    for (x0, y0), (x1, y1) in edges:  # edge x point = length x the point's signed distance
+        ex, ey = x1 - x0, y1 - y0
+        if ex * (py - y0) - ey * (px - x0) < -tol * math.hypot(ex, ey):
+            return False
+    return True

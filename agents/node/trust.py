@@ -109,7 +109,8 @@ def check_mass_cost(
     the farthest a point of S lies from the robot's position: what any cell of S has."""
     if not 0.0 <= mass <= total_mass * (1.0 + MASS_TOL):
         raise refuse(WRONG_CENTROID, f"mass {mass:g} (S has {total_mass:g})")
-    far2 = float(np.max(np.sum((region.vertices - position) ** 2, axis=1)))
+    px, py = float(position[0]), float(position[1])
+    far2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in region.vertices.tolist())
     if not 0.0 <= cost <= 0.5 * far2 * mass * (1.0 + MASS_TOL):
         raise refuse(WRONG_CENTROID, f"cost {cost:g} for mass {mass:g}")
 
