@@ -174,7 +174,9 @@ def test_a_stranger_changes_nothing_and_is_counted(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert set(stranger.sent) == set(trust.REASONS)
+    kinds = {"wrong_step", "not_member", "wrong_position", "wrong_centroid", "infeasible_plan"}
+    kinds.add("forged_control")
+    assert set(stranger.sent) == kinds and kinds <= set(trust.REASONS)  # every kind forged
     for reason in stranger.sent:
         assert summary["dropped"].get(reason, 0) >= 1, (reason, summary["dropped"])
     assert summary["dropped"].get("agents", 0) >= 1  # they dropped what reached them
