@@ -42,6 +42,7 @@ def handle_request(sim: Simulator, payload: bytes) -> None:
         text = describe(entry)
     except (FaultPlanError, RuntimeError) as err:  # refused; or no free position left
         ok, text = False, str(err)
+        sim.dropped.drop("refused_request")  # answered, and counted: it changed nothing
     h_c = sim.scenario.params.h_c
     sim.put(
         protocol.key(sim.swarm, "fault", "reply", msg["nonce"]),

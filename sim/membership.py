@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from agents.arrays import FloatArray
+from agents.node import trust
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class Membership:
     returning: set[int] = field(default_factory=set)  # resumed, not back yet
     paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
     token_holders: dict[int, tuple[int, str]] = field(default_factory=dict)  # (pid, host)
+    holders: trust.TokenHolders = field(default_factory=trust.TokenHolders)
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
     removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
@@ -65,18 +67,28 @@ class Membership:
     # -- tokens ----------------------------------------------------------------------------
 
     def token_alive(self, rid: int, holder: str) -> None:
-        """robot rid's token appeared; ``holder`` is ``<pid>-<nonce>-<host>``."""
+        """robot rid's token appeared; ``holder`` is ``<pid>-<nonce>-<host>``.
+        ProtocolError (``not_member``, ``wrong_token``) for a token of a robot this
+        swarm does not know, or a second holder's (``TokenHolders``): it changes
+        nothing."""
+        if rid not in self.world and rid not in self.absent and rid not in self.pending:
+            raise trust.refuse(trust.NOT_MEMBER, f"a token of robot {rid}")
+        self.holders.alive(rid, holder)
         self.alive.add(rid)
         pid, _, rest = holder.partition("-")
         host = rest.partition("-")[2]
         if pid.isdigit():
             self.token_holders[rid] = (int(pid), host)
 
-    def token_gone(self, rid: int) -> None:
-        self.alive.discard(rid)
+    def token_gone(self, rid: int, holder: str) -> None:
+        """robot rid's token with holder vanished (another holder's changes nothing)."""
+        if self.holders.gone(rid, holder):
+            self.alive.discard(rid)
 
-    def said_bye(self, rid: int) -> None:
-        """robot rid leaves on purpose: its removal is ``departed`` and it never returns."""
+    def said_bye(self, rid: int, holder: str) -> None:
+        """robot rid leaves on purpose: its removal is ``departed`` and it never returns.
+        ProtocolError(wrong_token) unless holder holds its token."""
+        self.holders.check_bye(rid, holder)
         self.departed.add(rid)
 
     # -- faults ------------------------------------------------------------------------

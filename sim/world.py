@@ -55,6 +55,10 @@ class StartupError(DrhccError, RuntimeError):
     exit_code = 1
 
 
+#: the kinds of message only the simulator publishes
+SIM_KINDS = ("pose", "world", "control", "scenario", "metrics", "faults")
+
+
 def scenario_message(
     scenario: Scenario,
     swarm: str,
@@ -278,13 +282,16 @@ class Simulator:
         except protocol.ProtocolError as err:
             self.dropped.drop(err.reason)
             return
-        kind, rid = parsed if parsed is not None else ("", None)
-        if rid is None:
-            if kind == "control":  # the simulator's own controls are not heard back
-                self.dropped.drop(trust.FORGED_CONTROL)
+        if parsed is None:  # not a key of the protocol (fault replies are the sim's)
+            reason = trust.NOT_THE_SIM if "/fault/reply/" in ev.key else "bad_key"
+            self.dropped.drop(reason)
+            return
+        kind, rid = parsed
+        if kind in SIM_KINDS:  # its own samples are not heard back: someone else's
+            self.dropped.drop(trust.FORGED_CONTROL if kind == "control" else trust.NOT_THE_SIM)
             return
         try:
-            if kind not in protocol.SCHEMAS:
+            if kind not in protocol.SCHEMAS or rid is None:
                 raise protocol.ProtocolError("bad_key", ev.key)
             # everything is decoded, so malformed traffic is counted where it is seen,
             # and checked against the truth, so are lies (sim/truth.py)
@@ -298,7 +305,7 @@ class Simulator:
         if kind == "bye":
             if rid not in self.members.world and rid not in self.members.absent:
                 raise trust.refuse(trust.NOT_MEMBER, f"robot {rid} says bye")
-            self.members.said_bye(rid)
+            self.members.said_bye(rid, msg["holder"])
         elif kind == "position":
             self.truth.vet_position(rid, msg)
         elif kind == "centroid":
@@ -318,10 +325,13 @@ class Simulator:
             except ValueError:
                 self.dropped.drop("bad_key")
                 return
-            if ev.kind == "alive":
-                self.members.token_alive(token_id, parts[4])
-            else:
-                self.members.token_gone(token_id)
+            try:
+                if ev.kind == "alive":
+                    self.members.token_alive(token_id, parts[4])
+                else:
+                    self.members.token_gone(token_id, parts[4])
+            except protocol.ProtocolError as err:
+                self.dropped.drop(err.reason)
         if self.recorder is not None:
             t = self.k * self.scenario.params.h_c
             self.recorder.write_json(
@@ -384,7 +394,13 @@ class Simulator:
         self.link_faults = table
         self.put(
             f"{self.prefix}/sim/faults",
-            protocol.encode("faults", self.k, self.k * self.scenario.params.h_c, faults=table),
+            protocol.encode(
+                "faults",
+                self.k,
+                self.k * self.scenario.params.h_c,
+                faults=table,
+                sim=self.bus.nonce,
+            ),
         )
 
     def partition_in_force(self, t: float) -> bool:
@@ -548,12 +564,19 @@ class Simulator:
         self.truth.pose(k, ids, positions)
         self.put(
             f"{self.prefix}/sim/world",
-            protocol.encode("world", k, t, ids=ids, tiles=self.config.grid.indices(positions)),
+            protocol.encode(
+                "world",
+                k,
+                t,
+                ids=ids,
+                tiles=self.config.grid.indices(positions),
+                sim=self.bus.nonce,
+            ),
         )
         for i, rid in enumerate(ids):
             self.put(
                 protocol.key(self.swarm, "robot", rid, "pose"),
-                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist()),
+                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), sim=self.bus.nonce),
             )
 
     @staticmethod

@@ -112,6 +112,7 @@ class World:
     stop: bool = False
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
     sim_seen: set[str] = field(default_factory=set)  # nonces of the sim tokens seen alive
+    holders: trust.TokenHolders = field(default_factory=trust.TokenHolders)
     #: robots whose token vanished (and has not come back): not waited for. A robot of the
     #: world whose token this process has not seen yet is waited for: its token and its
     #: first position race each other on the way here
@@ -360,11 +361,16 @@ class AgentProcess:
             if len(parts) >= 5 and parts[3] == "sim":
                 self._sim_token(parts[4], ev.kind)
             elif len(parts) >= 5 and parts[3].isdigit():
-                token_id = int(parts[3])
+                token_id, holder = int(parts[3]), parts[4]
                 if ev.kind == "alive":
+                    try:
+                        self.world.holders.alive(token_id, holder)
+                    except protocol.ProtocolError as err:
+                        self.world.dropped.drop(err.reason)
+                        return
                     self.world.gone.discard(token_id)
-                else:  # gone: nobody waits for it any more
-                    self.world.gone.add(token_id)
+                elif self.world.holders.gone(token_id, holder):
+                    self.world.gone.add(token_id)  # nobody waits for it any more
                     for robot in self.robots.values():
                         robot.awaiting.discard(token_id)
             return
@@ -376,10 +382,12 @@ class AgentProcess:
                 return
             kind, rid = parsed
             if kind == "pose" and rid in self.robots:
-                m = protocol.decode("pose", ev.payload, rid)
-                self.world.poses[rid] = (m["k"], np.array(m["p"]))
+                m = self._from_sim("pose", ev.payload, rid)
+                p = np.array(m["p"])
+                trust.check_pose(p, self.setup.region)
+                self.world.poses[rid] = (m["k"], p)
             elif kind == "world":
-                m = protocol.decode("world", ev.payload)
+                m = self._from_sim("world", ev.payload)
                 self.world.members[m["k"]] = Members.of(m["k"], m["ids"], m["tiles"])
             elif kind == "position":
                 m = protocol.decode("position", ev.payload, rid)
@@ -402,9 +410,17 @@ class AgentProcess:
                 if m["cmd"] == "stop":
                     w.stop = True
             elif kind == "faults":
-                self._new_link_table(protocol.decode("faults", ev.payload)["faults"])
+                self._new_link_table(self._from_sim("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
+
+    def _from_sim(self, kind: str, raw: bytes, rid: int | None = None) -> dict[str, Any]:
+        """A decoded pose, world or link-fault table, ``not_the_sim`` unless it names the
+        simulator of the scenario (blind forgery only, as for controls)."""
+        m = protocol.decode(kind, raw, rid)
+        if self.setup.sim is not None and m.get("sim") != self.setup.sim:
+            raise trust.refuse(trust.NOT_THE_SIM, f"a {kind} from {m.get('sim')!r}")
+        return m
 
     def _sim_token(self, nonce: str, kind: str) -> None:
         """The simulator's token ``alive/sim/<nonce>`` came (``alive``) or went. Only the
@@ -435,6 +451,7 @@ class AgentProcess:
         step, members and tiles: ``wrong_step``, ``not_member``, ``wrong_position``),
         and the plan it carries (``infeasible_plan``); returns that plan (N,2) [m/s]."""
         rid, k = m["id"], m["k"]
+        trust.check_pose(p, self.setup.region)
         members = self._world_of(rid, k)
         if members is not None and members.tiles[members.order[rid]] != self.setup.grid.index(p):
             raise trust.refuse(trust.WRONG_POSITION, f"robot {rid} is not in that tile")
@@ -714,12 +731,24 @@ class AgentProcess:
         while self._held and self._held[0][0] <= now:
             self.handle(heapq.heappop(self._held)[2])
 
+    def _advance_safely(self, robot: Robot, now: float) -> bool:
+        """``advance``, and a step whose arithmetic fails on what arrived (numbers that are
+        finite but absurd) is given up: counted as ``compute_error``, the robot waits for
+        its next pose, and the simulator holds it still for this one."""
+        try:
+            return self.advance(robot, now)
+        except (ArithmeticError, ValueError) as err:
+            self.world.dropped.drop("compute_error")
+            print(f"drhcc agent: robot {robot.id}, step {robot.k}: {err!r}", file=sys.stderr)
+            robot.phase = "pose"
+            return False
+
     def run(self) -> None:
         """Drain events and advance robots until the simulator says stop or vanishes."""
         while not (self.world.stop or self._sim_lost()):
             now = time.monotonic()
             self._release_held(now)
-            progressed = any([self.advance(r, now) for r in self.robots.values()])
+            progressed = any([self._advance_safely(r, now) for r in self.robots.values()])
             if progressed:
                 continue
             deadlines = [r.deadline for r in self.robots.values() if r.phase != "pose"]
@@ -860,7 +889,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             for rid in ids:
                 bus.put(
                     protocol.key(args.swarm, "agent", rid, "bye"),
-                    protocol.encode("bye", 0, 0.0, id=rid),
+                    protocol.encode("bye", 0, 0.0, id=rid, holder=bus.nonce),
                 )
         return 0
     finally:

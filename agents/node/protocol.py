@@ -15,7 +15,8 @@ lists of floats [m] or [m/s].
 | ``centroid``                   |       | its position                                          |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
-| ``agent/<id>/bye``             | agent | id: a graceful departure, just before the token goes  |
+| ``agent/<id>/bye``             | agent | id, holder (its token's <pid>-<nonce>-<host>): a     |
+|                                |       | graceful departure, just before the token goes        |
 | ``sim/scenario``               | sim   | region, density, params, ids, positions, step_timeout,|
 |                                |       | tiles (the grid: x0, y0 [m], side [m], nx, ny); sim:  |
 |                                |       | the nonce of the simulator's token alive/sim/<nonce>  |
@@ -171,7 +172,7 @@ SCHEMAS: dict[str, dict[str, Checker]] = {
         "compute": _num,
     },
     "control": {"cmd": _str},
-    "bye": {"id": _int},
+    "bye": {"id": _int, "holder": _str},
     "scenario": {
         "swarm": _str,
         "region": _points,
@@ -211,7 +212,11 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     "injected": {"pids": _map},
     # sim: the nonce of the simulator's token (alive/sim/<sim>), whose controls count
     "scenario": {"faults": _map, "stale_limit": _int, "sim": _str},
+    # the simulator names itself in everything only it publishes to agents
     "control": {"sim": _str},
+    "pose": {"sim": _str},
+    "world": {"sim": _str},
+    "faults": {"sim": _str},
     # the cell was cut from this step's position of every robot in the world
     "centroid": {"exact": _bool},
     # a position also carries the robot's latest plan (made at step uk), so neighbours
@@ -319,7 +324,7 @@ def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
             rid = int(rest[1])
         except ValueError as err:
             raise ProtocolError("bad_key", full_key) from err
-        if rid < 0:
+        if rid < 0 or (rest[0] == "robot") != (rest[2] == "pose"):  # robot/<id>/ has poses only
             raise ProtocolError("bad_key", full_key)
         return rest[2], rid
     if len(rest) == 2 and rest[0] == "sim":

@@ -30,6 +30,8 @@ WRONG_POSITION = "wrong_position"
 WRONG_CENTROID = "wrong_centroid"
 INFEASIBLE_PLAN = "infeasible_plan"
 FORGED_CONTROL = "forged_control"
+WRONG_TOKEN = "wrong_token"
+NOT_THE_SIM = "not_the_sim"
 
 #: every reason a plausibility check drops a message for, and what it means
 REASONS: dict[str, str] = {
@@ -45,6 +47,11 @@ REASONS: dict[str, str] = {
     "controller obeys, or with a negative or overflowing cost",
     FORGED_CONTROL: "a sim/control not from the simulator this agent joined (its token "
     "not seen, not the scenario's), or of an implausible step",
+    WRONG_TOKEN: "a robot's liveliness token from a second holder while its first is "
+    "alive, or a bye naming another holder than the robot's token",
+    NOT_THE_SIM: "a sample on a key only the simulator publishes (poses, world, metrics, "
+    "faults, scenario, fault replies) from another session; at an agent, a pose, world "
+    "or link-fault table that does not name the scenario's simulator",
 }
 
 #: [1/m * diam(S)] how far a point may lie outside S, a centroid outside its cell (the
@@ -115,6 +122,14 @@ def check_mass_cost(
         raise refuse(WRONG_CENTROID, f"cost {cost:g} for mass {mass:g}")
 
 
+def check_pose(p: FloatArray, region: ConvexRegion) -> None:
+    """``wrong_position`` for a pose p [m] farther than diam(S) outside S: the simulator
+    keeps its robots in S up to one step's move, never that far."""
+    outside = float(region.distance_outside(p))
+    if outside > region.diameter:
+        raise refuse(WRONG_POSITION, f"a pose {outside:.3g} m outside S")
+
+
 def check_control(
     msg: dict[str, Any], sim: str | None, seen: Collection[str], newest: int, stale_limit: int
 ) -> None:
@@ -131,3 +146,37 @@ def check_control(
     lo, hi = (newest - stale_limit, newest + 1) if newest >= 0 else (0, math.inf)
     if not lo <= k <= hi:
         raise refuse(FORGED_CONTROL, f"step {k}, the newest is {newest}")
+
+
+class TokenHolders:
+    """Who holds each robot's liveliness token (``alive/<id>/<pid>-<nonce>-<host>``).
+
+    The first holder a robot's token is seen with is its process; while that token is
+    alive, a second holder's token for the same robot is a lie (``wrong_token``) and
+    its coming and going changes nothing. Once the holder's token is gone, the next
+    holder is taken (a robot's process restarted, or a robot back after a cut).
+    """
+
+    def __init__(self) -> None:
+        self.holder: dict[int, str] = {}  # robot -> holder of its alive token
+        self.last: dict[int, str] = {}  # robot -> its latest holder, alive or not
+
+    def alive(self, rid: int, holder: str) -> None:
+        """rid's token appeared with holder; ProtocolError(wrong_token) if rid's token
+        is alive with another holder."""
+        current = self.holder.get(rid)
+        if current is not None and current != holder:
+            raise refuse(WRONG_TOKEN, f"robot {rid}: held by {current!r}, not {holder!r}")
+        self.holder[rid] = self.last[rid] = holder
+
+    def gone(self, rid: int, holder: str) -> bool:
+        """rid's token with holder vanished: True if that was rid's own (it is gone)."""
+        if self.holder.get(rid) != holder:
+            return False
+        del self.holder[rid]
+        return True
+
+    def check_bye(self, rid: int, holder: str) -> None:
+        """ProtocolError(wrong_token) unless a ``bye`` names rid's latest token holder."""
+        if self.last.get(rid) != holder:
+            raise refuse(WRONG_TOKEN, f"bye of robot {rid} from {holder!r}")
