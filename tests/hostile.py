@@ -94,7 +94,7 @@ class Barrage:
         rng = self.rng
         p = [rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0)]
         u = [[self.u_max, -self.u_max]] * self.horizon
-        body: dict[str, Any] = {
+        bodies: dict[str, dict[str, Any]] = {
             "position": {"id": rid, "p": p, "u": u, "uk": k},
             "centroid": {"id": rid, "c": p, "neighbours": [0, 1], "mass": 0.1, "cost": 0.0},
             "plan": {
@@ -129,7 +129,8 @@ class Barrage:
                 "host": "elsewhere",
             },
             "injected": {"ok": True, "text": "done", "event": {"kind": "kill"}},
-        }[message]
+        }
+        body = bodies[message]
         return {"v": protocol.VERSION, "k": k, "t": k * 0.01, **body}
 
     def lie(self, k: int) -> Hostile:

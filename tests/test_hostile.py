@@ -20,17 +20,22 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
+from agents.node.tls import SecureDir
+from sim.keys import make_keys
 from sim.launcher import free_port, run_zenoh
+from sim.local import run_local
 from sim.record.outputs import write_report
 from sim.record.recording import read_messages
-from sim.records import StepRecord
+from sim.records import RunResult, StepRecord
 from sim.scenario import load_scenario
 from tests.hostile import Barrage, Hostile
 
@@ -43,58 +48,75 @@ SCENARIO = load_scenario("triangle-uniform-10")
 HORIZON, U_MAX = SCENARIO.params.horizon, SCENARIO.params.u_max
 
 
-def test_a_barrage_of_hostile_payloads_crashes_nothing_and_is_counted(tmp_path: Path) -> None:
-    scenario = SCENARIO
-    params = scenario.params
+@dataclass
+class Outcome:
+    """A run under the barrage: its result and summary, and what the stranger sent."""
+
+    net: RunResult | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    sent: Counter[str] = field(default_factory=Counter)
+    may_be_true: int = 0  # well-formed plans and centroids of members
+    forged_positions: list[np.ndarray] = field(default_factory=list)
+
+
+def _under_barrage(tmp_path: Path, secure: SecureDir | None = None, identity: str = "") -> Outcome:
+    """SCENARIO over Zenoh while a stranger (with ``identity``'s certificate of
+    ``secure``, if given) sends the barrage; the outputs written as drhcc run does."""
+    params = SCENARIO.params
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
     barrage = Barrage(
-        SWARM,
-        list(scenario.ids),
-        [VICTIM],
-        params.horizon,
-        params.u_max,
-        grid_side=4,
-        seed=1,
+        SWARM, list(SCENARIO.ids), [VICTIM], params.horizon, params.u_max, grid_side=4, seed=1
     )
     stranger: list[Bus] = []
     tokens: list[object] = []
-    sent: Counter[str] = Counter()
-    may_be_true = 0  # well-formed plans and centroids of members: maybe indistinguishable
-    forged_positions: list[np.ndarray] = []
+    out = Outcome()
 
     def send(rec: StepRecord) -> None:  # on the simulator's thread, between steps
-        nonlocal may_be_true
         if not 2 <= rec.k < 2 + CHUNKS:
             if rec.k == 2 + CHUNKS and tokens:
                 for tok in tokens:
                     stranger[0].undeclare(tok)
             return
         if not stranger:
-            stranger.append(Bus(make_config("client", connect=[endpoint])))
+            config = make_config("client", connect=[endpoint], secure=secure, identity=identity)
+            stranger.append(Bus(config))
             for key in ("alive/3/999-forged-elsewhere", "alive/42/999-forged-elsewhere",
                         "alive/sim/999-forged-elsewhere"):  # fmt: skip
                 tokens.append(stranger[0].token(protocol.key(SWARM, key)))
         session = stranger[0].session
         for h in barrage.payloads(rec.k, TOTAL // CHUNKS):
             session.put(h.key, h.payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            sent[h.kind] += 1
-            may_be_true += _may_be_true(h)
+            out.sent[h.kind] += 1
+            out.may_be_true += _may_be_true(h)
             if h.kind == "lie" and h.message == "position":
-                forged_positions.append(np.asarray(protocol.unpack(h.payload)["p"]))
+                out.forged_positions.append(np.asarray(protocol.unpack(h.payload)["p"]))
 
     try:
-        net = run_zenoh(
-            scenario, tmp_path, port=port, swarm=SWARM, on_step=send, max_processes=PROCESSES
+        out.net = run_zenoh(
+            SCENARIO,
+            tmp_path,
+            port=port,
+            swarm=SWARM,
+            on_step=send,
+            max_processes=PROCESSES,
+            secure=secure,
         )
     finally:
         for bus in stranger:
             bus.close()
-    write_report(net, tmp_path)  # as drhcc run does
+    write_report(out.net, tmp_path)  # as drhcc run does
+    out.summary = json.loads((tmp_path / "summary.json").read_text())
+    return out
 
+
+def test_a_barrage_of_hostile_payloads_crashes_nothing_and_is_counted(tmp_path: Path) -> None:
+    outcome = _under_barrage(tmp_path)
+    assert outcome.net is not None
+    net, summary, sent = outcome.net, outcome.summary, outcome.sent
+    may_be_true, forged_positions = outcome.may_be_true, outcome.forged_positions
     assert sum(sent.values()) == TOTAL
     # nothing crashed: the run returned, every output is there and whole
-    summary = json.loads((tmp_path / "summary.json").read_text())
     _, complete = read_messages(tmp_path / "run.mcap")
     assert complete
     tracebacks = [p.name for p in (tmp_path / "logs").glob("*.log") if "Traceback" in p.read_text()]
@@ -131,3 +153,18 @@ def _may_be_true(h: Hostile) -> int:
     except protocol.ProtocolError:
         return 0
     return 1
+
+
+def test_in_secure_mode_the_barrage_reaches_nobody(tmp_path: Path) -> None:
+    """The same 10^5 payloads from a certificate of the swarm that owns none of the keys
+    (identity ``intruder``, robot 10, not in the world): the router drops every one, so
+    nothing is counted anywhere and the run equals the in-process one to the bit."""
+    make_keys(tmp_path / "keys", [*SCENARIO.ids, 10], ["a=0-4", "b=5-9", "intruder=10"])
+    outcome = _under_barrage(tmp_path / "run", SecureDir.load(tmp_path / "keys"), "intruder")
+    assert sum(outcome.sent.values()) == TOTAL
+    assert outcome.summary["dropped"] == {}, outcome.summary["dropped"]
+    assert outcome.summary["removed"] == [] and outcome.summary["converged"] is True
+    local = run_local(SCENARIO)
+    assert outcome.net is not None and len(local.steps) == len(outcome.net.steps)
+    for a, b in zip(outcome.net.steps, local.steps, strict=True):
+        assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
