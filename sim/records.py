@@ -58,8 +58,9 @@ class RunResult:
     received_per_robot_step: dict[str, float] = field(default_factory=dict)
 
     def step_ids(self, step: StepRecord) -> list[int]:
-        """The robots of one step's rows (they change when robots leave or join)."""
-        return step.ids or self.ids
+        """The robots of one step's rows (they change when robots leave or join); a step
+        with no rows has none (the world emptied), not the run's."""
+        return step.ids if step.ids or len(step.positions) == 0 else self.ids
 
     @property
     def all_ids(self) -> list[int]:
