@@ -308,7 +308,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
-    from sim.world import DEFAULT_STEP_TIMEOUT, STARTUP_TIMEOUT, SimConfig, open_recorder
+    from sim.world import STARTUP_TIMEOUT, SimConfig, open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     scene_hz = _scene_hz(args)
@@ -335,7 +335,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     sim_config = SimConfig(
         scenario,
         args.swarm,
-        step_timeout=args.step_timeout or DEFAULT_STEP_TIMEOUT,
+        step_timeout=_step_timeout(args, None),
         stale_limit=args.stale_limit,
         hold=args.hold,
         scene_hz=scene_hz,
