@@ -37,7 +37,7 @@ from faults.link import partition_at
 from faults.plan import plan_from_table
 from sim.lockstep import Lockstep
 from sim.membership import Membership
-from sim.record.foxglove import LOG_SCHEMA, log_message, write_foxglove
+from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due
 from sim.record.outputs import _step_messages as step_messages
 from sim.record.recording import Recorder
@@ -334,11 +334,11 @@ class Simulator:
                 self.dropped.drop(err.reason)
         if self.recorder is not None:
             t = self.k * self.scenario.params.h_c
-            self.recorder.write_json(
-                f"{self.prefix}/foxglove/log",
-                log_message(t, f"{ev.kind} {ev.key}"),
-                schema_name="foxglove.Log",
-                schema=LOG_SCHEMA,
+            write_log(
+                self.recorder,
+                self.swarm,
+                t,
+                f"{ev.kind} {ev.key}",
                 log_time_ns=ev.recv_ns,
                 publish_time_ns=self._sim_time_ns(),
             )
@@ -425,11 +425,12 @@ class Simulator:
         if self.recorder is None:
             return
         t_ns = int(round(t * 1e9))
-        self.recorder.write_json(
-            f"{self.prefix}/foxglove/log",
-            log_message(t, text),
-            schema_name="foxglove.Log",
-            schema=LOG_SCHEMA,
+        write_log(
+            self.recorder,
+            self.swarm,
+            t,
+            text,
+            level={"fault": 3, "error": 4}.get(fields.get("kind", ""), 2),  # WARNING, ERROR, INFO
             log_time_ns=time.time_ns(),
             publish_time_ns=t_ns,
         )
@@ -660,6 +661,7 @@ class Simulator:
                     log_time_ns=time.time_ns(),
                     publish_time_ns=t_ns,
                 )
+            write_metrics(self.recorder, rec, self.swarm, log_time_ns=time.time_ns())
             if scene:
                 write_foxglove(
                     self.recorder,
@@ -667,6 +669,7 @@ class Simulator:
                     ids,
                     self.swarm,
                     region=self.scenario.region.vertices,
+                    dt=self.scenario.params.dt,
                     log_time_ns=time.time_ns(),
                 )
         self.put(
@@ -705,4 +708,8 @@ def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, di
 
 def open_recorder(path: Path, scenario: Scenario, swarm: str) -> Recorder:
     path.parent.mkdir(parents=True, exist_ok=True)
-    return Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh"))
+    recorder = Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh"))
+    write_density(
+        recorder, scenario.density, scenario.region.vertices, swarm, log_time_ns=time.time_ns()
+    )
+    return recorder

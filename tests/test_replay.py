@@ -1,4 +1,4 @@
-"""Tests of sim.record.replay and sim.record.foxglove: a run rebuilt from its recording alone."""
+"""Tests of sim.record.replay: a run rebuilt from its recording alone."""
 
 from __future__ import annotations
 
@@ -13,13 +13,6 @@ import numpy as np
 import pytest
 
 from sim.local import run_local
-from sim.record.foxglove import (
-    LINE_LOOP,
-    LOG_SCHEMA,
-    SCENE_UPDATE_SCHEMA,
-    log_message,
-    scene_update,
-)
 from sim.record.outputs import _step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
@@ -71,50 +64,6 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _summary(path: Path) -> dict[str, Any]:
     data: dict[str, Any] = json.loads(path.read_text())
     return data
-
-
-# -- a minimal JSON Schema check (jsonschema is not a dependency) --------------------------
-
-_TYPES: dict[str, tuple[type, ...]] = {
-    "object": (dict,),
-    "array": (list,),
-    "string": (str,),
-    "boolean": (bool,),
-    "integer": (int,),
-    "number": (int, float),
-}
-
-
-def _errors(value: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
-    """Violations of the keywords our schemas use: type, properties, required, items,
-    oneOf/const, minimum, maximum."""
-    out: list[str] = []
-    kind = schema.get("type")
-    if kind is not None:
-        ok = isinstance(value, _TYPES[kind]) and not (
-            kind in ("integer", "number") and isinstance(value, bool)
-        )
-        if not ok:
-            return [f"{where}: {type(value).__name__} is not {kind}"]
-    if "oneOf" in schema:
-        matches = [s for s in schema["oneOf"] if not _errors(value, s, where)]
-        if len(matches) != 1:
-            out.append(f"{where}: {value!r} matches {len(matches)} of oneOf")
-    if "const" in schema and (value != schema["const"] or isinstance(value, bool)):
-        out.append(f"{where}: {value!r} != const {schema['const']!r}")
-    if "minimum" in schema and value < schema["minimum"]:
-        out.append(f"{where}: {value} < {schema['minimum']}")
-    if "maximum" in schema and value > schema["maximum"]:
-        out.append(f"{where}: {value} > {schema['maximum']}")
-    if isinstance(value, dict):
-        out += [f"{where}.{key}: missing" for key in schema.get("required", ()) if key not in value]
-        for key, sub in schema.get("properties", {}).items():
-            if key in value:
-                out += _errors(value[key], sub, f"{where}.{key}")
-    if isinstance(value, list) and "items" in schema:
-        for i, item in enumerate(value):
-            out += _errors(item, schema["items"], f"{where}[{i}]")
-    return out
 
 
 # -- replay of a local run ----------------------------------------------------------------
@@ -224,86 +173,6 @@ def test_inspect_names_every_channel_and_the_robots(run_dir: Path) -> None:
     assert "robots      20: 0-19" in text
     assert "complete" in text and "truncated" not in text
     assert "0.000 .. 0.100 s" in text
-
-
-# -- Foxglove channels -------------------------------------------------------------------
-
-
-def test_scene_channel_has_the_foxglove_schema_and_validates(run_dir: Path) -> None:
-    """Every update has a foxglove.SceneUpdate (jsonschema) message valid under its schema.
-
-    Read with mcap's own reader, independent of sim.record.recording: what Foxglove would see.
-    """
-    from mcap.reader import make_reader
-
-    scenes = []
-    with (run_dir / "run.mcap").open("rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages(
-            topics=["drhcc/local/foxglove/scene"]
-        ):
-            assert schema is not None
-            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
-            assert json.loads(schema.data) == SCENE_UPDATE_SCHEMA
-            assert channel.message_encoding == "json"
-            scenes.append(json.loads(message.data))
-    original = _result()
-    assert len(scenes) == len(original.steps)
-    for scene, step in zip(scenes, original.steps, strict=True):
-        assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
-        robots = [e for e in scene["entities"] if e["id"].startswith("robot/")]
-        assert [e["id"] for e in robots] == [f"robot/{i}" for i in original.ids]
-        first = robots[0]
-        assert first["frame_id"] == "world"
-        t_ns = round(step.t * 1e9)
-        assert first["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
-        x, y = step.positions[0]
-        assert first["spheres"][0]["pose"]["position"] == {"x": x, "y": y, "z": 0.0}
-        assert first["lines"][0]["type"] == LINE_LOOP
-        assert len(first["lines"][0]["points"]) == len(step.cells[0])
-        cx, cy = step.centroids[0]
-        assert first["cubes"][0]["pose"]["position"] == {"x": cx, "y": cy, "z": 0.0}
-
-
-def test_schema_check_catches_a_wrong_message() -> None:
-    """The structural check used above refuses missing fields and wrong types."""
-    scene = scene_update(_result().steps[0], _result().ids)
-    assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
-    bad = json.loads(json.dumps(scene))
-    del bad["entities"][0]["frame_id"]
-    bad["entities"][1]["lines"][0]["type"] = 7
-    bad["entities"][2]["spheres"][0]["color"]["r"] = "red"
-    errors = _errors(bad, SCENE_UPDATE_SCHEMA)
-    assert len(errors) == 3, errors
-
-
-def test_scene_skips_unknown_robots() -> None:
-    """A robot with NaN position and centroid and an empty cell has an empty entity."""
-    step = _result().steps[0]
-    positions = step.positions.copy()
-    centroids = step.centroids.copy()
-    positions[3] = np.nan
-    centroids[3] = np.nan
-    cells = list(step.cells)
-    cells[3] = np.zeros((0, 2))
-    rec = type(step)(
-        **{**vars(step), "positions": positions, "centroids": centroids, "cells": cells}
-    )
-    scene = scene_update(rec, _result().ids)
-    assert _errors(scene, SCENE_UPDATE_SCHEMA) == []
-    entity = scene["entities"][3]
-    assert entity["id"] == "robot/3"
-    assert entity["spheres"] == entity["cubes"] == entity["lines"] == []
-    json.dumps(scene, allow_nan=False)  # writable by Recorder.write_json
-
-
-def test_log_message_validates() -> None:
-    """log_message builds a valid foxglove.Log and refuses an unknown level."""
-    msg = log_message(1.25, "robot 3 lost", level=3)
-    assert _errors(msg, LOG_SCHEMA) == []
-    assert msg["timestamp"] == {"sec": 1, "nsec": 250_000_000}
-    assert msg["message"] == "robot 3 lost" and msg["level"] == 3
-    with pytest.raises(ValueError, match="level"):
-        log_message(0.0, "x", level=9)
 
 
 # -- zenoh-shaped recordings -------------------------------------------------------------

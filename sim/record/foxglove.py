@@ -1,213 +1,125 @@
-"""Foxglove channels: JSON messages with Foxglove's schemas, so a recording draws itself.
+"""Foxglove channels: the SDK's protobuf messages, so a recording draws itself.
 
-A run's ``run.mcap`` carries, next to the msgpack world channels, one
-``foxglove.SceneUpdate`` per scene update on ``drhcc/<swarm>/foxglove/scene``
-(docs/architecture.md, "Recording"). Opened in Foxglove's 3D panel (fixed frame ``world``) it shows
-per robot a sphere at its position, its Voronoi cell as a closed line, a small cube at
-the cell's centroid and its id; plus the region's boundary when it is known.
+A run's ``run.mcap`` carries, next to the msgpack world channels, Foxglove channels
+built from ``foxglove.messages`` of Foxglove's maintained SDK (``foxglove-sdk``), which
+owns the message types and their schemas; each is recorded protobuf-encoded
+(``msg.encode()``) under the SDK's own schema (``Type.get_schema()``: name, encoding
+``protobuf``, a FileDescriptorSet) by the project's own writer
+(:meth:`sim.record.recording.Recorder.write_protobuf`; docs/architecture.md,
+"Recording"):
 
-The schemas here are compact JSON Schemas with the field names, types and ``required``
-lists of Foxglove's published ``foxglove.SceneUpdate`` and ``foxglove.Log``
-(github.com/foxglove/foxglove-sdk, ``schemas/jsonschema``), without the descriptions and
-without the optional newer fields (``message_id``, ``lineage``) that we never write.
+- ``drhcc/<swarm>/foxglove/scene``: one ``foxglove.SceneUpdate`` per scene update. In
+  Foxglove's 3D panel (fixed frame ``world``) per robot a sphere at its position, its
+  Voronoi cell as a closed line, a small cube at the cell's centroid, its planned
+  trajectory as a line strip and its id; plus the region's boundary.
+- ``drhcc/<swarm>/foxglove/density``: one ``foxglove.Grid`` of the density phi over the
+  region's bounding box (a ``float32`` field ``phi``), once per recording.
+- ``drhcc/<swarm>/foxglove/log``: ``foxglove.Log`` of arrivals, removals, faults and
+  token changes.
+- ``drhcc/<swarm>/foxglove/metrics``: JSON (schema ``drhcc.Metrics``) with the
+  residual, J and H* of every update, for Foxglove's plots (the SDK has no fitting type).
 
-Every message is built from plain Python numbers: the recorder's JSON writer refuses NaN
-and inf, so non-finite positions, centroids or cell vertices (a robot unknown at this
-update) are left out of the scene rather than written.
+Non-finite positions, centroids or cell vertices (a robot unknown at this update) are
+left out of the scene rather than written.
 """
 
 from __future__ import annotations
 
 import colorsys
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from foxglove.messages import (
+    Color,
+    CubePrimitive,
+    Grid,
+    KeyValuePair,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Log,
+    LogLevel,
+    PackedElementField,
+    PackedElementFieldNumericType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneEntityDeletion,
+    SceneEntityDeletionType,
+    SceneUpdate,
+    SpherePrimitive,
+    TextPrimitive,
+    Timestamp,
+    Vector2,
+    Vector3,
+)
 
 from sim.record.recording import Recorder
 from sim.records import StepRecord
 
 __all__ = [
-    "LOG_SCHEMA",
-    "SCENE_UPDATE_SCHEMA",
     "FRAME_ID",
-    "LINE_STRIP",
-    "LINE_LOOP",
-    "LINE_LIST",
-    "LOG_INFO",
+    "LOG_LEVELS",
+    "METRICS_SCHEMA",
     "scene_topic",
     "scene_update",
+    "density_grid",
     "log_message",
+    "metrics_message",
     "write_foxglove",
+    "write_density",
+    "write_log",
+    "write_metrics",
 ]
 
 FRAME_ID = "world"
 """Frame of every entity: the mission space's coordinates [m], z = 0."""
 
-LINE_STRIP, LINE_LOOP, LINE_LIST = 0, 1, 2
-"""``foxglove.LineType`` values."""
-
-DELETE_MATCHING_ID, DELETE_ALL = 0, 1
-"""``foxglove.SceneEntityDeletionType`` values."""
-
-LOG_UNKNOWN, LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = range(6)
-"""``foxglove.LogLevel`` values."""
+LOG_LEVELS = (
+    LogLevel.Unknown,
+    LogLevel.Debug,
+    LogLevel.Info,
+    LogLevel.Warning,
+    LogLevel.Error,
+    LogLevel.Fatal,
+)
+"""``foxglove.LogLevel`` by number, 0 UNKNOWN .. 5 FATAL (2 INFO)."""
+LOG_INFO = 2
 
 ROBOT_SIZE = 0.02
 """Sphere diameter of a robot, as a fraction of the scene's extent [1]."""
 LINE_PX = 2.0
 """Cell outline thickness [px] (scale invariant)."""
+PLAN_PX = 1.0
+"""Planned trajectory thickness [px] (scale invariant)."""
 FONT_PX = 12.0
 """Robot label size [px] (scale invariant)."""
+DENSITY_CELLS = 64
+"""Columns and rows of the density grid [1]."""
 
-# -- schemas ---------------------------------------------------------------------------
-
-
-def _obj(props: dict[str, Any], required: Sequence[str] | None = None) -> dict[str, Any]:
-    """An object schema; every property required unless ``required`` says otherwise."""
-    return {
-        "type": "object",
-        "properties": props,
-        "required": list(props) if required is None else list(required),
-    }
-
-
-def _array(items: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "array", "items": items}
-
-
-def _enum(*values: int) -> dict[str, Any]:
-    return {"oneOf": [{"const": v} for v in values]}
-
-
-_NUMBER: dict[str, Any] = {"type": "number"}
-_BOOL: dict[str, Any] = {"type": "boolean"}
-_STRING: dict[str, Any] = {"type": "string"}
-_NSEC: dict[str, Any] = {"type": "integer", "minimum": 0, "maximum": 999_999_999}
-# Foxglove's time and duration list no required fields.
-_TIME = _obj({"sec": {"type": "integer", "minimum": 0}, "nsec": _NSEC}, required=())
-_DURATION = _obj({"sec": {"type": "integer"}, "nsec": _NSEC}, required=())
-_VECTOR3 = _obj({"x": _NUMBER, "y": _NUMBER, "z": _NUMBER})
-_POINT3 = _VECTOR3
-_QUATERNION = _obj({"x": _NUMBER, "y": _NUMBER, "z": _NUMBER, "w": _NUMBER})
-_POSE = _obj({"position": _VECTOR3, "orientation": _QUATERNION})
-_COLOR = _obj({"r": _NUMBER, "g": _NUMBER, "b": _NUMBER, "a": _NUMBER})
-_INDICES = _array({"type": "integer", "minimum": 0})
-
-_ARROW = _obj(
-    {
-        "pose": _POSE,
-        "shaft_length": _NUMBER,
-        "shaft_diameter": _NUMBER,
-        "head_length": _NUMBER,
-        "head_diameter": _NUMBER,
-        "color": _COLOR,
-    }
-)
-_CUBE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
-_SPHERE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
-_CYLINDER = _obj(
-    {
-        "pose": _POSE,
-        "size": _VECTOR3,
-        "bottom_scale": _NUMBER,
-        "top_scale": _NUMBER,
-        "color": _COLOR,
-    }
-)
-_LINE = _obj(
-    {
-        "type": _enum(LINE_STRIP, LINE_LOOP, LINE_LIST),
-        "pose": _POSE,
-        "thickness": _NUMBER,
-        "scale_invariant": _BOOL,
-        "points": _array(_POINT3),
-        "color": _COLOR,
-        "colors": _array(_COLOR),
-        "indices": _INDICES,
-    }
-)
-_TRIANGLES = _obj(
-    {
-        "pose": _POSE,
-        "points": _array(_POINT3),
-        "color": _COLOR,
-        "colors": _array(_COLOR),
-        "indices": _INDICES,
-    }
-)
-_TEXT = _obj(
-    {
-        "pose": _POSE,
-        "billboard": _BOOL,
-        "font_size": _NUMBER,
-        "scale_invariant": _BOOL,
-        "color": _COLOR,
-        "text": _STRING,
-    }
-)
-_MODEL = _obj(
-    {
-        "pose": _POSE,
-        "scale": _VECTOR3,
-        "color": _COLOR,
-        "override_color": _BOOL,
-        "url": _STRING,
-        "media_type": _STRING,
-        "data": {"type": "string", "contentEncoding": "base64"},
-    }
-)
-_ENTITY = _obj(
-    {
-        "timestamp": _TIME,
-        "frame_id": _STRING,
-        "id": _STRING,
-        "lifetime": _DURATION,
-        "frame_locked": _BOOL,
-        "metadata": _array(_obj({"key": _STRING, "value": _STRING})),
-        "arrows": _array(_ARROW),
-        "cubes": _array(_CUBE),
-        "spheres": _array(_SPHERE),
-        "cylinders": _array(_CYLINDER),
-        "lines": _array(_LINE),
-        "triangles": _array(_TRIANGLES),
-        "texts": _array(_TEXT),
-        "models": _array(_MODEL),
-    }
-)
-_DELETION = _obj({"timestamp": _TIME, "type": _enum(DELETE_MATCHING_ID, DELETE_ALL), "id": _STRING})
-
-SCENE_UPDATE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.SceneUpdate",
-    "description": "An update to the entities displayed in a 3D scene",
-    **_obj({"deletions": _array(_DELETION), "entities": _array(_ENTITY)}),
+METRICS_SCHEMA: dict[str, Any] = {
+    "title": "drhcc.Metrics",
+    "description": "Coverage metrics of one update",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer", "minimum": 0},
+        "t": {"type": "number"},
+        "residual": {"type": "number"},
+        "J": {"type": "number"},
+        "H_star": {"type": ["number", "null"]},
+    },
+    "required": ["k", "t", "residual", "J", "H_star"],
 }
-"""JSON Schema of ``foxglove.SceneUpdate`` (field names as published by Foxglove)."""
+"""JSON Schema of the ``foxglove/metrics`` channel."""
 
-LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    **_obj(
-        {
-            "timestamp": _TIME,
-            "level": _enum(*range(6)),
-            "message": _STRING,
-            "name": _STRING,
-            "file": _STRING,
-            "line": {"type": "integer", "minimum": 0},
-        }
-    ),
-}
-"""JSON Schema of ``foxglove.Log`` (field names as published by Foxglove)."""
+_SCENE_SCHEMA = SceneUpdate.get_schema()
+_LOG_SCHEMA = Log.get_schema()
+_GRID_SCHEMA = Grid.get_schema()
+_IDENTITY = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 
 # -- messages --------------------------------------------------------------------------
-
-
-def _time(t: float) -> dict[str, int]:
-    """``{sec, nsec}`` of a time t >= 0 [s]."""
-    ns = _ns(t)
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
 def _ns(t: float) -> int:
@@ -216,55 +128,40 @@ def _ns(t: float) -> int:
     return int(round(t * 1e9))
 
 
-def _point(x: float, y: float, z: float = 0.0) -> dict[str, float]:
-    return {"x": float(x), "y": float(y), "z": float(z)}
+def _time(t: float) -> Timestamp:
+    ns = _ns(t)
+    return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
-def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> dict[str, Any]:
-    return {"position": _point(x, y, z), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> Pose:
+    return Pose(position=Vector3(x=float(x), y=float(y), z=float(z)), orientation=_IDENTITY)
 
 
-def _rgba(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
-    return {"r": float(r), "g": float(g), "b": float(b), "a": float(a)}
+def _rgba(r: float, g: float, b: float, a: float = 1.0) -> Color:
+    return Color(r=float(r), g=float(g), b=float(b), a=float(a))
 
 
-def robot_color(robot_id: int, alpha: float = 1.0) -> dict[str, float]:
+def robot_color(robot_id: int, alpha: float = 1.0) -> Color:
     """A stable colour per robot id: hues spread by the golden ratio."""
     hue = (robot_id * 0.618033988749895) % 1.0
     r, g, b = colorsys.hsv_to_rgb(hue, 0.75, 0.9)
     return _rgba(r, g, b, alpha)
 
 
-def _line(points: np.ndarray, color: dict[str, float], kind: int = LINE_LOOP) -> dict[str, Any]:
-    return {
-        "type": kind,
-        "pose": _pose(),
-        "thickness": LINE_PX,
-        "scale_invariant": True,
-        "points": [_point(x, y) for x, y in points],
-        "color": color,
-        "colors": [],
-        "indices": [],
-    }
-
-
-def _entity(entity_id: str, t: float, metadata: dict[str, str]) -> dict[str, Any]:
-    return {
-        "timestamp": _time(t),
-        "frame_id": FRAME_ID,
-        "id": entity_id,
-        "lifetime": {"sec": 0, "nsec": 0},  # until replaced or deleted
-        "frame_locked": False,
-        "metadata": [{"key": k, "value": v} for k, v in metadata.items()],
-        "arrows": [],
-        "cubes": [],
-        "spheres": [],
-        "cylinders": [],
-        "lines": [],
-        "triangles": [],
-        "texts": [],
-        "models": [],
-    }
+def _line(
+    points: np.ndarray,
+    color: Color,
+    kind: LinePrimitiveLineType = LinePrimitiveLineType.LineLoop,
+    thickness: float = LINE_PX,
+) -> LinePrimitive:
+    return LinePrimitive(
+        type=kind,
+        pose=_pose(),
+        thickness=thickness,
+        scale_invariant=True,
+        points=[Point3(x=x, y=y, z=0.0) for x, y in points.tolist()],
+        color=color,
+    )
 
 
 def _finite_rows(points: Any) -> np.ndarray:
@@ -291,90 +188,163 @@ def scene_update(
     *,
     region: np.ndarray | None = None,
     robot_size: float | None = None,
-) -> dict[str, Any]:
+    dt: float | None = None,
+) -> SceneUpdate:
     """The ``foxglove.SceneUpdate`` of one update.
 
     One entity per robot, id ``robot/<id>``: a sphere at its position, its cell as a
-    ``LINE_LOOP``, a cube at its centroid (half the sphere's size) and a text label;
-    its neighbours as entity metadata. Every update first deletes all earlier entities,
-    so a robot that left the swarm disappears. All at z = 0 in frame ``world``,
+    ``LINE_LOOP`` (the first vertex not repeated), a cube at its centroid (half the
+    sphere's size), a text label and, given ``dt``, its planned trajectory as a
+    ``LINE_STRIP`` from the position (plans are velocities held ``dt`` each); its
+    neighbours as entity metadata. Every update first deletes all earlier entities, so
+    a robot that left the swarm disappears. All at z = 0 in frame ``world``,
     timestamped with the update's sim time ``rec.t`` [s].
 
     :param ids: robot ids, one per row of ``rec.positions``.
     :param region: (K, 2) region vertices [m]; drawn as entity ``region`` if given.
     :param robot_size: sphere diameter [m]; default ``ROBOT_SIZE`` times the scene's
         extent.
+    :param dt: the plans' step [s]; no trajectories if None.
     """
     ids = [int(i) for i in ids]
     if len(ids) != len(rec.positions):
         raise ValueError(f"{len(ids)} ids for {len(rec.positions)} positions")
     size = robot_size if robot_size is not None else ROBOT_SIZE * _extent(rec, region)
-    entities: list[dict[str, Any]] = []
+    stamp = _time(rec.t)
+    entities: list[SceneEntity] = []
     if region is not None:
-        boundary = _entity("region", rec.t, {})
-        boundary["lines"].append(_line(_finite_rows(region), _rgba(0.2, 0.2, 0.2)))
-        entities.append(boundary)
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=FRAME_ID,
+                id="region",
+                lines=[_line(_finite_rows(region), _rgba(0.2, 0.2, 0.2))],
+            )
+        )
+    sphere_size = Vector3(x=size, y=size, z=size)
+    cube_size = Vector3(x=0.5 * size, y=0.5 * size, z=0.5 * size)
+    black = _rgba(0.0, 0.0, 0.0)
+    plans = rec.plans if dt is not None else None
     for n, rid in enumerate(ids):
         color = robot_color(rid)
         nbrs = rec.neighbours[n] if n < len(rec.neighbours) else ()
-        ent = _entity(f"robot/{rid}", rec.t, {"id": str(rid), "neighbours": str(list(nbrs))})
+        spheres, texts, lines, cubes = [], [], [], []
         pos = _finite_rows(rec.positions[n])
         if len(pos):
-            x, y = pos[0]
-            ent["spheres"].append(
-                {"pose": _pose(x, y), "size": _point(size, size, size), "color": color}
-            )
-            ent["texts"].append(
-                {
-                    "pose": _pose(x, y + size),
-                    "billboard": True,
-                    "font_size": FONT_PX,
-                    "scale_invariant": True,
-                    "color": _rgba(0.0, 0.0, 0.0),
-                    "text": str(rid),
-                }
+            x, y = pos[0].tolist()
+            spheres.append(SpherePrimitive(pose=_pose(x, y), size=sphere_size, color=color))
+            texts.append(
+                TextPrimitive(
+                    pose=_pose(x, y + size),
+                    billboard=True,
+                    font_size=FONT_PX,
+                    scale_invariant=True,
+                    color=black,
+                    text=str(rid),
+                )
             )
         if n < len(rec.cells):
             cell = _finite_rows(rec.cells[n])
             if len(cell) >= 2:
-                ent["lines"].append(_line(cell, color))
+                lines.append(_line(cell, color))
+        if plans is not None and dt is not None and n < len(plans) and len(pos):
+            path = pos[0] + np.cumsum(np.asarray(plans[n], dtype=float) * dt, axis=0)
+            path = _finite_rows(np.vstack([pos, path]))
+            if len(path) >= 2:
+                lines.append(
+                    _line(path, robot_color(rid, 0.8), LinePrimitiveLineType.LineStrip, PLAN_PX)
+                )
         if n < len(rec.centroids):
             cen = _finite_rows(rec.centroids[n])
             if len(cen):
-                half = 0.5 * size
-                ent["cubes"].append(
-                    {
-                        "pose": _pose(*cen[0]),
-                        "size": _point(half, half, half),
-                        "color": robot_color(rid, alpha=0.6),
-                    }
+                cubes.append(
+                    CubePrimitive(
+                        pose=_pose(*cen[0].tolist()),
+                        size=cube_size,
+                        color=robot_color(rid, alpha=0.6),
+                    )
                 )
-        entities.append(ent)
-    return {
-        "deletions": [{"timestamp": _time(rec.t), "type": DELETE_ALL, "id": ""}],
-        "entities": entities,
-    }
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=FRAME_ID,
+                id=f"robot/{rid}",
+                metadata=[
+                    KeyValuePair(key="id", value=str(rid)),
+                    KeyValuePair(key="neighbours", value=str(list(nbrs))),
+                ],
+                spheres=spheres,
+                lines=lines,
+                cubes=cubes,
+                texts=texts,
+            )
+        )
+    return SceneUpdate(
+        deletions=[SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All, id="")],
+        entities=entities,
+    )
 
 
-def log_message(
-    t: float, text: str, level: int = LOG_INFO, *, name: str = "drhcc"
-) -> dict[str, Any]:
+def density_grid(
+    density: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    region: np.ndarray,
+    *,
+    cells: int = DENSITY_CELLS,
+    t: float = 0.0,
+) -> Grid:
+    """A ``foxglove.Grid`` of phi over the region's bounding box, ``cells`` x ``cells``,
+    each cell phi at its centre as ``float32`` field ``phi`` (rows along y)."""
+    pts = _finite_rows(region)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    step = (hi - lo) / cells
+    xs = lo[0] + (np.arange(cells) + 0.5) * step[0]
+    ys = lo[1] + (np.arange(cells) + 0.5) * step[1]
+    gx, gy = np.meshgrid(xs, ys)  # row-major, y-major
+    phi = np.broadcast_to(np.asarray(density(gx, gy), dtype=float), gx.shape)
+    return Grid(
+        timestamp=_time(t),
+        frame_id=FRAME_ID,
+        pose=_pose(lo[0], lo[1], -0.001),  # just below the scene
+        column_count=cells,
+        cell_size=Vector2(x=float(step[0]), y=float(step[1])),
+        row_stride=4 * cells,
+        cell_stride=4,
+        fields=[
+            PackedElementField(name="phi", offset=0, type=PackedElementFieldNumericType.Float32)
+        ],
+        data=np.ascontiguousarray(phi, dtype="<f4").tobytes(),
+    )
+
+
+def log_message(t: float, text: str, level: int = LOG_INFO, *, name: str = "drhcc") -> Log:
     """A ``foxglove.Log`` at sim time t [s]; ``level`` 0 UNKNOWN .. 5 FATAL (2 INFO)."""
     if level not in range(6):
         raise ValueError(f"log level must be 0..5 (foxglove.LogLevel), got {level}")
+    return Log(timestamp=_time(t), level=LOG_LEVELS[level], message=str(text), name=name)
+
+
+def metrics_message(rec: StepRecord) -> dict[str, Any]:
+    """The ``foxglove/metrics`` payload of one update (non-finite values as null)."""
+
+    def num(v: float | None) -> float | None:
+        return float(v) if v is not None and math.isfinite(v) else None
+
     return {
-        "timestamp": _time(t),
-        "level": int(level),
-        "message": str(text),
-        "name": name,
-        "file": "",
-        "line": 0,
+        "k": int(rec.k),
+        "t": float(rec.t),
+        "residual": num(rec.residual),
+        "J": num(rec.J),
+        "H_star": num(rec.H_star),
     }
 
 
 def scene_topic(swarm: str) -> str:
     """The scene channel of a swarm: ``drhcc/<swarm>/foxglove/scene``."""
     return f"drhcc/{swarm}/foxglove/scene"
+
+
+def _topic(swarm: str, kind: str) -> str:
+    return f"drhcc/{swarm}/foxglove/{kind}"
 
 
 def write_foxglove(
@@ -385,6 +355,7 @@ def write_foxglove(
     *,
     region: np.ndarray | None = None,
     robot_size: float | None = None,
+    dt: float | None = None,
     log_time_ns: int | None = None,
 ) -> None:
     """Record the update's scene on ``drhcc/<swarm>/foxglove/scene``.
@@ -393,11 +364,67 @@ def write_foxglove(
         of a local run. The publish time is always the sim time ``rec.t``.
     """
     t_ns = _ns(rec.t)
-    recorder.write_json(
+    msg = scene_update(rec, ids, region=region, robot_size=robot_size, dt=dt)
+    recorder.write_protobuf(
         scene_topic(swarm),
-        scene_update(rec, ids, region=region, robot_size=robot_size),
-        schema_name="foxglove.SceneUpdate",
-        schema=SCENE_UPDATE_SCHEMA,
+        msg.encode(),
+        schema_name=_SCENE_SCHEMA.name,
+        schema_data=_SCENE_SCHEMA.data,
+        log_time_ns=t_ns if log_time_ns is None else log_time_ns,
+        publish_time_ns=t_ns,
+    )
+
+
+def write_density(
+    recorder: Recorder,
+    density: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    region: np.ndarray,
+    swarm: str,
+    *,
+    log_time_ns: int = 0,
+) -> None:
+    """Record the density grid once on ``drhcc/<swarm>/foxglove/density`` (sim time 0)."""
+    recorder.write_protobuf(
+        _topic(swarm, "density"),
+        density_grid(density, region).encode(),
+        schema_name=_GRID_SCHEMA.name,
+        schema_data=_GRID_SCHEMA.data,
+        log_time_ns=log_time_ns,
+        publish_time_ns=0,
+    )
+
+
+def write_log(
+    recorder: Recorder,
+    swarm: str,
+    t: float,
+    text: str,
+    *,
+    level: int = LOG_INFO,
+    log_time_ns: int,
+    publish_time_ns: int | None = None,
+) -> None:
+    """Record a ``foxglove.Log`` at sim time t [s] on ``drhcc/<swarm>/foxglove/log``."""
+    recorder.write_protobuf(
+        _topic(swarm, "log"),
+        log_message(t, text, level).encode(),
+        schema_name=_LOG_SCHEMA.name,
+        schema_data=_LOG_SCHEMA.data,
+        log_time_ns=log_time_ns,
+        publish_time_ns=_ns(t) if publish_time_ns is None else publish_time_ns,
+    )
+
+
+def write_metrics(
+    recorder: Recorder, rec: StepRecord, swarm: str, *, log_time_ns: int | None = None
+) -> None:
+    """Record the update's residual, J and H* on ``drhcc/<swarm>/foxglove/metrics``."""
+    t_ns = _ns(rec.t)
+    recorder.write_json(
+        _topic(swarm, "metrics"),
+        metrics_message(rec),
+        schema_name="drhcc.Metrics",
+        schema=METRICS_SCHEMA,
         log_time_ns=t_ns if log_time_ns is None else log_time_ns,
         publish_time_ns=t_ns,
     )

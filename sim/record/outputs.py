@@ -12,7 +12,7 @@ import numpy as np
 
 from agents.errors import DrhccError
 from sim.record.figures import write_figures
-from sim.record.foxglove import write_foxglove
+from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
 
@@ -152,9 +152,11 @@ def _step_messages(
 def write_mcap(
     path: Path, result: RunResult, swarm: str = LOCAL_SWARM, scene_hz: float = math.inf
 ) -> None:
-    """run.mcap: per update the positions, centroids, cells, neighbours, plans, metrics,
-    then the update's ``foxglove.SceneUpdate`` (sim/record/foxglove.py); the cells and
-    the scene only at ``scene_hz`` [1/s] (:func:`scene_due`; default every update)."""
+    """run.mcap: the density's ``foxglove.Grid`` once, the run's events as ``foxglove.Log``
+    at their times, and per update the positions,
+    centroids, cells, neighbours, plans, metrics, the Foxglove metrics and the update's
+    ``foxglove.SceneUpdate`` (sim/record/foxglove.py); the cells and the scene only at
+    ``scene_hz`` [1/s] (:func:`scene_due`; default every update)."""
     sc = result.scenario
     meta = {
         "scenario": {
@@ -171,16 +173,24 @@ def write_mcap(
     }
     region = sc.region.vertices
     with Recorder(path, metadata=meta) as rec:
+        write_density(rec, sc.density, region, swarm)
         h_c = sc.params.h_c
+        events = sorted(result.events, key=lambda e: e[0])
         for step in result.steps:
             t_ns = int(round(step.t * 1e9))
+            while events and events[0][0] <= step.t:  # the run's events, in time order
+                t, text = events.pop(0)
+                write_log(rec, swarm, t, text, log_time_ns=int(round(t * 1e9)))
             scene = scene_due(step.k, h_c, scene_hz, final=step.plans is None)
             for kind, payload in _step_messages(step, result.ids, cells=scene).items():
                 rec.write(
                     f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns, publish_time_ns=t_ns
                 )
+            write_metrics(rec, step, swarm)
             if scene:
-                write_foxglove(rec, step, result.ids, swarm, region=region)
+                write_foxglove(rec, step, result.ids, swarm, region=region, dt=sc.params.dt)
+        for t, text in events:
+            write_log(rec, swarm, t, text, log_time_ns=int(round(t * 1e9)))
 
 
 def write_report(

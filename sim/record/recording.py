@@ -5,7 +5,8 @@ This is the only module of the project that imports ``mcap`` (docs/architecture.
 
 Writing: :class:`Recorder` keeps one channel per topic, registered on first use.
 Messages are msgpack maps (``message_encoding = "msgpack"``, no schema), already-encoded
-bytes recorded verbatim, or JSON with a ``jsonschema`` schema (Foxglove channels).
+bytes recorded verbatim, JSON with a ``jsonschema`` schema, or protobuf bytes with a
+``protobuf`` schema (a FileDescriptorSet; the Foxglove channels, sim/record/foxglove.py).
 Times are integers in [ns]: log time = when the sample was received / recorded,
 publish time = sim time. Every ``flush_interval`` [s] the open chunk is closed and the
 file is flushed to the OS, so a writer killed with SIGKILL loses only what it received
@@ -44,6 +45,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 __all__ = [
     "MSGPACK",
     "JSON",
+    "PROTOBUF",
     "Recorder",
     "RecordedMessage",
     "read_messages",
@@ -56,6 +58,8 @@ MSGPACK = "msgpack"
 """Message encoding of msgpack channels (MCAP well-known encoding)."""
 JSON = "json"
 """Message encoding of JSON channels (MCAP well-known encoding)."""
+PROTOBUF = "protobuf"
+"""Message and schema encoding of protobuf channels (MCAP well-known encoding)."""
 
 _MAGIC = b"\x89MCAP0\r\n"
 # Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8)
@@ -130,7 +134,7 @@ class Recorder:
         self._flush_interval = float(flush_interval)
         self._lock = threading.RLock()
         self._channels: dict[str, _ChannelInfo] = {}
-        self._schemas: dict[str, tuple[int, bytes]] = {}  # name -> (id, schema bytes)
+        self._schemas: dict[str, tuple[int, bytes]] = {}  # name -> (id, encoding\0schema)
         self._sequence: dict[int, int] = {}
         self._message_count = 0
         self._flushed_count = 0
@@ -227,11 +231,38 @@ class Recorder:
         data = json.dumps(
             payload, separators=(",", ":"), allow_nan=False, default=_to_builtin
         ).encode()
+        blob = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
         with self._lock:
             self._known_channel(topic, JSON, schema_name)  # refuse before registering
-            self._schema(schema_name, schema)
+            self._schema(schema_name, "jsonschema", blob)
             channel = self._channel(topic, JSON, schema_name)
             self._add(channel, data, log_time_ns, publish_time_ns)
+
+    def write_protobuf(
+        self,
+        topic: str,
+        data: bytes,
+        *,
+        schema_name: str,
+        schema_data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int,
+    ) -> None:
+        """Record protobuf bytes on a channel with a ``protobuf`` schema.
+
+        :param data: the encoded message (e.g. a ``foxglove.messages`` type's ``encode()``).
+        :param schema_name: the message's full name, e.g. ``"foxglove.SceneUpdate"``;
+            registered once, different ``schema_data`` under the same name later raises
+            ``ValueError``.
+        :param schema_data: the serialized FileDescriptorSet of the message type.
+        :param log_time_ns: receive / record time [ns].
+        :param publish_time_ns: sim time [ns].
+        """
+        with self._lock:
+            self._known_channel(topic, PROTOBUF, schema_name)  # refuse before registering
+            self._schema(schema_name, PROTOBUF, bytes(schema_data))
+            channel = self._channel(topic, PROTOBUF, schema_name)
+            self._add(channel, bytes(data), log_time_ns, publish_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record ``name -> {key: value}`` (strings only) and flush.
@@ -304,19 +335,18 @@ class Recorder:
         if self._closed:
             raise ValueError(f"recorder for {self._path} is closed")
 
-    def _schema(self, name: str, schema: dict[str, Any]) -> int:
-        blob = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+    def _schema(self, name: str, encoding: str, blob: bytes) -> int:
         known = self._schemas.get(name)
         if known is not None:
-            if known[1] != blob:
+            if known[1] != encoding.encode() + b"\0" + blob:
                 raise ValueError(
                     f"schema {name!r} is already registered with a different definition; "
                     "use a new schema_name for a changed schema"
                 )
             return known[0]
         self._check_open()
-        schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=blob)
-        self._schemas[name] = (schema_id, blob)
+        schema_id = self._writer.register_schema(name=name, encoding=encoding, data=blob)
+        self._schemas[name] = (schema_id, encoding.encode() + b"\0" + blob)
         return schema_id
 
     def _known_channel(self, topic: str, encoding: str, schema_name: str) -> _ChannelInfo | None:
