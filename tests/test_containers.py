@@ -36,6 +36,7 @@ from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.scenario import load_scenario
 from tests.containers import ContainersUnavailable, Engine, base_image
+from tests.foxglove_log import log_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "paper-uniform-20"  # compose.yaml's
@@ -293,7 +294,7 @@ def test_compose_swarm_converges_and_survives_a_killed_agent_host(
         m.log_time_ns
         for m in messages
         if m.topic == f"drhcc/{SWARM}/foxglove/log"
-        and (g := token.match(m.decode()["message"]))
+        and (g := token.match(log_text(m.data)))
         and int(g.group(1)) in KILLED
     )
     removal_ns = min(

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from sim.record.recording import read_messages
+from tests.foxglove_log import log_text
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -285,7 +286,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
         for m in read_messages(out / "run.mcap")[0]
         if m.topic == f"drhcc/{SWARM}/foxglove/log"
         and m.log_time_ns > cut_ns
-        and _gone_robot(m.decode()["message"]) in host_b
+        and _gone_robot(log_text(m.data)) in host_b
     ]
     assert len(gone_ms) >= 10
     print(
