@@ -214,3 +214,20 @@ def test_scene_skips_unknown_robots(tmp_path: Path) -> None:
 def test_log_message_refuses_an_unknown_level() -> None:
     with pytest.raises(ValueError, match="level"):
         log_message(0.0, "x", level=9)
+
+
+def test_the_layout_shows_topics_a_recording_has(recording: Path) -> None:
+    """docs/foxglove-layout.json names only topics of a local run's recording, and the
+    metrics fields its plots read."""
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    topics = set(_read(recording))
+    named: set[str] = set()
+    for panel, config in layout["configById"].items():
+        named |= set(config.get("topics", {}))
+        if "topicToRender" in config:
+            named.add(config["topicToRender"])
+        for path in config.get("paths", []):
+            topic, _, field = path["value"].rpartition(".")
+            named.add(topic.strip('"'))
+            assert field in METRICS_SCHEMA["properties"], (panel, field)
+    assert named and named <= topics, named - topics
