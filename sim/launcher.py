@@ -36,7 +36,7 @@ from sim.access import access_control
 from sim.injection import handle_request
 from sim.membership import Membership
 from sim.record.outputs import SCENE_HZ
-from sim.record.recording import Recorder
+from sim.record.recording import LiveSink, Recorder
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario
 from sim.startup import agent_failures
@@ -213,6 +213,7 @@ def run_zenoh(
     scene_hz: float = SCENE_HZ,
     startup_timeout: float = STARTUP_TIMEOUT,
     secure: SecureDir | None = None,
+    live: LiveSink | None = None,
 ) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap
     (the Foxglove scene and the cells at ``scene_hz`` [1/s of sim time]).
@@ -220,7 +221,8 @@ def run_zenoh(
     With a fault plan every robot gets a process of its own (a signal hits one robot),
     and the plan's process events fire between steps at their sim times. ``secure``:
     every link is mutual TLS, the router enforces the directory's access control
-    (``sim.access``), and there is one agent process per identity.
+    (``sim.access``), and there is one agent process per identity. ``live``: where the
+    recording's Foxglove channels also go (``sim.record.live.LiveView``).
     """
     groups = agent_groups(
         scenario.ids, scenario.positions, len(scenario.ids) if faults else max_processes
@@ -244,7 +246,7 @@ def run_zenoh(
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
     try:
-        recorder = open_recorder(out_dir / "run.mcap", scenario, swarm)
+        recorder = open_recorder(out_dir / "run.mcap", scenario, swarm, live)
         added = (
             tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )

@@ -40,7 +40,7 @@ from sim.membership import Membership
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due
 from sim.record.outputs import _step_messages as step_messages
-from sim.record.recording import Recorder
+from sim.record.recording import LiveSink, Recorder
 from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario
 from sim.truth import Truth
@@ -706,9 +706,14 @@ def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, di
     }
 
 
-def open_recorder(path: Path, scenario: Scenario, swarm: str) -> Recorder:
+def open_recorder(
+    path: Path, scenario: Scenario, swarm: str, live: LiveSink | None = None
+) -> Recorder:
+    """The recorder of a networked run, the density written; ``live``: where its Foxglove
+    channels also go."""
     path.parent.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh"))
+    recorder.live = live
     write_density(
         recorder, scenario.density, scenario.region.vertices, swarm, log_time_ns=time.time_ns()
     )

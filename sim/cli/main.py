@@ -33,10 +33,19 @@ from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 if TYPE_CHECKING:
     from agents.node.tls import SecureDir
     from faults.plan import FaultPlan
+    from sim.record.live import LiveView
     from sim.records import RunResult
     from sim.scenario import Scenario
 
 EXIT_USAGE = 2
+
+
+class UsageError(DrhccError):
+    """A command-line option that is wrong: one line, exit code 2."""
+
+    exit_code = EXIT_USAGE
+
+
 LINK_FAULT_STEP_TIMEOUT = 0.3  # [s]
 
 
@@ -58,6 +67,28 @@ def _warn_if_open(listen: list[str]) -> None:
                 file=sys.stderr,
             )
             return
+
+
+def _live(args: argparse.Namespace, name: str) -> LiveView | None:
+    """The --live view, started and announced on stderr (a bad address exits 2)."""
+    if not getattr(args, "live", None):
+        return None
+    from sim.record.live import LiveView, parse_address
+
+    try:
+        host, port = parse_address(args.live)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    try:
+        view = LiveView(host, port)
+    except Exception as err:  # the SDK's own error: the port is taken, say
+        raise UsageError(f"--live {args.live}: cannot serve there ({err})") from err
+    print(
+        f"{name}: live view at {view.url} (Foxglove: Open connection, Foxglove WebSocket)",
+        file=sys.stderr,
+        flush=True,
+    )
+    return view
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
@@ -254,12 +285,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     secure = _secure(args)
+    if args.live and args.transport == "local":
+        print(
+            "drhcc run: --live needs --transport zenoh (a local run is recorded at its end: "
+            "serve it with drhcc replay FILE --live)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     if secure is not None and args.transport == "local":
         print(
             "drhcc run: --secure needs --transport zenoh (a local run has no links)",
             file=sys.stderr,
         )
         return EXIT_USAGE
+    live = _live(args, "drhcc run")
     progress = Progress(scenario.duration)
     try:
         if args.transport == "local":
@@ -294,9 +333,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 scene_hz=scene_hz,
                 startup_timeout=args.startup_timeout or STARTUP_TIMEOUT,
                 secure=secure,
+                live=live,
             )
     finally:
         progress.close()
+        if live is not None:
+            live.close()
     _write_run(result, out_dir, with_mcap=args.transport == "local", scene_hz=scene_hz)
     return 0
 
@@ -340,7 +382,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         hold=args.hold,
         scene_hz=scene_hz,
     )
-    with Bus(config) as bus, open_recorder(out_dir / "run.mcap", scenario, args.swarm) as rec:
+    live = _live(args, "drhcc sim")
+    with (
+        Bus(config) as bus,
+        open_recorder(out_dir / "run.mcap", scenario, args.swarm, live) as rec,
+    ):
         sim = make_simulator(
             bus, sim_config, rec, on_step=lambda r: progress.update(r.t, r.residual)
         )
@@ -355,6 +401,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             result = sim.run()
         finally:
             progress.close()
+            if live is not None:
+                live.close()
     _write_run(result, out_dir, with_mcap=False)
     return 0
 
@@ -371,6 +419,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         from sim.record.movie import check_movie
 
         check_movie(args.movie, args.fps, args.frames)
+    if args.live:
+        from sim.record.live import serve_recording
+
+        if not (args.speed > 0 and args.speed < float("inf")):
+            print("drhcc replay: --speed must be a positive number", file=sys.stderr)
+            return EXIT_USAGE
+        view = _live(args, "drhcc replay")
+        assert view is not None
+        try:
+            sent = serve_recording(path, view, args.speed)
+        finally:
+            view.close()
+        print(f"served {sent} Foxglove messages")
+        return 0
     if args.republish:
         if not (args.speed > 0 and args.speed < float("inf")):
             print("drhcc replay: --speed must be a positive number", file=sys.stderr)
@@ -514,6 +576,15 @@ def _hold_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _live_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--live",
+        metavar="[HOST:]PORT",
+        help="serve the Foxglove channels live on Foxglove's WebSocket protocol (host "
+        "127.0.0.1 unless given; port 0: any free one)",
+    )
+
+
 def _secure_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--secure",
@@ -549,6 +620,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     run.add_argument("--swarm", default="default", help="swarm name (key prefix)")
     _secure_option(run)
+    _live_option(run)
     _hold_option(run)
     _scene_option(run)
     run.add_argument(
@@ -568,6 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", help="output folder")
     sim.add_argument("--duration", type=float, help="override the duration [s]")
     _secure_option(sim)
+    _live_option(sim)
     _net_options(sim)
     _hold_option(sim)
     _scene_option(sim)
@@ -671,6 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"movie: at most this many frames, updates evenly spaced (default {MAX_FRAMES})",
     )
     _secure_option(rep)
+    _live_option(rep)
     rep.set_defaults(func=_cmd_replay)
 
     ins = sub.add_parser("inspect", help="channels, counts, robots, time span of a recording")

@@ -33,12 +33,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import msgpack
 import numpy as np
 from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
@@ -102,6 +102,19 @@ class _ChannelInfo:
     schema_name: str  # "" for no schema
 
 
+class LiveSink(Protocol):
+    """What a recorder's Foxglove channels are also sent to as they are written."""
+
+    def log(
+        self,
+        topic: str,
+        encoding: str,
+        schema: tuple[str, str, bytes],
+        data: bytes,
+        log_time_ns: int,
+    ) -> None: ...
+
+
 class Recorder:
     """Writes one MCAP file: chunked, compressed, flushed every ``flush_interval``.
 
@@ -139,6 +152,9 @@ class Recorder:
         self._message_count = 0
         self._flushed_count = 0
         self._closed = False
+        #: where the Foxglove channels (JSON and protobuf) also go as they are written: a
+        #: live view (``sim.record.live.LiveView``), or None
+        self.live: LiveSink | None = None
         self._file: IO[bytes] = self._path.open("wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
@@ -237,6 +253,8 @@ class Recorder:
             self._schema(schema_name, "jsonschema", blob)
             channel = self._channel(topic, JSON, schema_name)
             self._add(channel, data, log_time_ns, publish_time_ns)
+            if self.live is not None:
+                self.live.log(topic, JSON, (schema_name, "jsonschema", blob), data, log_time_ns)
 
     def write_protobuf(
         self,
@@ -263,6 +281,9 @@ class Recorder:
             self._schema(schema_name, PROTOBUF, bytes(schema_data))
             channel = self._channel(topic, PROTOBUF, schema_name)
             self._add(channel, bytes(data), log_time_ns, publish_time_ns)
+            if self.live is not None:
+                schema = (schema_name, PROTOBUF, bytes(schema_data))
+                self.live.log(topic, PROTOBUF, schema, bytes(data), log_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record ``name -> {key: value}`` (strings only) and flush.
@@ -405,6 +426,7 @@ class RecordedMessage:
     :param publish_time_ns: sim time [ns].
     :param encoding: channel message encoding (``"msgpack"``, ``"json"``, ...).
     :param data: the payload bytes as recorded.
+    :param schema: the channel's schema (name, encoding, data), if it has one.
     """
 
     topic: str
@@ -412,6 +434,8 @@ class RecordedMessage:
     publish_time_ns: int
     encoding: str
     data: bytes
+    #: (name, encoding, data) of the channel's schema; None for a schemaless channel
+    schema: tuple[str, str, bytes] | None = None
 
     def decode(self) -> Any:
         """The payload as Python objects (msgpack maps may have non-str keys)."""
@@ -425,13 +449,14 @@ class RecordedMessage:
         )
 
 
-def _recorded(channel: Channel, message: Message) -> RecordedMessage:
+def _recorded(schema: Schema | None, channel: Channel, message: Message) -> RecordedMessage:
     return RecordedMessage(
         topic=channel.topic,
         log_time_ns=message.log_time,
         publish_time_ns=message.publish_time,
         encoding=channel.message_encoding,
         data=bytes(message.data),
+        schema=(schema.name, schema.encoding, bytes(schema.data)) if schema else None,
     )
 
 
@@ -473,8 +498,8 @@ def read_messages(path: Path) -> tuple[list[RecordedMessage], bool]:
             try:
                 reader = SeekingReader(f, validate_crcs=True, record_size_limit=limit)
                 messages = [
-                    _recorded(channel, message)
-                    for _, channel, message in reader.iter_messages(log_time_order=True)
+                    _recorded(schema, channel, message)
+                    for schema, channel, message in reader.iter_messages(log_time_order=True)
                 ]
                 # A zeroed chunk reads as an empty chunk without error; the statistics
                 # record says how many messages there should be.
@@ -494,8 +519,8 @@ def read_messages(path: Path) -> tuple[list[RecordedMessage], bool]:
         messages = []
         try:
             scan = NonSeekingReader(f, validate_crcs=True, record_size_limit=limit)
-            for _, channel, message in scan.iter_messages(log_time_order=False):
-                messages.append(_recorded(channel, message))
+            for schema, channel, message in scan.iter_messages(log_time_order=False):
+                messages.append(_recorded(schema, channel, message))
         except Exception as exc:  # the truncation point: keep what came before it
             _log.info("%s: truncated after %d messages (%r)", path, len(messages), exc)
         return messages, False

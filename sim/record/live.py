@@ -1,0 +1,121 @@
+"""A live view: the recording's Foxglove channels served while they are written.
+
+``drhcc run/sim --live [HOST:]PORT`` hands a ``LiveView`` to the recorder, which sends
+every message of its Foxglove channels (the scene, the density, the log, the metrics;
+``sim.record.foxglove``) to it as well as to ``run.mcap``. The view is Foxglove's own
+WebSocket server (foxglove-sdk, subprotocol ``foxglove.sdk.v1``): open Foxglove, "Open
+connection", Foxglove WebSocket, ``ws://HOST:PORT``. ``drhcc replay FILE --live``
+serves a recording the same way, paced by its log times (``serve_recording``).
+The server listens on 127.0.0.1 unless told otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import foxglove
+
+from sim.record.recording import read_messages
+
+DEFAULT_HOST = "127.0.0.1"
+#: topics written once per run (the density): sent again with every scene update, for
+#: the clients that came later
+LATCHED = ("/foxglove/density",)
+SCENE = "/foxglove/scene"
+DEFAULT_PORT = 8765
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> (host, port); ValueError naming the problem."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else DEFAULT_HOST
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(
+            f"--live {text!r}: expected [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765"
+        ) from None
+    if not 0 <= number <= 65535 or not host:
+        raise ValueError(f"--live {text!r}: a port is 0..65535 (0: any free one)")
+    return host, number
+
+
+class LiveView:
+    """Foxglove's WebSocket server with one channel per recorded Foxglove topic (made on
+    the topic's first message). Close it (or use ``with``) to stop the server."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "drhcc"):
+        self._context = foxglove.Context()  # its own: two views never share channels
+        self._channels: dict[str, foxglove.Channel] = {}
+        self._latched: dict[str, tuple[bytes, int]] = {}  # topic -> its last message
+        self.server = foxglove.start_server(name=name, host=host, port=port, context=self._context)
+        self.host = host
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port)
+
+    @property
+    def url(self) -> str:
+        """The address a Foxglove client opens."""
+        return f"ws://{self.host}:{self.port}"
+
+    def log(
+        self,
+        topic: str,
+        encoding: str,
+        schema: tuple[str, str, bytes],
+        data: bytes,
+        log_time_ns: int,
+    ) -> None:
+        """One already-encoded message on topic, as the recorder writes it. The last
+        message of a LATCHED topic goes out again with every scene update, so that a
+        client that comes late has it within one scene period."""
+        if topic.endswith(LATCHED):
+            self._latched[topic] = (data, log_time_ns)
+        elif topic.endswith(SCENE):
+            for name, (latched, at) in self._latched.items():
+                self._channels[name].log(latched, log_time=at)
+        channel = self._channels.get(topic)
+        if channel is None:
+            name, schema_encoding, schema_data = schema
+            channel = foxglove.Channel(
+                topic,
+                message_encoding=encoding,
+                schema=foxglove.Schema(name=name, encoding=schema_encoding, data=schema_data),
+                context=self._context,
+            )
+            self._channels[topic] = channel
+        channel.log(data, log_time=log_time_ns)
+
+    def close(self) -> None:
+        for channel in self._channels.values():
+            channel.close()
+        self._channels.clear()
+        self.server.stop()
+
+    def __enter__(self) -> LiveView:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def serve_recording(path: Path, view: LiveView, speed: float = 1.0) -> int:
+    """Send a recording's Foxglove channels to view, message i at
+    ``(log_time_i - log_time_0) / speed`` [s] after the first; returns how many."""
+    if not (speed > 0 and speed < float("inf")):
+        raise ValueError(f"speed must be finite and > 0, got {speed}")
+    messages, _ = read_messages(Path(path))
+    shown = [m for m in messages if m.schema is not None and "/foxglove/" in m.topic]
+    if not shown:
+        return 0
+    start, t0 = time.monotonic(), shown[0].log_time_ns
+    for m in shown:
+        wait = start + (m.log_time_ns - t0) / 1e9 / speed - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)  # pacing: hold each message until its time
+        assert m.schema is not None
+        view.log(m.topic, m.encoding, m.schema, m.data, m.log_time_ns)
+    return len(shown)
