@@ -115,9 +115,11 @@ def test_distributed_and_centralised_reach_similar_cost() -> None:
 @pytest.mark.parametrize("name", [n for n, _ in bundled_scenarios()])
 @pytest.mark.parametrize("controller", ["drhcc", "crhcc", "lloyd", "lqr"])
 def test_every_bundled_scenario_runs_briefly(name: str, controller: str) -> None:
-    """Each bundled scenario runs a few updates with each controller, finite throughout."""
+    """Each bundled scenario runs a few updates with each controller, finite throughout
+    (one update for the 1000-robot swarm: crhcc's single QP over every robot there costs
+    about 25 s an update)."""
     sc = load_scenario(name, controller=controller)
-    sc = replace(sc, duration=5 * sc.params.h_c)
+    sc = replace(sc, duration=(1 if len(sc.ids) > 500 else 5) * sc.params.h_c)
     res = run_local(sc)
     assert len(res.steps) >= 2
     assert all(np.all(np.isfinite(s.positions)) and math.isfinite(s.J) for s in res.steps)
