@@ -623,3 +623,72 @@ def bench_soak(minutes: float = 10.0) -> str:
             ]
         ],
     )
+
+
+def _watch(url: str, stop: Any, frames: list[int]) -> None:
+    """A Foxglove WebSocket client on url that subscribes to every channel and counts
+    the message frames it gets until ``stop`` is set (websockets, the dev extra's)."""
+    import json
+
+    from websockets.sync.client import connect
+
+    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:  # type: ignore[list-item]
+        subscribed = 0
+        while not stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op["op"] == "advertise":
+                    subs = [
+                        {"id": subscribed + i + 1, "channelId": ch["id"]}
+                        for i, ch in enumerate(op["channels"])
+                    ]
+                    subscribed += len(subs)
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            else:
+                frames[0] += 1
+
+
+def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
+    """paper-uniform-20 over Zenoh (20 agent processes) without and with ``--live`` and a
+    Foxglove client subscribed to every channel, alternately (twice each; once with
+    --quick); steps/s is the median step rate of each run."""
+    import importlib.util
+    import tempfile
+    import threading
+
+    from sim.launcher import run_zenoh
+    from sim.record.live import LiveView
+
+    has_client = importlib.util.find_spec("websockets") is not None
+    sc = _fixed_steps(load_scenario("paper-uniform-20"), 30 if quick else 150)
+    rows = []
+    for rep in range(1 if quick else 2):
+        out = Path(tempfile.mkdtemp(prefix="bench-live-", dir=out_root))
+        plain = run_zenoh(sc, out / "plain")
+        frames = [0]
+        with LiveView("127.0.0.1", 0) as view:
+            stop = threading.Event()
+            watcher = None
+            if has_client:
+                watcher = threading.Thread(target=_watch, args=(view.url, stop, frames))
+                watcher.start()
+            try:
+                live = run_zenoh(sc, out / "live", live=view)
+            finally:
+                stop.set()
+                if watcher is not None:
+                    watcher.join(timeout=10)
+        plain_rate, live_rate = 1.0 / _median_period(plain), 1.0 / _median_period(live)
+        rows.append([rep + 1, plain_rate, live_rate, live_rate / plain_rate, frames[0]])
+    note = "" if has_client else " (websockets not installed: no client)"
+    return (
+        f"--live cost, {len(sc.ids)} robots, {len(plain.steps)} updates per run{note}:\n\n"
+        + table(
+            ["run", "plain steps/s", "--live steps/s", "live/plain", "frames to the client"],
+            rows,
+        )
+    )

@@ -486,6 +486,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         print("## Fault-free soak, paper-uniform-20 over Zenoh (20 agent processes)\n")
         print(bench_soak(args.minutes), flush=True)
+    elif args.suite == "live":
+        from sim.cli.bench import bench_live
+
+        print("## The live view's cost over Zenoh (loopback, this machine)\n")
+        print(bench_live(quick=args.quick), flush=True)
     elif args.suite == "faults":
         from sim.cli.bench import bench_faults
 
@@ -754,7 +759,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
-        choices=("core", "net", "faults", "soak"),
+        choices=("core", "net", "faults", "soak", "live"),
         help="core: step split, swarm step, convergence; net: the Zenoh swarm",
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
