@@ -625,20 +625,26 @@ def bench_soak(minutes: float = 10.0) -> str:
     )
 
 
-def _watch(url: str, stop: Any, frames: list[int]) -> None:
-    """A Foxglove WebSocket client on url that subscribes to every channel and counts
-    the message frames it gets until ``stop`` is set (websockets, the dev extra's)."""
+def watch(url: str) -> None:
+    """A Foxglove WebSocket client on url (websockets, the dev extra's): subscribes to
+    every channel it is told of and counts message frames until SIGTERM, then prints the
+    count. ``bench_live`` runs it as a process of its own, as Foxglove would be."""
     import json
+    import signal
 
     from websockets.sync.client import connect
 
+    frames = 0
+
+    def done(_signum: int, _frame: object) -> None:
+        print(frames, flush=True)
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, done)
     with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:  # type: ignore[list-item]
         subscribed = 0
-        while not stop.is_set():
-            try:
-                frame = ws.recv(timeout=0.2)
-            except TimeoutError:
-                continue
+        while True:
+            frame = ws.recv()
             if isinstance(frame, str):
                 op = json.loads(frame)
                 if op["op"] == "advertise":
@@ -649,16 +655,17 @@ def _watch(url: str, stop: Any, frames: list[int]) -> None:
                     subscribed += len(subs)
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             else:
-                frames[0] += 1
+                frames += 1
 
 
 def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     """paper-uniform-20 over Zenoh (20 agent processes) without and with ``--live`` and a
-    Foxglove client subscribed to every channel, alternately (twice each; once with
-    --quick); steps/s is the median step rate of each run."""
+    Foxglove client (a process of its own) subscribed to every channel, alternately
+    (twice each; once with --quick); steps/s is the median step rate of each run."""
     import importlib.util
+    import subprocess
+    import sys
     import tempfile
-    import threading
 
     from sim.launcher import run_zenoh
     from sim.record.live import LiveView
@@ -669,21 +676,23 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     for rep in range(1 if quick else 2):
         out = Path(tempfile.mkdtemp(prefix="bench-live-", dir=out_root))
         plain = run_zenoh(sc, out / "plain")
-        frames = [0]
+        frames = 0
         with LiveView("127.0.0.1", 0) as view:
-            stop = threading.Event()
             watcher = None
             if has_client:
-                watcher = threading.Thread(target=_watch, args=(view.url, stop, frames))
-                watcher.start()
+                code = f"from sim.cli.bench import watch; watch({view.url!r})"
+                watcher = subprocess.Popen(
+                    [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True
+                )
             try:
                 live = run_zenoh(sc, out / "live", live=view)
             finally:
-                stop.set()
                 if watcher is not None:
-                    watcher.join(timeout=10)
+                    watcher.terminate()
+                    out_text, _ = watcher.communicate(timeout=30)
+                    frames = int(out_text.strip() or 0)
         plain_rate, live_rate = 1.0 / _median_period(plain), 1.0 / _median_period(live)
-        rows.append([rep + 1, plain_rate, live_rate, live_rate / plain_rate, frames[0]])
+        rows.append([rep + 1, plain_rate, live_rate, live_rate / plain_rate, frames])
     note = "" if has_client else " (websockets not installed: no client)"
     return (
         f"--live cost, {len(sc.ids)} robots, {len(plain.steps)} updates per run{note}:\n\n"
