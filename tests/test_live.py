@@ -97,7 +97,8 @@ def test_a_running_swarm_is_seen_live(tmp_path: Path) -> None:
         line = run.stderr.readline()
         assert "live view at ws://127.0.0.1:" in line, line
         client = Client(line.split("live view at ")[1].split()[0])
-        while len(scenes) < WANT_SCENES or f"drhcc/{SWARM}/foxglove/density" not in topics:
+        want = {f"drhcc/{SWARM}/foxglove/{t}" for t in ("scene", "log", "metrics", "density")}
+        while len(scenes) < WANT_SCENES or not want <= topics:
             got = client.next()
             if got is None:
                 continue

@@ -209,14 +209,15 @@ def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
     secure router (replay --republish --secure) sample for sample."""
     scenario = load_scenario("triangle-uniform-10", duration=0.3)
     make_keys(tmp_path / "keys", scenario.ids)
-    secure = run_zenoh(scenario, tmp_path / "secure", secure=SecureDir.load(tmp_path / "keys"))
-    plain = run_zenoh(scenario, tmp_path / "plain")
+    keys = SecureDir.load(tmp_path / "keys")
+    # a long deadline: equality is the property, not speed (no wait may run out)
+    secure = run_zenoh(scenario, tmp_path / "secure", secure=keys, step_timeout=10.0)
+    plain = run_zenoh(scenario, tmp_path / "plain", step_timeout=10.0)
     assert secure.missed == 0 and secure.stale == 0
     assert len(secure.steps) == len(plain.steps) > 0
     for a, b in zip(secure.steps, plain.steps, strict=True):
         assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
     # the recording republishes onto a secure router, as the simulator's identity
-    keys = SecureDir.load(tmp_path / "keys")
     router = Router(keys)
     try:
         router.bus.subscribe("drhcc/default/**", remote_only=True)  # within the rules
