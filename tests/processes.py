@@ -40,3 +40,16 @@ def pid_gone(pid: int, timeout: float) -> bool:
         return True
     finally:
         os.close(fd)
+
+
+def start_run(*args: str) -> subprocess.Popen[str]:
+    """``drhcc run ARGS`` from the project root in its own session (so a test can stop
+    it and its agents by process group), stdout and stderr piped as text."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "run", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )

@@ -21,7 +21,7 @@ from websockets.sync.client import connect
 
 from sim.record.live import parse_address
 from sim.record.recording import read_messages
-from tests.processes import ROOT, drhcc
+from tests.processes import ROOT, drhcc, start_run
 
 SWARM = "live"
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -81,14 +81,9 @@ def test_a_running_swarm_is_seen_live(tmp_path: Path) -> None:
     that update (the frames' bytes are the recorded messages'), and the density, which
     is written once before any client comes (sent again on subscription)."""
     out = tmp_path / "out"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "run", "triangle-uniform-10", "--hold"]
-        + ["--duration", "60", "--live", "127.0.0.1:0", "--swarm", SWARM, "--out", str(out)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+    run = start_run(
+        *("triangle-uniform-10", "--hold", "--duration", "60", "--live", "127.0.0.1:0"),
+        *("--swarm", SWARM, "--out", str(out)),
     )
     scenes: list[tuple[int, Any, bytes]] = []
     topics: set[str] = set()

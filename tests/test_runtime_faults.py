@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,7 +17,7 @@ from faults.plan import FaultPlanError
 from faults.runtime import describe, stamp
 from sim.launcher import free_port
 from sim.record.replay import load_recording
-from tests.processes import drhcc, pid_gone
+from tests.processes import drhcc, pid_gone, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = "rt"
@@ -85,14 +84,8 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
         "[robots]\ncount = 8\nseed = 1\n[timing]\nduration = 60.0\n"
     )
     out_dir = tmp_path / "out"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "run", str(scenario), "--hold", "--port", str(port)]
-        + ["--swarm", SWARM, "--out", str(out_dir)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+    run = start_run(
+        str(scenario), "--hold", "--port", str(port), "--swarm", SWARM, "--out", str(out_dir)
     )
     added_pid = None
     try:

@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -28,7 +27,7 @@ from sim.keys import make_keys, plan_identities
 from sim.launcher import free_port, run_zenoh
 from sim.record.replay import republish
 from sim.scenario import load_scenario
-from tests.processes import ROOT, drhcc, pid_gone
+from tests.processes import drhcc, pid_gone, start_run
 
 SWARM = "drhcc/s"
 WAIT = 5.0  # [s] at most, for an event that must come
@@ -339,14 +338,9 @@ def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -
     )
     out_dir = tmp_path / "out"
     swarm = "sec"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "run", str(scenario), "--hold", "--port", str(port)]
-        + ["--swarm", swarm, "--out", str(out_dir), "--secure", str(keys.root)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+    run = start_run(
+        *(str(scenario), "--hold", "--port", str(port), "--swarm", swarm),
+        *("--out", str(out_dir), "--secure", str(keys.root)),
     )
     added_pid = None
     try:

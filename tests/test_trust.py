@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +30,7 @@ from sim.scenario import load_scenario
 from sim.truth import Truth
 from sim.world import SimConfig, open_recorder, scenario_message, stop_message
 from tests.problems import unit_square
-from tests.processes import ROOT, pid_gone
+from tests.processes import pid_gone, start_run
 
 SCENARIO, DURATION = "triangle-uniform-10", "0.15"
 SWARM = "default"
@@ -145,15 +143,9 @@ def test_a_stranger_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     import time
 
     port = free_port()
-    cmd = [sys.executable, "-m", "sim.cli", "run", SCENARIO, "--out", str(tmp_path)]
-    cmd += ["--port", str(port), "--duration", DURATION, "--max-processes", "2"]
-    proc = subprocess.Popen(
-        cmd,
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+    proc = start_run(
+        *(SCENARIO, "--out", str(tmp_path), "--port", str(port)),
+        *("--duration", DURATION, "--max-processes", "2"),
     )
     stranger = None
     try:
