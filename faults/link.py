@@ -117,8 +117,9 @@ class LinkFaults:
             return [(0.0, ev)]  # only agent traffic crosses links; the sim is the world
         kind, sender = parsed
         try:
-            k = int(protocol.unpack(ev.payload)["k"])
-        except (protocol.ProtocolError, KeyError, TypeError, ValueError):
+            data = protocol.unpack(ev.payload)
+            k = int((data[0] if isinstance(data, list) else data)["k"])  # a batch: its first
+        except (protocol.ProtocolError, IndexError, KeyError, TypeError, ValueError):
             return [(0.0, ev)]  # malformed anyway: the decode will count it
         t = k * self.h_c
         rel = f"agent/{sender}/{kind}"  # the key without its tile: what patterns name

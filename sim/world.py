@@ -293,11 +293,22 @@ class Simulator:
         try:
             if kind not in protocol.SCHEMAS or rid is None:
                 raise protocol.ProtocolError("bad_key", ev.key)
-            # everything is decoded, so malformed traffic is counted where it is seen,
-            # and checked against the truth, so are lies (sim/truth.py)
-            self._take(kind, rid, protocol.decode(kind, ev.payload, rid))
+            if kind not in protocol.BATCHED:
+                self._take(kind, rid, protocol.decode(kind, ev.payload, rid))
+                return
+            entries = protocol.unpack_batch(ev.payload, rid)
         except protocol.ProtocolError as err:
             self.dropped.drop(err.reason)
+            return
+        # everything is decoded, so malformed traffic is counted where it is seen, and
+        # checked against the truth, so are lies (sim/truth.py); a batch entry by entry
+        for entry in entries:
+            try:
+                msg = protocol.check(kind, entry)
+                self.members.holders.check_batch(rid, msg["id"])
+                self._take(kind, msg["id"], msg)
+            except protocol.ProtocolError as err:
+                self.dropped.drop(err.reason)
 
     def _take(self, kind: str, rid: int, msg: dict[str, Any]) -> None:
         """A decoded message of robot rid, used once it agrees with the truth (else
@@ -574,11 +585,30 @@ class Simulator:
                 sim=self.bus.nonce,
             ),
         )
-        for i, rid in enumerate(ids):
-            self.put(
-                protocol.key(self.swarm, "robot", rid, "pose"),
-                protocol.encode("pose", k, t, id=rid, p=positions[i].tolist(), sim=self.bus.nonce),
-            )
+        sim = self.bus.nonce
+        for group in self._by_process(ids):
+            poses = [
+                protocol.message("pose", k, t, id=rid, p=positions[row].tolist(), sim=sim)
+                for row, rid in group
+            ]
+            for first, payload in protocol.batches(poses):
+                self.put(protocol.key(self.swarm, "robot", first, "pose"), payload)
+
+    def _by_process(self, ids: list[int]) -> list[list[tuple[int, int]]]:
+        """The world's robots as (row, id) grouped by the process holding their tokens,
+        in world order; a robot whose token is not alive is a group of its own. Its
+        group's poses go in one sample to ``robot/<first id>/pose`` (the process hears
+        the pose keys of all its robots)."""
+        groups: dict[str, list[tuple[int, int]]] = {}
+        alone = []
+        holder = self.members.holders.holder
+        for row, rid in enumerate(ids):
+            h = holder.get(rid)
+            if h is None:
+                alone.append([(row, rid)])
+            else:
+                groups.setdefault(h, []).append((row, rid))
+        return [*groups.values(), *alone]
 
     @staticmethod
     def _result(msg: dict[str, Any] | None) -> StepResult | None:

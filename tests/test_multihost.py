@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.node import protocol
 from sim.record.recording import read_messages
 from tests.foxglove_log import log_text
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
@@ -185,7 +186,13 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     for m in messages:
         topics[m.topic] = topics.get(m.topic, 0) + 1
     prefix = f"drhcc/{SWARM}"
-    no_plans = [rid for rid in ids if topics.get(f"{prefix}/agent/{rid}/plan", 0) == 0]
+    planned = {  # a process sends its robots' plans in one batch, under the first's key
+        msg["id"]
+        for m in messages
+        if m.topic.startswith(f"{prefix}/agent/") and m.topic.endswith("/plan")
+        for msg in protocol.decode_batch("plan", m.data, int(m.topic.split("/")[3]))
+    }
+    no_plans = [rid for rid in ids if rid not in planned]
     assert no_plans == [], f"no recorded plans from robots {no_plans}"
     assert topics.get(f"{prefix}/world/positions") == summary["steps"] + 1
 

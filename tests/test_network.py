@@ -70,6 +70,12 @@ def _malformed(k: int) -> list[tuple[str, bytes, str]]:
         ("agent/5/centroid", b"\x91" * 3000 + b"\xc0", "not_msgpack"),
         ("agent/6/position", msgpack.packb({**good, "id": 7}), "id_mismatch"),
         ("agent/x/position", msgpack.packb(good), "bad_key"),
+        # batches (a process's robots in one sample): the key's robot first, each robot
+        # once, at most BATCH_ENTRIES, and only robots of the key robot's process
+        ("agent/6/position", msgpack.packb([{**good, "id": 7}, {**good, "id": 6}]), "id_mismatch"),
+        ("agent/3/centroid", msgpack.packb([good, good]), "schema"),
+        ("agent/3/position", msgpack.packb([good] * (protocol.BATCH_ENTRIES + 1)), "schema"),
+        ("agent/3/position", msgpack.packb([good, {**good, "id": 8}]), "wrong_sender"),
     ]
 
 

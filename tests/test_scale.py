@@ -46,8 +46,8 @@ def _agent_centroids(mcap: Path) -> dict[tuple[int, int], dict]:
     for m in msgs:
         parsed = protocol.parse_key("default", m.topic)
         if parsed is not None and parsed[0] == "centroid" and parsed[1] is not None:
-            msg = protocol.decode("centroid", m.data, parsed[1])
-            out[(msg["k"], parsed[1])] = msg
+            for msg in protocol.decode_batch("centroid", m.data, parsed[1]):
+                out[(msg["k"], msg["id"])] = msg
     return out
 
 

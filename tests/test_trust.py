@@ -106,16 +106,21 @@ class Stranger:
 
     def echo(self, key: str, payload: bytes) -> None:
         """A victim's genuine position or centroid: the same, 1 km off, right after it."""
-        kind, rid = protocol.parse_key(SWARM, key) or ("", None)
-        if rid not in self.victims or kind not in ("position", "centroid"):
+        kind, key_id = protocol.parse_key(SWARM, key) or ("", None)
+        if key_id is None or kind not in ("position", "centroid"):
             return
-        msg = protocol.decode(kind, payload, rid)
-        k, t = msg.pop("k"), msg.pop("t")
-        del msg["v"]
-        tile = self.grid.index(msg["p"] if kind == "position" else msg["c"])
-        lie = {"p": self.far(tile)} if kind == "position" else {"c": self.far(tile)}
-        reason = "wrong_position" if kind == "position" else "wrong_centroid"
-        self.put(reason, key, protocol.encode(kind, k, t, **{**msg, **lie}))
+        xy = (int(key.split("/")[-3]), int(key.split("/")[-2]))
+        for msg in protocol.decode_batch(kind, payload, key_id):  # a process's batch
+            rid = msg["id"]
+            if rid not in self.victims:
+                continue
+            k, t = msg.pop("k"), msg.pop("t")
+            del msg["v"]
+            tile = self.grid.index(msg["p"] if kind == "position" else msg["c"])
+            lie = {"p": self.far(tile)} if kind == "position" else {"c": self.far(tile)}
+            reason = "wrong_position" if kind == "position" else "wrong_centroid"
+            lie_key = protocol.tile_key(SWARM, rid, xy, kind)
+            self.put(reason, lie_key, protocol.encode(kind, k, t, **{**msg, **lie}))
 
     def run(self) -> float:
         """Forge until the simulator's own stop; returns when that came (monotonic [s])."""

@@ -107,7 +107,7 @@ class World:
     centroids: dict[int, dict[int, FloatArray]] = field(default_factory=dict)
     plans: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # id -> k -> u
     poses: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id -> (k, p)
-    raw: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)  # undecoded
+    raw: dict[int, list[tuple[str, Any]]] = field(default_factory=dict)  # unchecked
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
@@ -319,6 +319,8 @@ class AgentProcess:
         #: the latest sample each hosted robot published per kind: (key, payload), read
         #: by zenoh's thread to answer other processes' gets
         self.latest: dict[int, dict[str, tuple[str, bytes]]] = {}
+        #: the messages of this round, by (kind, tile or None), sent by ``_flush``
+        self.outbox: dict[tuple[str, tuple[int, int] | None], list[dict[str, Any]]] = {}
         self._pruned_at = -1  # the last step whose old tables were dropped
         self.rx = 0  # samples received, all kinds
         self.rx_bytes = 0
@@ -381,28 +383,16 @@ class AgentProcess:
             if parsed is None:
                 return
             kind, rid = parsed
-            if kind == "pose" and rid in self.robots:
-                m = self._from_sim("pose", ev.payload, rid)
-                p = np.array(m["p"])
-                trust.check_pose(p, self.setup.region)
-                self.world.poses[rid] = (m["k"], p)
+            if kind in protocol.BATCHED and rid is not None:
+                entries = protocol.unpack_batch(ev.payload, rid)
+                for entry in entries:
+                    try:
+                        self._entry(kind, rid, entry)
+                    except protocol.ProtocolError as err:
+                        self.world.dropped.drop(err.reason)
             elif kind == "world":
                 m = self._from_sim("world", ev.payload)
                 self.world.members[m["k"]] = Members.of(m["k"], m["ids"], m["tiles"])
-            elif kind == "position":
-                m = protocol.decode("position", ev.payload, rid)
-                p = np.array(m["p"])
-                u = self._vet_position(m, p)
-                self.world.positions.setdefault(m["k"], {})[m["id"]] = p
-                self.world.remember(self.world.latest_pos, m["id"], m["k"], p)
-                for robot in self.robots.values():
-                    if robot.k == m["k"]:
-                        robot.awaiting.discard(m["id"])
-                if u is not None:
-                    self.world.plans.setdefault(m["id"], {})[m["uk"]] = u
-            elif kind in ("centroid", "plan") and rid is not None:
-                # decoded only when a hosted robot needs it (most are not neighbours)
-                self.world.raw.setdefault(rid, []).append((kind, ev.payload))
             elif kind == "control":
                 m = protocol.decode("control", ev.payload)
                 w = self.world
@@ -414,10 +404,45 @@ class AgentProcess:
         except protocol.ProtocolError as err:
             self.world.dropped.drop(err.reason)
 
-    def _from_sim(self, kind: str, raw: bytes, rid: int | None = None) -> dict[str, Any]:
-        """A decoded pose, world or link-fault table, ``not_the_sim`` unless it names the
+    def _entry(self, kind: str, key_id: int, entry: Any) -> None:
+        """One message of a sample on robot key_id's key (the sample's one message or an
+        entry of its batch, not yet checked): stored in the world tables. A pose is for
+        a robot hosted here (the simulator batches the poses of one process; others are
+        not this process's and are passed over); another robot's entries must come from
+        key_id's process (``wrong_sender``)."""
+        if kind == "pose":
+            if isinstance(entry, dict) and entry.get("id") in self.robots:
+                m = self._sim_says("pose", protocol.check("pose", entry))
+                p = np.array(m["p"])
+                trust.check_pose(p, self.setup.region)
+                self.world.poses[m["id"]] = (m["k"], p)
+            return
+        rid = entry.get("id") if isinstance(entry, dict) else None
+        if type(rid) is not int or rid < 0:
+            raise protocol.ProtocolError("schema", f"a {kind} without a robot id")
+        self.world.holders.check_batch(key_id, rid)
+        if kind in ("centroid", "plan"):
+            # checked only when a hosted robot needs it (most are not neighbours)
+            self.world.raw.setdefault(rid, []).append((kind, entry))
+            return
+        m = protocol.check("position", entry)
+        p = np.array(m["p"])
+        u = self._vet_position(m, p)
+        self.world.positions.setdefault(m["k"], {})[rid] = p
+        self.world.remember(self.world.latest_pos, rid, m["k"], p)
+        for robot in self.robots.values():
+            if robot.k == m["k"]:
+                robot.awaiting.discard(rid)
+        if u is not None:
+            self.world.plans.setdefault(rid, {})[m["uk"]] = u
+
+    def _from_sim(self, kind: str, raw: bytes) -> dict[str, Any]:
+        """A decoded world or link-fault table, checked by ``_sim_says``."""
+        return self._sim_says(kind, protocol.decode(kind, raw))
+
+    def _sim_says(self, kind: str, m: dict[str, Any]) -> dict[str, Any]:
+        """A pose, world or link-fault table, ``not_the_sim`` unless it names the
         simulator of the scenario (blind forgery only, as for controls)."""
-        m = protocol.decode(kind, raw, rid)
         if self.setup.sim is not None and m.get("sim") != self.setup.sim:
             raise trust.refuse(trust.NOT_THE_SIM, f"a {kind} from {m.get('sim')!r}")
         return m
@@ -481,9 +506,9 @@ class AgentProcess:
         pending = self.world.raw.pop(rid, None)
         if not pending:
             return
-        for kind, payload in pending:
+        for kind, entry in pending:
             try:
-                m = protocol.decode(kind, payload, rid)
+                m = protocol.check(kind, entry)
                 self._world_of(rid, m["k"])
                 if kind == "centroid":
                     c = np.array(m["c"])
@@ -502,18 +527,31 @@ class AgentProcess:
     # -- the step ----------------------------------------------------------------------
 
     def _publish(self, kind: str, rid: int, k: int, t: float, **fields: Any) -> None:
-        self.bus.put(
-            protocol.key(self.swarm, "agent", rid, kind),
-            protocol.encode(kind, k, t, id=rid, **fields),
-        )
+        """A robot's message (a plan), sent with the others' of this round (``_flush``)."""
+        msg = protocol.message(kind, k, t, id=rid, **fields)
+        self.outbox.setdefault((kind, None), []).append(msg)
 
     def _publish_in_tile(self, kind: str, robot: Robot, **fields: Any) -> None:
-        """A position or centroid, under the tile of the robot's position; kept as the
-        latest of its kind (for gets) before it goes out."""
-        key = protocol.tile_key(self.swarm, robot.id, self.setup.grid.xy(robot.position), kind)
-        payload = protocol.encode(kind, robot.k, robot.t, id=robot.id, **fields)
-        self.latest.setdefault(robot.id, {})[kind] = (key, payload)
-        self.bus.put(key, payload)
+        """A position or centroid, under the tile of the robot's position, sent with the
+        others' of this round in that tile (``_flush``); kept as the latest of its kind
+        (for gets) before it goes out."""
+        tile = self.setup.grid.xy(robot.position)
+        msg = protocol.message(kind, robot.k, robot.t, id=robot.id, **fields)
+        key = protocol.tile_key(self.swarm, robot.id, tile, kind)
+        self.latest.setdefault(robot.id, {})[kind] = (key, protocol.pack(msg))
+        self.outbox.setdefault((kind, tile), []).append(msg)
+
+    def _flush(self) -> None:
+        """Send what the hosted robots published in this round: one sample per kind and
+        tile for all of them (``protocol.batches``), under the first one's key."""
+        for (kind, tile), msgs in self.outbox.items():
+            for first, payload in protocol.batches(msgs):
+                if tile is None:
+                    key = protocol.key(self.swarm, "agent", first, kind)
+                else:
+                    key = protocol.tile_key(self.swarm, first, tile, kind)
+                self.bus.put(key, payload)
+        self.outbox.clear()
 
     def _look(self, robot: Robot, members: Members) -> None:
         """Hear the tiles within the robot's view (subscribing to new ones and asking for
@@ -749,6 +787,7 @@ class AgentProcess:
             now = time.monotonic()
             self._release_held(now)
             progressed = any([self._advance_safely(r, now) for r in self.robots.values()])
+            self._flush()
             if progressed:
                 continue
             deadlines = [r.deadline for r in self.robots.values() if r.phase != "pose"]

@@ -28,6 +28,10 @@ lists of floats [m] or [m/s].
 | ``fault/reply/<nonce>``        | sim   | ok, text, event (as stamped with its sim time)        |
 | ``alive/<id>/<nonce>``         | both  | liveliness tokens (no payload); the sim's id is "sim" |
 
+A ``pose``, ``position``, ``centroid`` or ``plan`` payload may also be a batch: a list
+of such maps, for robots of one process, the key's robot first (``batches``,
+``unpack_batch``; docs/architecture.md, "Batches").
+
 Everything from the network is untrusted: ``decode`` refuses payloads over
 ``MAX_PAYLOAD`` bytes, unpacks with msgpack's size limits, checks the schema and that
 every number is finite, and that the id in the payload is the one in the key. A refused
@@ -53,6 +57,10 @@ MAX_PAYLOAD = 64 * 1024  # [bytes]
 MAX_ARRAY = 4096
 MAX_MAP = 64
 MAX_STR = 256
+#: at most this many robots' messages in one payload (a batch; ``batches``)
+BATCH_ENTRIES = 32
+#: the kinds a process sends for all the robots it hosts at once, as batches
+BATCHED = ("pose", "position", "centroid", "plan")
 
 
 class ProtocolError(DrhccError, ValueError):
@@ -83,10 +91,14 @@ def _non_finite(message: str) -> ProtocolError:
 
 
 def _int(v: Any, name: str) -> int:
+    if type(v) is int:  # fast path: the common case, checked on every sample
+        return v
     return integer(v, name, _schema)
 
 
 def _num(v: Any, name: str) -> float:
+    if type(v) is float and math.isfinite(v):  # fast path, as for _int
+        return v
     return number(v, name, _schema, non_finite=_non_finite)
 
 
@@ -103,6 +115,9 @@ def _str(v: Any, name: str) -> str:
 
 
 def _point(v: Any, name: str) -> list[float]:
+    if type(v) is list and len(v) == 2 and type(v[0]) is float and type(v[1]) is float:
+        if math.isfinite(v[0]) and math.isfinite(v[1]):  # fast path, as for _int
+            return v
     if not isinstance(v, list) or len(v) != 2:
         raise ProtocolError("schema", f"{name}: expected a point [x, y]")
     return [_num(v[0], f"{name}[0]"), _num(v[1], f"{name}[1]")]
@@ -225,11 +240,62 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
 }
 
 
-def encode(kind: str, k: int, t: float, **fields: Any) -> bytes:
-    """msgpack bytes of one message; fields must match SCHEMAS[kind] (checked)."""
+#: every kind's required fields, the head's first
+_FIELDS = {kind: {**_HEAD, **schema} for kind, schema in SCHEMAS.items()}
+
+
+def message(kind: str, k: int, t: float, **fields: Any) -> dict[str, Any]:
+    """One message of ``kind`` as a map; fields must match SCHEMAS[kind] (checked)."""
     msg = {"v": VERSION, "k": int(k), "t": float(t), **fields}
     _validate(kind, msg)
+    return msg
+
+
+def encode(kind: str, k: int, t: float, **fields: Any) -> bytes:
+    """msgpack bytes of one message; fields must match SCHEMAS[kind] (checked)."""
+    return pack(message(kind, k, t, **fields))
+
+
+def pack(msg: Mapping[str, Any] | list[dict[str, Any]]) -> bytes:
+    """msgpack bytes of a message made by ``message``, or of a batch of them."""
     return msgpack.packb(msg, use_bin_type=True)
+
+
+def batches(msgs: list[dict[str, Any]]) -> list[tuple[int, bytes]]:
+    """(first robot id, payload) per payload carrying msgs (made by ``message``, of one
+    kind, robots of one process), at most BATCH_ENTRIES each: a lone message goes as
+    itself, more as a batch; its key names the first robot (``unpack_batch``)."""
+    chunks = [msgs[i : i + BATCH_ENTRIES] for i in range(0, len(msgs), BATCH_ENTRIES)]
+    return [(c[0]["id"], pack(c[0] if len(c) == 1 else c)) for c in chunks]
+
+
+def unpack_batch(raw: bytes | bytearray | memoryview, key_id: int) -> list[Any]:
+    """The entries of a payload that may be a batch (``batches``), not yet checked (see
+    ``check``): the payload's one message, or the batch's messages. A batch has at most
+    BATCH_ENTRIES entries, each robot once; the key's robot is the first entry, or the
+    one message (``id_mismatch``)."""
+    data = unpack(raw)
+    entries = data if isinstance(data, list) else [data]
+    if not 0 < len(entries) <= BATCH_ENTRIES:
+        raise ProtocolError("schema", f"a batch of {len(entries)} (1 to {BATCH_ENTRIES})")
+    ids = [m.get("id") if isinstance(m, dict) else None for m in entries]
+    if ids[0] != key_id:
+        raise ProtocolError("id_mismatch", f"key says {key_id}, payload {ids[0]}")
+    if len(set(map(repr, ids))) != len(ids):
+        raise ProtocolError("schema", "a robot twice in a batch")
+    return entries
+
+
+def check(kind: str, msg: Any) -> dict[str, Any]:
+    """A message unpacked by ``unpack_batch``, checked against SCHEMAS[kind]."""
+    return _validate(kind, msg)
+
+
+def decode_batch(
+    kind: str, raw: bytes | bytearray | memoryview, key_id: int
+) -> list[dict[str, Any]]:
+    """Every message of a payload that may be a batch, checked (one bad: ProtocolError)."""
+    return [check(kind, entry) for entry in unpack_batch(raw, key_id)]
 
 
 def unpack(raw: bytes | bytearray | memoryview) -> Any:
@@ -254,14 +320,14 @@ def unpack(raw: bytes | bytearray | memoryview) -> Any:
 
 
 def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
-    schema = SCHEMAS[kind]
+    fields = _FIELDS[kind]
     if not isinstance(msg, dict):
         raise ProtocolError("schema", "payload is not a map")
     if msg.get("v") != VERSION:
         raise ProtocolError("version", f"v = {msg.get('v')!r}, expected {VERSION}")
     out: dict[str, Any] = {}
     optional = OPTIONAL.get(kind, {})
-    for name, check in {**_HEAD, **schema}.items():
+    for name, check in fields.items():
         if name not in msg:
             raise ProtocolError("schema", f"missing field {name!r}")
         out[name] = check(msg[name], name)

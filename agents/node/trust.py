@@ -32,6 +32,7 @@ INFEASIBLE_PLAN = "infeasible_plan"
 FORGED_CONTROL = "forged_control"
 WRONG_TOKEN = "wrong_token"
 NOT_THE_SIM = "not_the_sim"
+WRONG_SENDER = "wrong_sender"
 
 #: every reason a plausibility check drops a message for, and what it means
 REASONS: dict[str, str] = {
@@ -52,6 +53,8 @@ REASONS: dict[str, str] = {
     NOT_THE_SIM: "a sample on a key only the simulator publishes (poses, world, metrics, "
     "faults, scenario, fault replies) from another session; at an agent, a pose, world "
     "or link-fault table that does not name the scenario's simulator",
+    WRONG_SENDER: "an entry of a batch for a robot whose token another process holds "
+    "than the robot the batch's key names (a process batches only the robots it hosts)",
 }
 
 #: [1/m * diam(S)] how far a point may lie outside S, a centroid outside its cell (the
@@ -175,6 +178,13 @@ class TokenHolders:
             return False
         del self.holder[rid]
         return True
+
+    def check_batch(self, key_id: int, rid: int) -> None:
+        """ProtocolError(wrong_sender) unless robot rid, an entry of a batch published
+        under robot key_id's key, has key_id's latest token holder (its process)."""
+        holder = self.last.get(key_id)
+        if rid != key_id and (holder is None or self.last.get(rid) != holder):
+            raise refuse(WRONG_SENDER, f"robot {rid} in a batch of robot {key_id}'s")
 
     def check_bye(self, rid: int, holder: str) -> None:
         """ProtocolError(wrong_token) unless a ``bye`` names rid's latest token holder."""

@@ -510,18 +510,19 @@ def _agent_reports(
             continue
         if parsed is None or parsed[0] != "plan" or parsed[1] is None:
             continue
-        rid = parsed[1]
         try:
-            msg = protocol.decode("plan", m.data, rid)
+            plans = protocol.decode_batch("plan", m.data, parsed[1])
         except (protocol.ProtocolError, ValueError):
             continue  # dropped by the simulator too
-        if len(msg["u"]) != scenario.params.horizon:
-            continue  # refused by the simulator (schema)
-        stale[rid] = int(msg.get("stale", 0))
-        if "rx" in msg:
-            rx.note(rid, msg["k"], msg["rx"], msg.get("rx_bytes", 0.0))
-        if "faults" in msg:
-            link[rid] = {str(kind): int(n) for kind, n in msg["faults"].items()}
+        for msg in plans:
+            if len(msg["u"]) != scenario.params.horizon:
+                continue  # refused by the simulator (schema)
+            rid = msg["id"]
+            stale[rid] = int(msg.get("stale", 0))
+            if "rx" in msg:
+                rx.note(rid, msg["k"], msg["rx"], msg.get("rx_bytes", 0.0))
+            if "faults" in msg:
+                link[rid] = {str(kind): int(n) for kind, n in msg["faults"].items()}
     totals: dict[str, int] = {}
     for counts in link.values():
         for kind, n in counts.items():
@@ -567,9 +568,10 @@ def link_decisions(path: Path) -> set[Decision]:
         if len(parts) != 5 or parts[:3] != ["drhcc", swarm, "agent"] or parts[4] != "plan":
             continue
         try:
-            msg = protocol.decode("plan", m.data, int(parts[3]))
+            plans = protocol.decode_batch("plan", m.data, int(parts[3]))
         except (protocol.ProtocolError, ValueError):
             continue  # a garbled plan was dropped in the run too
-        for kind, key, k in msg.get("fault_log", ()):
-            out.add((msg["id"], kind, key, k))
+        for msg in plans:
+            for kind, key, k in msg.get("fault_log", ()):
+                out.add((msg["id"], kind, key, k))
     return out
