@@ -29,6 +29,7 @@ import math
 import signal
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -117,6 +118,9 @@ class World:
     #: world whose token this process has not seen yet is waited for: its token and its
     #: first position race each other on the way here
     gone: set[int] = field(default_factory=set)
+    #: robot -> how many times anything of it came (a sample entry, its token gone): a
+    #: robot waiting on others looks again only once one of theirs has changed
+    heard: Counter[int] = field(default_factory=Counter)
     latest_pos: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, p)
     latest_cen: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id->(k, c)
     stale_limit: int = STALE_LIMIT  # [steps] the staleness rule's limit, from the sim
@@ -207,6 +211,8 @@ class Robot:
     t_phase: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     stale: int = 0  # waits that hit the deadline: the step went on with older data
+    #: the neighbours it waits for in the centroids phase, as World.heard counted them
+    waiting: dict[int, int] = field(default_factory=dict)
 
 
 def parse_ids(text: str) -> list[int]:
@@ -373,6 +379,7 @@ class AgentProcess:
                     self.world.gone.discard(token_id)
                 elif self.world.holders.gone(token_id, holder):
                     self.world.gone.add(token_id)  # nobody waits for it any more
+                    self.world.heard[token_id] += 1
                     for robot in self.robots.values():
                         robot.awaiting.discard(token_id)
             return
@@ -421,6 +428,7 @@ class AgentProcess:
         if type(rid) is not int or rid < 0:
             raise protocol.ProtocolError("schema", f"a {kind} without a robot id")
         self.world.holders.check_batch(key_id, rid)
+        self.world.heard[rid] += 1
         if kind in ("centroid", "plan"):
             # checked only when a hosted robot needs it (most are not neighbours)
             self.world.raw.setdefault(rid, []).append((kind, entry))
@@ -578,6 +586,7 @@ class AgentProcess:
         """The robot starts waiting in ``phase``: for at most a third of the step deadline
         (AGENT_WAITS), from monotonic time ``now`` [s]."""
         robot.phase, robot.t_phase = phase, now
+        robot.waiting = {}
         robot.deadline = now + self.setup.step_timeout / AGENT_WAITS
 
     def advance(self, robot: Robot, now: float) -> bool:
@@ -604,6 +613,7 @@ class AgentProcess:
             self._look(robot, members or Members.of(k, [], []))
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
             w.remember(w.latest_pos, robot.id, robot.k, robot.position)
+            w.heard[robot.id] += 1  # for the robots hosted here too
             plan: dict[str, Any] = {}
             if robot.own_plan is not None:
                 plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
@@ -638,6 +648,7 @@ class AgentProcess:
             robot.centroid, robot.neighbours = met.centroid, cell.neighbours
             w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
             w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
+            w.heard[robot.id] += 1
             self._publish_in_tile(
                 "centroid",
                 robot,
@@ -654,6 +665,8 @@ class AgentProcess:
             self._enter(robot, "centroids", now)
             moved = True
         if robot.phase == "centroids":
+            if now < robot.deadline and robot.waiting and not self._heard_anew(robot.waiting):
+                return moved
             for j in robot.neighbours:
                 self._decode_pending(j)
             cens = w.centroids.get(robot.k, {})
@@ -673,12 +686,19 @@ class AgentProcess:
                 and (robot.k - 1) not in w.plans.get(j, {})
             ]
             if waiting and now < robot.deadline:
+                robot.waiting = {j: w.heard[j] for j in waiting}
                 return moved
+            robot.waiting = {}
             robot.stale += bool(waiting)
             self._solve(robot, now)
             robot.phase = "pose"
             moved = True
         return moved
+
+    def _heard_anew(self, waiting: dict[int, int]) -> bool:
+        """Whether anything came of a robot since ``waiting`` counted it (World.heard)."""
+        heard = self.world.heard
+        return any(heard[j] != seen for j, seen in waiting.items())
 
     def _neighbour_plan(self, j: int, k: int) -> FloatArray | None:
         """j's plan as if made at k-1: an older one is shifted by its extra age."""
@@ -720,6 +740,7 @@ class AgentProcess:
         self.view.want(robot.id, self.setup.grid.within(robot.position, reach))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
+        w.heard[robot.id] += 1
         self._publish(
             "plan",
             robot.id,
