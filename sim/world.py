@@ -505,7 +505,7 @@ class Simulator:
     ) -> bool:
         """Update k at t [s]: pose, collect, measure, integrate, record. True: it was the
         last (the stop rule), and it is recorded as the final update."""
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         handled_before = self.handle_time
         if self.before_step is not None:
             self.before_step(self, t)
@@ -538,6 +538,7 @@ class Simulator:
             rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
             last = lock.is_last(rec, settled=self.settled(t), forced=forced)
         if last:
+            rec.timings["sim_cpu"] = time.thread_time() - cpu0
             lock.finish(rec, t0)
             self._finish_step(rec, [])
             return True
@@ -548,6 +549,9 @@ class Simulator:
         rec.timings["sim_wait_plans"] = t_plans - t_cells
         rec.timings["sim_handle"] = self.handle_time - handled_before
         rec.timings["sim_finish"] = time.perf_counter() - t_plans
+        # the CPU time of the sim's own phases (waits take none): what the step cost the
+        # simulator, apart from the other processes that share its cores
+        rec.timings["sim_cpu"] = time.thread_time() - cpu0
         lock.finish(rec, t0)
         t_record = time.perf_counter()
         self._finish_step(rec, missed)

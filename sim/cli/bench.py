@@ -360,6 +360,7 @@ def bench_net(
         mid = net.steps[1:-1]
         own = np.array([sum(s.timings.get(key, 0.0) for key in SIM_OWN) for s in mid])
         record = np.array([s.timings.get("sim_record", 0.0) for s in mid])
+        own_cpu = np.array([s.timings.get("sim_cpu", 0.0) for s in mid])
         rx = net.received_per_robot_step
         rate = 1.0 / _median_period(net)
         local_rate = 1.0 / float(np.median(local_walls))
@@ -374,6 +375,7 @@ def bench_net(
                 rx.get("max", math.nan),
                 rx.get("bytes_median", math.nan),
                 float(np.median(own)) * 1e3,
+                float(np.median(own_cpu)) * 1e3,
                 float(np.median(record)) * 1e3,
                 net.missed,
                 net.stale,
@@ -405,6 +407,7 @@ def bench_net(
             "max",
             "bytes rx/robot/step (median)",
             "sim own [ms/step]",
+            "sim own CPU [ms/step]",
             "sim record [ms/step]",
             "missed",
             "stale waits",
@@ -431,7 +434,9 @@ def bench_net(
         + rates
         + "\n\nsim own = "
         + " + ".join(SIM_OWN)
-        + " (recording excluded). "
+        + " (recording excluded), wall time; sim own CPU: the CPU time of its thread in "
+        + "those phases (its waits take none), without the time the agent processes "
+        + "sharing the two cores take from it. "
         + "Phase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
