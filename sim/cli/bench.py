@@ -23,6 +23,7 @@ from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.local import run_local
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario, scenario_from_table
+from sim.world import DEFAULT_STEP_TIMEOUT
 
 PAPER = (
     "paper-uniform-20",
@@ -306,9 +307,17 @@ def _fixed_steps(sc: Scenario, updates: int) -> Scenario:
     return replace(sc, duration=updates * sc.params.h_c, residual_tol=1e-12)
 
 
-#: (robots, agent processes, updates) of ``drhcc bench net``; --quick takes a fifth of
-#: the updates
-NET_SIZES = ((20, 20, 150), (100, 20, 100), (1000, 20, 20))
+#: (robots, agent processes, updates, step deadline [s]) of ``drhcc bench net``; --quick
+#: takes a fifth of the updates. A step of 1000 robots needs more CPU time than the
+#: default deadline on 2 cores, and once plans miss it the swarm works harder (the
+#: simulator computes the missing centroids, agents wait out old data and ask for it),
+#: so that size also runs with a deadline it meets: its rate is then the lockstep's
+NET_SIZES = (
+    (20, 20, 150, DEFAULT_STEP_TIMEOUT),
+    (100, 20, 100, DEFAULT_STEP_TIMEOUT),
+    (1000, 20, 20, DEFAULT_STEP_TIMEOUT),
+    (1000, 20, 20, 10.0),
+)
 #: the simulator's own phases of a step (recording excluded): publish the world and the
 #: poses, cut the true cells, handle the agents' samples, trust or compute the centroids
 #: and integrate
@@ -333,7 +342,7 @@ def _keys_for(sc: Scenario, procs: int, root: Path) -> SecureDir:
 
 
 def bench_net(
-    sizes: Sequence[tuple[int, int, int]] = NET_SIZES,
+    sizes: Sequence[tuple[int, int, int, float]] = NET_SIZES,
     quick: bool = False,
     out_root: Path | None = None,
 ) -> str:
@@ -341,22 +350,23 @@ def bench_net(
     run), what each robot's process receives, and where a step's time goes. The swarm
     keeps swarm-1000's density at every size (_swarm_at_scale).
 
-    sizes: (robots, agent processes, updates). A step's period is its wall time plus the
-    recording after it. Returns the tables as text.
+    sizes: (robots, agent processes, updates, step deadline [s]). A step's period is its
+    wall time plus the recording after it. Returns the tables as text.
     """
     import tempfile
 
     from sim.launcher import run_zenoh
 
     rate_rows, phase_rows, secure_rows = [], [], []
-    for n, procs, updates in sizes:
+    for n, procs, updates, deadline in sizes:
         updates = max(updates // 5, 6) if quick else updates
         sc = _fixed_steps(_swarm_at_scale(n), updates)
         local = run_local(_fixed_steps(sc, min(updates, 10)))
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
         out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
-        net = run_zenoh(sc, out, max_processes=procs)
-        secure = run_zenoh(sc, out / "secure", secure=_keys_for(sc, procs, out / "keys"))
+        net = run_zenoh(sc, out, max_processes=procs, step_timeout=deadline)
+        secure_dir = _keys_for(sc, procs, out / "keys")
+        secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
         mid = net.steps[1:-1]
         own = np.array([sum(s.timings.get(key, 0.0) for key in SIM_OWN) for s in mid])
         record = np.array([s.timings.get("sim_record", 0.0) for s in mid])
@@ -368,6 +378,7 @@ def bench_net(
             [
                 n,
                 procs,
+                deadline,
                 rate,
                 local_rate,
                 rate / local_rate,
@@ -382,7 +393,9 @@ def bench_net(
             ]
         )
         secure_rate = 1.0 / _median_period(secure)
-        secure_rows.append([n, procs, rate, secure_rate, secure_rate / rate, secure.missed])
+        secure_rows.append(
+            [n, procs, deadline, rate, secure_rate, secure_rate / rate, secure.missed]
+        )
         keys = sorted({k for s in mid for k in s.timings})
         for key in keys:
             vals = np.array([s.timings.get(key, 0.0) for s in mid])
@@ -390,6 +403,7 @@ def bench_net(
             phase_rows.append(
                 [
                     n,
+                    deadline,
                     key,
                     "sim" if per == 1 else "agent (mean over robots)",
                     float(np.median(vals)) / per * 1e3,
@@ -400,6 +414,7 @@ def bench_net(
         [
             "robots",
             "agent processes",
+            "deadline [s]",
             "steps/s (median)",
             "in-process steps/s",
             "ratio",
@@ -414,11 +429,14 @@ def bench_net(
         ],
         rate_rows,
     )
-    phases = table(["robots", "phase", "who", "median [ms]", "p90 [ms]"], phase_rows)
+    phases = table(
+        ["robots", "deadline [s]", "phase", "who", "median [ms]", "p90 [ms]"], phase_rows
+    )
     secured = table(
         [
             "robots",
             "agent processes",
+            "deadline [s]",
             "plain steps/s",
             "secure steps/s",
             "secure/plain",
