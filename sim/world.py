@@ -32,7 +32,7 @@ from agents.node.agent import STALE_LIMIT
 from agents.node.bus import Bus, Event
 from agents.tessellation import Tessellation, tessellate
 from agents.tiles import TileGrid
-from agents.voronoi import Cell, cell_metrics
+from agents.voronoi import Cell, all_cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
 from sim.lockstep import Lockstep
@@ -663,18 +663,21 @@ class Simulator:
         inside it), which also replaced the cell by the reference's where the vectorised
         one had other neighbours; every other robot's cell is cut again by the reference
         (voronoi_cell, what the agents run) for the record, and its centroid computed."""
-        centroids, costs, borrowed = [], [], 0
+        centroids = np.zeros((len(cells), 2))
+        costs = [0.0] * len(cells)
+        own = []  # rows whose centroid the simulator computes: in one batch, to the bit
         for row, cell in enumerate(cells):
             msg = self.reported.get(cell.owner) if borrow else None
             if msg is not None and msg["exact"]:
-                centroids.append(np.array(msg["c"], dtype=float))
-                costs.append(float(msg["cost"]))
-                borrowed += 1
+                centroids[row] = msg["c"]
+                costs[row] = float(msg["cost"])
             else:
-                met = cell_metrics(cells.exact(row), self.scenario.density)
-                centroids.append(met.centroid)
-                costs.append(met.cost)
-        return np.array(centroids).reshape(-1, 2), costs, borrowed
+                own.append(row)
+        exact = [cells.exact(row) for row in own]
+        for row, met in zip(own, all_cell_metrics(exact, self.scenario.density), strict=True):
+            centroids[row] = met.centroid
+            costs[row] = met.cost
+        return centroids, costs, len(cells) - len(own)
 
     def _finish_step(self, rec: StepRecord, missed: list[int]) -> None:
         """Record update ``rec`` (world/*; the cells and the Foxglove scene at the scene's

@@ -322,9 +322,10 @@ class AgentProcess:
         self.world = World(stale_limit=setup.stale_limit)
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
         self.view = TileView(bus, swarm, setup.grid)
-        #: the latest sample each hosted robot published per kind: (key, payload), read
-        #: by zenoh's thread to answer other processes' gets
-        self.latest: dict[int, dict[str, tuple[str, bytes]]] = {}
+        #: the latest sample each hosted robot published per kind, by tile: (robot, kind)
+        #: -> (key, payload), read by zenoh's thread to answer other processes' gets
+        self.latest: dict[tuple[int, int], dict[tuple[int, str], tuple[str, bytes]]] = {}
+        self._latest_tile: dict[tuple[int, str], tuple[int, int]] = {}  # where each is
         #: the messages of this round, by (kind, tile or None), sent by ``_flush``
         self.outbox: dict[tuple[str, tuple[int, int] | None], list[dict[str, Any]]] = {}
         self._pruned_at = -1  # the last step whose old tables were dropped
@@ -352,7 +353,15 @@ class AgentProcess:
 
     def _answer(self, selector: str) -> list[tuple[str, bytes]]:
         """Another process asks for a tile: this process's latest samples that lie in it
-        (runs on zenoh's thread: reads only)."""
+        (runs on zenoh's thread: reads only). Every process is asked for every tile a
+        view gains, so the usual selector, ``TileView``'s, is looked up by its tile."""
+        parts = selector.split("/")
+        if len(parts) == 8 and parts[2:5] == ["agent", "*", "tile"] and parts[7] == "*":
+            try:
+                tile = (int(parts[5]), int(parts[6]))
+            except ValueError:
+                return []
+            return list(self.latest.get(tile, {}).values())
         out = []
         for samples in list(self.latest.values()):
             for key, payload in list(samples.values()):
@@ -546,7 +555,11 @@ class AgentProcess:
         tile = self.setup.grid.xy(robot.position)
         msg = protocol.message(kind, robot.k, robot.t, id=robot.id, **fields)
         key = protocol.tile_key(self.swarm, robot.id, tile, kind)
-        self.latest.setdefault(robot.id, {})[kind] = (key, protocol.pack(msg))
+        old = self._latest_tile.get((robot.id, kind))
+        if old is not None and old != tile:
+            self.latest[old].pop((robot.id, kind), None)
+        self._latest_tile[(robot.id, kind)] = tile
+        self.latest.setdefault(tile, {})[(robot.id, kind)] = (key, protocol.pack(msg))
         self.outbox.setdefault((kind, tile), []).append(msg)
 
     def _flush(self) -> None:

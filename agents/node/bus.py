@@ -168,19 +168,27 @@ class Bus:
     def query(self, selector: str, timeout: float) -> list[Event]:
         """Every reply to a query on selector from all matching queryables, as put events,
         waiting at most timeout [s] (replies that are errors are left out)."""
+        return self.query_all([selector], timeout)
+
+    def query_all(self, selectors: Sequence[str], timeout: float) -> list[Event]:
+        """``query`` on each selector, all at once: the queries run side by side, so the
+        wait is at most timeout [s] in all, not per selector."""
+        pending = [
+            self.session.get(
+                selector,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+            for selector in selectors
+        ]
         out = []
-        replies = self.session.get(
-            selector,
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout,
-        )
-        for reply in replies:
-            if reply.ok is not None:
-                sample = reply.ok
-                out.append(
-                    Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-                )
+        for replies in pending:
+            for reply in replies:
+                if reply.ok is not None:
+                    sample = reply.ok
+                    key, payload = str(sample.key_expr), sample.payload.to_bytes()
+                    out.append(Event("put", key, payload, time.time_ns()))
         return out
 
     def watch_liveliness(self, key_expr: str) -> None:

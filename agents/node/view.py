@@ -82,10 +82,7 @@ class TileView:
 
     def fetch(self, tiles: Iterable[int]) -> list[Event]:
         """The latest samples published in these (just subscribed) tiles, asked for."""
-        out: list[Event] = []
-        for t in tiles:
-            out += self.bus.query(self._selector(t), QUERY_TIMEOUT)
-        return out
+        return self.bus.query_all([self._selector(t) for t in tiles], QUERY_TIMEOUT)
 
     def prune(self) -> None:
         """One step passed: undeclare the tiles nobody has wanted for IDLE_STEPS steps."""
