@@ -113,13 +113,12 @@ class LinkFaults:
             parsed = protocol.parse_key(swarm, ev.key)
         except protocol.ProtocolError:
             return [(0.0, ev)]
-        if parsed is None or parsed[1] is None or ev.key.split("/")[2] != "agent":
+        kind, sender = parsed or ("", None)
+        if sender is None or ev.key.split("/")[2] != "agent":
             return [(0.0, ev)]  # only agent traffic crosses links; the sim is the world
-        kind, sender = parsed
         try:
-            data = protocol.unpack(ev.payload)
-            k = int((data[0] if isinstance(data, list) else data)["k"])  # a batch: its first
-        except (protocol.ProtocolError, IndexError, KeyError, TypeError, ValueError):
+            k = int(protocol.unpack_batch(ev.payload, sender)[0]["k"])  # a batch: its first
+        except (protocol.ProtocolError, KeyError, TypeError, ValueError):
             return [(0.0, ev)]  # malformed anyway: the decode will count it
         t = k * self.h_c
         rel = f"agent/{sender}/{kind}"  # the key without its tile: what patterns name

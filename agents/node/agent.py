@@ -322,10 +322,9 @@ class AgentProcess:
         self.world = World(stale_limit=setup.stale_limit)
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
         self.view = TileView(bus, swarm, setup.grid)
-        #: the latest sample each hosted robot published per kind, by tile: (robot, kind)
-        #: -> (key, payload), read by zenoh's thread to answer other processes' gets
-        self.latest: dict[tuple[int, int], dict[tuple[int, str], tuple[str, bytes]]] = {}
-        self._latest_tile: dict[tuple[int, str], tuple[int, int]] = {}  # where each is
+        #: the latest sample each hosted robot published per kind: (robot, kind) ->
+        #: (tile, key, payload), read by zenoh's thread to answer other processes' gets
+        self.latest: dict[tuple[int, str], tuple[tuple[int, int], str, bytes]] = {}
         #: the messages of this round, by (kind, tile or None), sent by ``_flush``
         self.outbox: dict[tuple[str, tuple[int, int] | None], list[dict[str, Any]]] = {}
         self._pruned_at = -1  # the last step whose old tables were dropped
@@ -361,13 +360,12 @@ class AgentProcess:
                 tile = (int(parts[5]), int(parts[6]))
             except ValueError:
                 return []
-            return list(self.latest.get(tile, {}).values())
-        out = []
-        for samples in list(self.latest.values()):
-            for key, payload in list(samples.values()):
-                if protocol.key_matches(selector, key):
-                    out.append((key, payload))
-        return out
+            return [(key, data) for t, key, data in list(self.latest.values()) if t == tile]
+        return [
+            (key, data)
+            for _, key, data in list(self.latest.values())
+            if protocol.key_matches(selector, key)
+        ]
 
     # -- receiving -----------------------------------------------------------------------
 
@@ -427,7 +425,9 @@ class AgentProcess:
         not this process's and are passed over); another robot's entries must come from
         key_id's process (``wrong_sender``)."""
         if kind == "pose":
-            if isinstance(entry, dict) and entry.get("id") in self.robots:
+            if not isinstance(entry, dict):
+                raise protocol.ProtocolError("schema", "a pose that is not a map")
+            if entry.get("id") in self.robots:
                 m = self._sim_says("pose", protocol.check("pose", entry))
                 p = np.array(m["p"])
                 trust.check_pose(p, self.setup.region)
@@ -555,11 +555,7 @@ class AgentProcess:
         tile = self.setup.grid.xy(robot.position)
         msg = protocol.message(kind, robot.k, robot.t, id=robot.id, **fields)
         key = protocol.tile_key(self.swarm, robot.id, tile, kind)
-        old = self._latest_tile.get((robot.id, kind))
-        if old is not None and old != tile:
-            self.latest[old].pop((robot.id, kind), None)
-        self._latest_tile[(robot.id, kind)] = tile
-        self.latest.setdefault(tile, {})[(robot.id, kind)] = (key, protocol.pack(msg))
+        self.latest[(robot.id, kind)] = (tile, key, protocol.pack(msg))
         self.outbox.setdefault((kind, tile), []).append(msg)
 
     def _flush(self) -> None:
