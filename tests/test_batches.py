@@ -45,16 +45,17 @@ def test_a_malformed_batch_is_refused_whole(entries: list, reason: str, says: st
 
 
 def test_only_the_key_robots_process_may_batch_a_robot() -> None:
-    """An entry passes if its robot's token has the key robot's holder; another holder's
-    robot, or a robot whose token is unknown, is wrong_sender; the key robot itself always
-    passes (its own key)."""
+    """An entry of another process's robot is wrong_sender, also once that token is
+    gone; one of the same process passes, and so does a robot whose token has not come
+    yet (tokens and a first batch race each other), and the key robot itself."""
     holders = trust.TokenHolders()
     holders.alive(1, "10-a-host")
     holders.alive(2, "10-a-host")
     holders.alive(3, "11-b-host")
-    holders.check_batch(1, 2)
-    holders.check_batch(5, 5)
-    for key_id, rid in ((1, 3), (1, 4), (5, 1)):
+    for key_id, rid in ((1, 2), (5, 5), (1, 4), (5, 1)):
+        holders.check_batch(key_id, rid)
+    holders.gone(3, "11-b-host")
+    for key_id, rid in ((1, 3), (3, 2)):
         with pytest.raises(protocol.ProtocolError) as err:
             holders.check_batch(key_id, rid)
         assert err.value.reason == trust.WRONG_SENDER

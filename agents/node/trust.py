@@ -54,7 +54,8 @@ REASONS: dict[str, str] = {
     "faults, scenario, fault replies) from another session; at an agent, a pose, world "
     "or link-fault table that does not name the scenario's simulator",
     WRONG_SENDER: "an entry of a batch for a robot whose token another process holds "
-    "than the robot the batch's key names (a process batches only the robots it hosts)",
+    "than the robot the batch's key names (a process batches only the robots it hosts; "
+    "a robot or key robot whose token has not been seen yet passes)",
 }
 
 #: [1/m * diam(S)] how far a point may lie outside S, a centroid outside its cell (the
@@ -180,10 +181,13 @@ class TokenHolders:
         return True
 
     def check_batch(self, key_id: int, rid: int) -> None:
-        """ProtocolError(wrong_sender) unless robot rid, an entry of a batch published
-        under robot key_id's key, has key_id's latest token holder (its process)."""
-        holder = self.last.get(key_id)
-        if rid != key_id and (holder is None or self.last.get(rid) != holder):
+        """ProtocolError(wrong_sender) if robot rid, an entry of a batch published under
+        robot key_id's key, has been held by another process than key_id (their latest
+        token holders differ). A robot whose token has not been seen here yet passes: a
+        process's tokens and its first batch race each other to a far agent, and what
+        the entry says is still checked (the world's members and tiles, the truth)."""
+        holder, own = self.last.get(key_id), self.last.get(rid)
+        if rid != key_id and holder is not None and own is not None and own != holder:
             raise refuse(WRONG_SENDER, f"robot {rid} in a batch of robot {key_id}'s")
 
     def check_bye(self, rid: int, holder: str) -> None:
