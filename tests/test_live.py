@@ -19,6 +19,7 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 from websockets.sync.client import connect
 
+from sim.launcher import free_port
 from sim.record.live import parse_address
 from sim.record.recording import read_messages
 from tests.processes import ROOT, drhcc, start_run
@@ -78,22 +79,39 @@ class Client:
 def test_a_running_swarm_is_seen_live(tmp_path: Path) -> None:
     """A held 10-robot run with --live: the client gets serverInfo, the advertised
     channels, SceneUpdates whose robots stand at the positions the recording has for
-    that update (the frames' bytes are the recorded messages'), and the density, which
-    is written once before any client comes (sent again on subscription)."""
+    that update (the frames' bytes are the recorded messages'), the density, which
+    is written once before any client comes (sent again on subscription), and the log
+    entry of a fault injected from another terminal while it watches.
+
+    The fault is injected once the client has subscribed to the log channel: the
+    tokens' entries at start-up may all be logged before a client's subscription
+    reaches the server (a channel is advertised on its first message), so only an
+    entry made after that is sure to come."""
     out = tmp_path / "out"
+    port = free_port()
     run = start_run(
         *("triangle-uniform-10", "--hold", "--duration", "60", "--live", "127.0.0.1:0"),
-        *("--swarm", SWARM, "--out", str(out)),
+        *("--port", str(port), "--swarm", SWARM, "--out", str(out)),
     )
     scenes: list[tuple[int, Any, bytes]] = []
     topics: set[str] = set()
+    logs: list[str] = []
+    injected = False
     try:
         assert run.stderr is not None
         line = run.stderr.readline()
         assert "live view at ws://127.0.0.1:" in line, line
         client = Client(line.split("live view at ")[1].split()[0])
-        want = {f"drhcc/{SWARM}/foxglove/{t}" for t in ("scene", "log", "metrics", "density")}
-        while len(scenes) < WANT_SCENES or not want <= topics:
+        log_topic = f"drhcc/{SWARM}/foxglove/log"
+        want = {f"drhcc/{SWARM}/foxglove/{t}" for t in ("scene", "metrics", "density")}
+        while len(scenes) < WANT_SCENES or not want <= topics or not any("drop" in t for t in logs):
+            if not injected and any(c["topic"] == log_topic for c in client.channels.values()):
+                fault = drhcc(
+                    *("faults", "drop", "--rate", "0.01", "--for", "0.1"),
+                    *("--swarm", SWARM, "--connect", f"tcp/127.0.0.1:{port}"),
+                )
+                assert fault.returncode == 0, fault.stderr
+                injected = True
             got = client.next()
             if got is None:
                 continue
@@ -101,6 +119,8 @@ def test_a_running_swarm_is_seen_live(tmp_path: Path) -> None:
             topics.add(topic)
             if topic.endswith("/scene"):
                 scenes.append((log_time, decoded, payload))
+            elif topic == log_topic:
+                logs.append(decoded.message)
         client.close()
         run.send_signal(signal.SIGINT)  # a held run: ends at the next step
         _, stderr = run.communicate(timeout=120)
