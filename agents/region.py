@@ -90,6 +90,21 @@ class ConvexRegion:
         p = np.asarray(points, dtype=float)
         return np.maximum(np.max(p @ self.A.T - self.b, axis=-1), 0.0)
 
+    def outside(self, x: float, y: float) -> float:
+        """``distance_outside`` of the one point (x, y) [m], in Python floats: the checks
+        of every message a process hears call it, where numpy's per-call cost dominates."""
+        return max(0.0, max(a0 * x + a1 * y - b for a0, a1, b in self.halfplanes))
+
+    @cached_property
+    def halfplanes(self) -> list[tuple[float, float, float]]:
+        """The rows (A_j0, A_j1, b_j) of ``A p <= b`` as Python floats."""
+        return [(float(a[0]), float(a[1]), float(c)) for a, c in zip(self.A, self.b, strict=True)]
+
+    @cached_property
+    def vertex_list(self) -> list[tuple[float, float]]:
+        """The vertices [m] as Python floats."""
+        return [(float(x), float(y)) for x, y in self.vertices]
+
 
 def _drop_collinear(v: FloatArray, tol: float) -> FloatArray:
     keep = []

@@ -23,8 +23,11 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.region import ConvexRegion
 
-#: tile side in mean robot spacings sqrt(|S| / n): about one robot per tile
-SPACINGS_PER_TILE = 1.0
+#: tile side in mean robot spacings sqrt(|S| / n): about four robots per tile, a tile
+#: about a cell's reach across. One robot per tile made a sample of each robot's
+#: position and centroid; at 1000 robots four per tile halve the samples every process
+#: receives (docs/architecture.md, "Tiles and views")
+SPACINGS_PER_TILE = 2.0
 #: at most this many tiles in all (a swarm of one robot needs one tile)
 MAX_TILES = 4096
 
@@ -41,7 +44,7 @@ class TileGrid:
 
     @classmethod
     def for_swarm(cls, region: ConvexRegion, n_robots: int) -> TileGrid:
-        """Tiles of about one robot each: side = sqrt(|S| / n) [m] (fewer for a small
+        """Tiles of about four robots each: side = 2 sqrt(|S| / n) [m] (fewer for a small
         swarm, never more than MAX_TILES in all)."""
         lo, hi = region.vertices.min(axis=0), region.vertices.max(axis=0)
         width, height = float(hi[0] - lo[0]), float(hi[1] - lo[1])

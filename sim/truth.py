@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.arrays import FloatArray
+from agents.arrays import FloatArray, Point
 from agents.integrate import polygon_moments
 from agents.node import trust
 from agents.node.trust import NOT_MEMBER, WRONG_CENTROID, WRONG_POSITION, WRONG_STEP, refuse
@@ -49,7 +49,7 @@ class Truth:
     stale_limit: int  # [steps] how late a message may legitimately be
     total_mass: float  # M(S), the density's mass over all of S
     k: int = -1  # the newest posed step
-    posed: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
+    posed: dict[int, dict[int, list[float]]] = field(default_factory=dict)  # k -> id -> p
     cells: Tessellation | None = None  # step k's cells, once cut
     rows: dict[int, int] = field(default_factory=dict)  # id -> row of ``cells``
 
@@ -69,7 +69,7 @@ class Truth:
     def pose(self, k: int, ids: list[int], positions: FloatArray) -> None:
         """Step k is posed: robots ``ids`` at ``positions`` (n,2) [m]; its cells follow."""
         self.k = k
-        self.posed[k] = {rid: positions[i] for i, rid in enumerate(ids)}
+        self.posed[k] = dict(zip(ids, np.asarray(positions, dtype=float).tolist(), strict=True))
         for old in [s for s in self.posed if s < k - self.stale_limit]:
             del self.posed[old]
         self.cells, self.rows = None, {}
@@ -81,8 +81,8 @@ class Truth:
 
     # -- the checks ----------------------------------------------------------------------
 
-    def true_position(self, rid: int, k: int) -> FloatArray:
-        """rid's true position at step k [m]; ``wrong_step`` for a step not posed or too
+    def true_position(self, rid: int, k: int) -> list[float]:
+        """rid's true position [x, y] at step k [m]; ``wrong_step`` for a step not posed or too
         old, ``not_member`` for a robot not in that step's world."""
         if k > self.k:
             raise refuse(WRONG_STEP, f"step {k} is not posed yet (now {self.k})")
@@ -96,9 +96,9 @@ class Truth:
     def vet_position(self, rid: int, msg: dict[str, Any]) -> None:
         """A decoded ``position``: of a posed step, at the robot's true position, and its
         plan (if any) feasible."""
-        p = self.true_position(rid, msg["k"])
-        if float(np.max(np.abs(np.asarray(msg["p"]) - p))) > POSITION_TOL * self.region.diameter:
-            raise refuse(WRONG_POSITION, f"robot {rid} at step {msg['k']} is at {p.tolist()}")
+        (x, y), (px, py) = self.true_position(rid, msg["k"]), msg["p"]
+        if max(abs(px - x), abs(py - y)) > POSITION_TOL * self.region.diameter:
+            raise refuse(WRONG_POSITION, f"robot {rid} at step {msg['k']} is at {[x, y]}")
         if "u" in msg:
             if msg["uk"] >= msg["k"]:
                 raise refuse(WRONG_STEP, f"a plan of step {msg['uk']} sent at {msg['k']}")
@@ -116,7 +116,7 @@ class Truth:
         by the reference's (``Tessellation.exact``) on the way, as ``_centroids`` would."""
         k = msg["k"]
         p = self.true_position(rid, k)
-        c = np.asarray(msg["c"], dtype=float)
+        c = msg["c"]
         trust.check_centroid_point(c, self.region, p)
         trust.check_mass_cost(msg["mass"], msg["cost"], p, self.region, self.total_mass)
         if msg.get("exact") is not True or k != self.k or self.cells is None:
@@ -130,11 +130,11 @@ class Truth:
             raise refuse(WRONG_CENTROID, f"neighbours {list(said)}, not {list(cell.neighbours)}")
         tol = trust.CENTROID_TOL * self.region.diameter
         if not in_cell(c, cell, tol):
-            raise refuse(WRONG_CENTROID, f"{c.tolist()} is not in robot {rid}'s cell")
+            raise refuse(WRONG_CENTROID, f"{c} is not in robot {rid}'s cell")
         return True
 
 
-def in_cell(point: FloatArray, cell: Cell, tol: float) -> bool:
+def in_cell(point: Point, cell: Cell, tol: float) -> bool:
     """Whether a point [m] lies in a (convex, counter-clockwise) cell, up to tol [m]; the
     centroid of a flat or empty cell is its generator (agents.voronoi), so there the
     point must be the robot's position, up to tol. (Python floats: a cell has a handful

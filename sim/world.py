@@ -18,7 +18,7 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from functools import cached_property, partial
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -183,10 +183,16 @@ class Simulator:
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text) markers
     k: int = 0  # the current update
     handle_time: float = 0.0  # [s] spent handling samples, summed (the step's cost)
+    #: [s] wall and thread CPU time spent recording raw samples (the simulator's own and
+    #: those it hears), summed: recording, not the simulator's own work
+    raw_record_time: float = 0.0
+    raw_record_cpu: float = 0.0
     plans: dict[int, dict[str, Any]] = field(default_factory=dict)  # step k's plans
     #: step k's centroids, each as vetted: its ``exact`` says whether it may stand for
     #: the true one (sim/truth.py)
     reported: dict[int, dict[str, Any]] = field(default_factory=dict)
+    #: the world's robots of step k whose centroid or plan has not come yet
+    pending: set[int] = field(default_factory=set)
     truth: Truth = field(init=False)  # what the agents' messages are checked against
     _finish_at: int | None = field(default=None, init=False)  # the last step, once finish
 
@@ -242,11 +248,20 @@ class Simulator:
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish one of the simulator's own samples, and record it (log time: now)."""
-        if self.recorder is not None:
-            self.recorder.write_raw(
-                key, payload, log_time_ns=time.time_ns(), publish_time_ns=self._sim_time_ns()
-            )
+        self._record_raw(key, payload, time.time_ns())
         self.bus.put(key, payload)
+
+    def _record_raw(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        """Record one sample verbatim; its wall and CPU time add to ``raw_record_time``
+        and ``raw_record_cpu`` [s]."""
+        if self.recorder is None:
+            return
+        t0, cpu0 = time.perf_counter(), time.thread_time()
+        self.recorder.write_raw(
+            key, payload, log_time_ns=log_time_ns, publish_time_ns=self._sim_time_ns()
+        )
+        self.raw_record_cpu += time.thread_time() - cpu0
+        self.raw_record_time += time.perf_counter() - t0
 
     def _sim_time_ns(self) -> int:
         return int(round(self.k * self.scenario.params.h_c * 1e9))
@@ -264,13 +279,7 @@ class Simulator:
         if ev.kind in ("alive", "gone"):
             self._token(ev)
             return
-        if self.recorder is not None:
-            self.recorder.write_raw(
-                ev.key,
-                ev.payload[: protocol.MAX_PAYLOAD * 4],
-                log_time_ns=ev.recv_ns,
-                publish_time_ns=self._sim_time_ns(),
-            )
+        self._record_raw(ev.key, ev.payload[: protocol.MAX_PAYLOAD * 4], ev.recv_ns)
         if ev.key == self._request_key:
             if self.on_request is None:
                 self.dropped.drop("no_fault_support")
@@ -323,6 +332,7 @@ class Simulator:
             exact = self.truth.vet_centroid(rid, msg)
             if msg["k"] == self.k:
                 self.reported[rid] = {**msg, "exact": exact}
+                self._arrived(rid)
         elif kind == "plan":
             self.truth.vet_plan(rid, msg)
             self._plan(rid, msg)
@@ -364,6 +374,12 @@ class Simulator:
             self.traffic.rx.note(rid, msg["k"], msg["rx"], msg.get("rx_bytes", 0.0))
         if msg["k"] == self.k:
             self.plans[rid] = msg
+            self._arrived(rid)
+
+    def _arrived(self, rid: int) -> None:
+        """Robot rid's centroid or plan of this step came: no longer pending once both did."""
+        if rid in self.plans and rid in self.reported:
+            self.pending.discard(rid)
 
     def _pump(self, until: float, done: Callable[[], bool]) -> None:
         """Handle events until done() or the monotonic deadline."""
@@ -507,19 +523,20 @@ class Simulator:
         last (the stop rule), and it is recorded as the final update."""
         t0, cpu0 = time.perf_counter(), time.thread_time()
         handled_before = self.handle_time
+        raw_before = (self.raw_record_time, self.raw_record_cpu)
         if self.before_step is not None:
             self.before_step(self, t)
         self._drain()  # what came in since the last step, tokens too
         self._update_membership(t)
         ids, positions = self.members.ids(), self.members.positions()
-        self.plans, self.reported = {}, {}
+        self.plans, self.reported, self.pending = {}, {}, set(ids)
         self._publish_poses(k, t, ids, positions)
         # while the agents work the sim cuts the cells for the record
         t_pub = time.perf_counter()
         cells = tessellate(self.scenario.region, ids, positions)
         self.truth.cut(cells)
         t_cells = time.perf_counter()
-        self._pump(time.monotonic() + self.config.step_timeout, partial(self._step_complete, ids))
+        self._pump(time.monotonic() + self.config.step_timeout, self._step_complete)
         t_plans = time.perf_counter()
         timings = {"sim_cells": t_cells - t_pub}
         centroids, costs, borrowed = self._centroids(cells)
@@ -538,7 +555,7 @@ class Simulator:
             rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
             last = lock.is_last(rec, settled=self.settled(t), forced=forced)
         if last:
-            rec.timings["sim_cpu"] = time.thread_time() - cpu0
+            self._own_cpu(rec, cpu0, raw_before)
             lock.finish(rec, t0)
             self._finish_step(rec, [])
             return True
@@ -549,14 +566,21 @@ class Simulator:
         rec.timings["sim_wait_plans"] = t_plans - t_cells
         rec.timings["sim_handle"] = self.handle_time - handled_before
         rec.timings["sim_finish"] = time.perf_counter() - t_plans
-        # the CPU time of the sim's own phases (waits take none): what the step cost the
-        # simulator, apart from the other processes that share its cores
-        rec.timings["sim_cpu"] = time.thread_time() - cpu0
+        self._own_cpu(rec, cpu0, raw_before)
         lock.finish(rec, t0)
         t_record = time.perf_counter()
         self._finish_step(rec, missed)
         rec.timings["sim_record"] = time.perf_counter() - t_record
         return False
+
+    def _own_cpu(self, rec: StepRecord, cpu0: float, raw_before: tuple[float, float]) -> None:
+        """The step's ``sim_cpu`` [s]: the CPU time of the simulator's own phases since
+        cpu0 (its waits take none; the other processes that share its cores take none of
+        it), recording excluded; ``sim_record_raw`` [s]: the wall time of the raw samples
+        recorded in them (part of their wall times)."""
+        wall, cpu = self.raw_record_time - raw_before[0], self.raw_record_cpu - raw_before[1]
+        rec.timings["sim_cpu"] = time.thread_time() - cpu0 - cpu
+        rec.timings["sim_record_raw"] = wall
 
     def _failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
         """Update k raised: the error as a world event (and on stderr). A run that failed
@@ -646,9 +670,9 @@ class Simulator:
                     )
                 previous[cell.owner] = cell.neighbours
 
-    def _step_complete(self, ids: list[int]) -> bool:
+    def _step_complete(self) -> bool:
         """Every robot in the world has sent its centroid and plan, or is gone."""
-        return all((r in self.plans and r in self.reported) or r not in self.alive for r in ids)
+        return self.pending.isdisjoint(self.alive)
 
     def _centroids(
         self, cells: Tessellation, borrow: bool = True

@@ -215,7 +215,7 @@ def _reason(call: Any, *args: Any) -> str:
 
 def test_positions_are_checked_against_the_truth() -> None:
     truth, _ = _truth()
-    p = truth.posed[3][2]
+    p = np.array(truth.true_position(2, 3))
     good = {"k": 3, "p": p.tolist()}
     truth.vet_position(2, good)
     truth.vet_position(2, {**good, "k": 1})  # late, as the staleness rule allows
@@ -250,7 +250,7 @@ def test_centroids_stand_for_the_truth_only_when_consistent() -> None:
     lies = [
         {"c": [1000.0, 1000.0]},  # outside S
         {"c": cell_metrics(other, sc.density).centroid.tolist()},  # in S, not in its cell
-        {"c": truth.posed[3][row].tolist(), "neighbours": [0]},  # not the sim's neighbours
+        {"c": truth.true_position(row, 3), "neighbours": [0]},  # not the sim's neighbours
         {"mass": -1.0},
         {"mass": 2.0 * truth.total_mass},
         {"cost": -1e-3},

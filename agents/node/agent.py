@@ -501,7 +501,8 @@ class AgentProcess:
             return None
         if m["uk"] >= k:
             raise trust.refuse(trust.WRONG_STEP, f"a plan of step {m['uk']} sent at step {k}")
-        return trust.check_plan(m["u"], self.setup.params.horizon, self.setup.input_bound)
+        trust.check_plan(m["u"], self.setup.params.horizon, self.setup.input_bound)
+        return np.array(m["u"], dtype=float)
 
     def _new_link_table(self, table: dict[str, Any]) -> None:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
@@ -534,10 +535,10 @@ class AgentProcess:
                     self.world.centroids.setdefault(m["k"], {})[rid] = c
                     self.world.remember(self.world.latest_cen, rid, m["k"], c)
                 else:
-                    u = trust.check_plan(
+                    trust.check_plan(
                         m["u"], self.setup.params.horizon, self.setup.input_bound, m["cost"]
                     )
-                    self.world.plans.setdefault(rid, {})[m["k"]] = u
+                    self.world.plans.setdefault(rid, {})[m["k"]] = np.array(m["u"], dtype=float)
             except protocol.ProtocolError as err:
                 self.world.dropped.drop(err.reason)
 

@@ -275,6 +275,10 @@ def unpack_batch(raw: bytes | bytearray | memoryview, key_id: int) -> list[Any]:
     BATCH_ENTRIES entries, each robot once; the key's robot is the first entry, or the
     one message (``id_mismatch``)."""
     data = unpack(raw)
+    if type(data) is dict:  # fast path: one message (every sample of a lone robot)
+        if data.get("id") != key_id:
+            raise ProtocolError("id_mismatch", f"key says {key_id}, payload {data.get('id')}")
+        return [data]
     entries = data if isinstance(data, list) else [data]
     if not 0 < len(entries) <= BATCH_ENTRIES:
         raise ProtocolError("schema", f"a batch of {len(entries)} (1 to {BATCH_ENTRIES})")
@@ -320,24 +324,26 @@ def unpack(raw: bytes | bytearray | memoryview) -> Any:
 
 
 def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
-    fields = _FIELDS[kind]
+    """msg checked against _FIELDS[kind] and OPTIONAL[kind]: its fields, required first
+    then the optional ones it has, in its order; ProtocolError for a missing field, an
+    unknown one, or a value its checker refuses."""
     if not isinstance(msg, dict):
         raise ProtocolError("schema", "payload is not a map")
     if msg.get("v") != VERSION:
         raise ProtocolError("version", f"v = {msg.get('v')!r}, expected {VERSION}")
-    out: dict[str, Any] = {}
-    optional = OPTIONAL.get(kind, {})
-    for name, check in fields.items():
-        if name not in msg:
-            raise ProtocolError("schema", f"missing field {name!r}")
-        out[name] = check(msg[name], name)
-    for name, value in msg.items():
-        if name in out:
-            continue
-        if name in optional:
-            out[name] = optional[name](value, name)
-        else:
-            raise ProtocolError("schema", f"unknown field {name!r}")
+    try:  # a comprehension: this runs for every message a process hears
+        out = {name: check(msg[name], name) for name, check in _FIELDS[kind].items()}
+    except KeyError as err:  # the checkers raise ProtocolError only
+        raise ProtocolError("schema", f"missing field {err.args[0]!r}") from None
+    if len(out) < len(msg):
+        optional = OPTIONAL.get(kind, {})
+        for name, value in msg.items():
+            if name in out:
+                continue
+            if name in optional:
+                out[name] = optional[name](value, name)
+            else:
+                raise ProtocolError("schema", f"unknown field {name!r}")
     return out
 
 

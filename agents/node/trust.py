@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection
+from itertools import chain
 from typing import Any
 
-import numpy as np
-
-from agents.arrays import FloatArray
+from agents.arrays import Point
 from agents.node.protocol import ProtocolError
 from agents.params import ControllerParams
 from agents.region import ConvexRegion
@@ -85,51 +84,48 @@ def input_bound(params: ControllerParams, region: ConvexRegion) -> float:
     return region.diameter / params.dt
 
 
-def check_plan(u: Any, horizon: int, bound: float, cost: float | None = None) -> FloatArray:
-    """A plan (N,2) [m/s] as an array, or ``infeasible_plan``: N != horizon, an input with
-    |u|_inf > bound [m/s], or a cost H_i* (a sum of squares) below 0 or above
-    MAX_PLAN_COST."""
-    plan = np.asarray(u, dtype=float).reshape(-1, 2)
-    if len(plan) != horizon:
-        raise refuse(INFEASIBLE_PLAN, f"{len(plan)} inputs, the horizon is {horizon}")
-    if len(plan) and float(np.max(np.abs(plan))) > bound:
+def check_plan(u: list[list[float]], horizon: int, bound: float, cost: float | None = None) -> None:
+    """``infeasible_plan`` for a plan u (N,2) [m/s] (a checked message's list of points)
+    with N != horizon, an input with |u|_inf > bound [m/s], or a cost H_i* (a sum of
+    squares) below 0 or above MAX_PLAN_COST."""
+    if len(u) != horizon:
+        raise refuse(INFEASIBLE_PLAN, f"{len(u)} inputs, the horizon is {horizon}")
+    if u and max(map(abs, chain.from_iterable(u))) > bound:
         raise refuse(INFEASIBLE_PLAN, f"an input beyond {bound:g} m/s")
     if cost is not None and not 0.0 <= cost <= MAX_PLAN_COST:
         raise refuse(INFEASIBLE_PLAN, f"cost {cost:g}")
-    return plan
 
 
-def check_centroid_point(
-    c: FloatArray, region: ConvexRegion, position: FloatArray | None = None
-) -> None:
+def check_centroid_point(c: Point, region: ConvexRegion, position: Point | None = None) -> None:
     """``wrong_centroid`` unless the centroid c [m] is a point of S, up to CENTROID_TOL
     diam(S), or the robot's own ``position`` [m] (if known): the centroid of a flat or
     empty cell, which a robot outside S may have."""
     tol = CENTROID_TOL * region.diameter
-    if position is not None and float(np.hypot(*(c - position))) <= tol:
+    cx, cy = float(c[0]), float(c[1])
+    if position is not None and math.hypot(cx - position[0], cy - position[1]) <= tol:
         return
-    outside = float(region.distance_outside(c))
+    outside = region.outside(cx, cy)
     if outside > tol:
         raise refuse(WRONG_CENTROID, f"centroid {outside:.3g} m outside S")
 
 
 def check_mass_cost(
-    mass: float, cost: float, position: FloatArray, region: ConvexRegion, total_mass: float
+    mass: float, cost: float, position: Point, region: ConvexRegion, total_mass: float
 ) -> None:
     """``wrong_centroid`` unless 0 <= M_i <= M(S) and 0 <= J_i <= 1/2 R^2 M_i, with R [m]
     the farthest a point of S lies from the robot's position: what any cell of S has."""
     if not 0.0 <= mass <= total_mass * (1.0 + MASS_TOL):
         raise refuse(WRONG_CENTROID, f"mass {mass:g} (S has {total_mass:g})")
     px, py = float(position[0]), float(position[1])
-    far2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in region.vertices.tolist())
+    far2 = max((x - px) ** 2 + (y - py) ** 2 for x, y in region.vertex_list)
     if not 0.0 <= cost <= 0.5 * far2 * mass * (1.0 + MASS_TOL):
         raise refuse(WRONG_CENTROID, f"cost {cost:g} for mass {mass:g}")
 
 
-def check_pose(p: FloatArray, region: ConvexRegion) -> None:
+def check_pose(p: Point, region: ConvexRegion) -> None:
     """``wrong_position`` for a pose p [m] farther than diam(S) outside S: the simulator
     keeps its robots in S up to one step's move, never that far."""
-    outside = float(region.distance_outside(p))
+    outside = region.outside(float(p[0]), float(p[1]))
     if outside > region.diameter:
         raise refuse(WRONG_POSITION, f"a pose {outside:.3g} m outside S")
 

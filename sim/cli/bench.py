@@ -21,7 +21,7 @@ from agents.node.tls import SecureDir
 from agents.qp import QPSolver
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.local import run_local
-from sim.records import RunResult
+from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario, load_scenario, scenario_from_table
 from sim.world import DEFAULT_STEP_TIMEOUT
 
@@ -318,10 +318,21 @@ NET_SIZES = (
     (1000, 20, 20, DEFAULT_STEP_TIMEOUT),
     (1000, 20, 20, 10.0),
 )
-#: the simulator's own phases of a step (recording excluded): publish the world and the
-#: poses, cut the true cells, handle the agents' samples, trust or compute the centroids
-#: and integrate
+#: the simulator's own phases of a step: publish the world and the poses, cut the true
+#: cells, handle the agents' samples, trust or compute the centroids and integrate; the
+#: raw samples they record (``sim_record_raw``) are recording, not counted in
 SIM_OWN = ("sim_publish", "sim_cells", "sim_handle", "sim_finish")
+
+
+def _own_wall(step: StepRecord) -> float:
+    """[s] the simulator's own phases of a step, wall time, recording excluded."""
+    t = step.timings
+    return sum(t.get(key, 0.0) for key in SIM_OWN) - t.get("sim_record_raw", 0.0)
+
+
+def _record_wall(step: StepRecord) -> float:
+    """[s] recording a step: its update (after it) and the raw samples (during it)."""
+    return step.timings.get("sim_record", 0.0) + step.timings.get("sim_record_raw", 0.0)
 
 
 def _median_period(res: RunResult) -> float:
@@ -368,8 +379,9 @@ def bench_net(
         secure_dir = _keys_for(sc, procs, out / "keys")
         secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
         mid = net.steps[1:-1]
-        own = np.array([sum(s.timings.get(key, 0.0) for key in SIM_OWN) for s in mid])
-        record = np.array([s.timings.get("sim_record", 0.0) for s in mid])
+        own = np.array([_own_wall(s) for s in mid])
+        record = np.array([_record_wall(s) for s in mid])
+        period = np.array([s.wall + s.timings.get("sim_record", 0.0) for s in mid])
         own_cpu = np.array([s.timings.get("sim_cpu", 0.0) for s in mid])
         rx = net.received_per_robot_step
         rate = 1.0 / _median_period(net)
@@ -388,6 +400,7 @@ def bench_net(
                 float(np.median(own)) * 1e3,
                 float(np.median(own_cpu)) * 1e3,
                 float(np.median(record)) * 1e3,
+                float(np.median(record / period)),
                 net.missed,
                 net.stale,
             ]
@@ -424,6 +437,7 @@ def bench_net(
             "sim own [ms/step]",
             "sim own CPU [ms/step]",
             "sim record [ms/step]",
+            "record share",
             "missed",
             "stale waits",
         ],
@@ -452,9 +466,11 @@ def bench_net(
         + rates
         + "\n\nsim own = "
         + " + ".join(SIM_OWN)
-        + " (recording excluded), wall time; sim own CPU: the CPU time of its thread in "
-        + "those phases (its waits take none), without the time the agent processes "
-        + "sharing the two cores take from it. "
+        + " less the raw samples they record, wall time; sim own CPU: the CPU time of its "
+        + "thread in those phases (its waits take none), recording excluded, without the "
+        + "time the agent processes sharing the two cores take from it; sim record: the "
+        + "raw samples and the update written to run.mcap, record share: its part of the "
+        + "step's period. "
         + "Phase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
