@@ -32,6 +32,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -55,7 +56,7 @@ from agents.params import ControllerParams, ParamsError
 from agents.region import ConvexRegion, RegionError
 from agents.tiles import TileGrid
 from agents.values import integer, positive
-from agents.voronoi import cell_metrics, voronoi_cell
+from agents.voronoi import Cell, CellMetrics, all_cell_metrics, cell_metrics, voronoi_cell
 
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
@@ -192,7 +193,7 @@ class Robot:
 
     id: int
     controller: Controller
-    phase: str = "pose"  # pose -> positions -> centroids
+    phase: str = "pose"  # pose -> positions -> cut -> centroids
     k: int = -1
     t: float = 0.0
     position: FloatArray = field(default_factory=lambda: np.zeros(2))
@@ -213,6 +214,10 @@ class Robot:
     stale: int = 0  # waits that hit the deadline: the step went on with older data
     #: the neighbours it waits for in the centroids phase, as World.heard counted them
     waiting: dict[int, int] = field(default_factory=dict)
+    #: in the cut phase: its cell of this step, and whether it is exact (its centroid
+    #: may stand for the true one); its metrics come with the others' of the round
+    cell: Cell | None = None
+    cell_exact: bool = False
 
 
 def parse_ids(text: str) -> list[int]:
@@ -647,33 +652,15 @@ class AgentProcess:
                 self._look(robot, members or Members.of(robot.k, [], []))
                 return True
             robot.stale += bool(missing)
-            t1 = time.perf_counter()
-            met = cell_metrics(cell, self.setup.density)
-            t2 = time.perf_counter()
             robot.timings = {
                 "wait_positions": now - robot.t_phase,
-                "cell": t1 - t0,
-                "centroid": t2 - t1,
+                "cell": time.perf_counter() - t0,
             }
-            robot.centroid, robot.neighbours = met.centroid, cell.neighbours
-            w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
-            w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
-            w.heard[robot.id] += 1
-            self._publish_in_tile(
-                "centroid",
-                robot,
-                c=robot.centroid.tolist(),
-                neighbours=list(cell.neighbours),
-                mass=met.mass,
-                cost=met.cost,
-                exact=robot.exact_view
-                and certified
-                and not missing
-                and len(others) == len(robot.expected),
-            )
-            robot.view = cell.reach + self.setup.view_margin  # for the next step
-            self._enter(robot, "centroids", now)
-            moved = True
+            robot.cell = cell
+            complete = not missing and len(others) == len(robot.expected)
+            robot.cell_exact = robot.exact_view and certified and complete
+            robot.phase = "cut"  # its centroid comes in _measure, with the others' cut now
+            return True
         if robot.phase == "centroids":
             if now < robot.deadline and robot.waiting and not self._heard_anew(robot.waiting):
                 return moved
@@ -704,6 +691,58 @@ class AgentProcess:
             robot.phase = "pose"
             moved = True
         return moved
+
+    def _measure(self, now: float) -> None:
+        """The centroids of the robots whose cells were cut in this round, their moments
+        integrated in one batch (``all_cell_metrics``: each robot's numbers, to the bit,
+        as ``cell_metrics`` gives them alone), published; they go on to wait for their
+        neighbours' centroids. A batch that fails on absurd numbers is done robot by
+        robot, so that only the robot whose cell fails gives up its step."""
+        cut = [r for r in self.robots.values() if r.phase == "cut"]
+        if not cut:
+            return
+        t0 = time.perf_counter()
+        cells = [r.cell for r in cut if r.cell is not None]
+        try:
+            metrics = all_cell_metrics(cells, self.setup.density)
+        except (ArithmeticError, ValueError):
+            for robot in cut:
+                self._safely(robot, partial(self._centroid_alone, robot, now))
+            return
+        share = (time.perf_counter() - t0) / len(cut)
+        for robot, met in zip(cut, metrics, strict=True):
+            self._centroid(robot, met, share, now)
+
+    def _centroid_alone(self, robot: Robot, now: float) -> bool:
+        """``_centroid`` from the robot's cell's metrics computed for it alone."""
+        assert robot.cell is not None
+        t0 = time.perf_counter()
+        met = cell_metrics(robot.cell, self.setup.density)
+        self._centroid(robot, met, time.perf_counter() - t0, now)
+        return True
+
+    def _centroid(self, robot: Robot, met: CellMetrics, spent: float, now: float) -> None:
+        """Robot's centroid of this step from its cell's metrics (``spent`` [s]: its share
+        of computing them): kept, published, and the robot waits for its neighbours'."""
+        w, cell = self.world, robot.cell
+        assert cell is not None
+        robot.timings["centroid"] = spent
+        robot.centroid, robot.neighbours = met.centroid, cell.neighbours
+        w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
+        w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
+        w.heard[robot.id] += 1
+        self._publish_in_tile(
+            "centroid",
+            robot,
+            c=robot.centroid.tolist(),
+            neighbours=list(cell.neighbours),
+            mass=met.mass,
+            cost=met.cost,
+            exact=robot.cell_exact,
+        )
+        robot.view = cell.reach + self.setup.view_margin  # for the next step
+        robot.cell = None
+        self._enter(robot, "centroids", now)
 
     def _heard_anew(self, waiting: dict[int, int]) -> bool:
         """Whether anything came of a robot since ``waiting`` counted it (World.heard)."""
@@ -801,15 +840,20 @@ class AgentProcess:
             self.handle(heapq.heappop(self._held)[2])
 
     def _advance_safely(self, robot: Robot, now: float) -> bool:
-        """``advance``, and a step whose arithmetic fails on what arrived (numbers that are
-        finite but absurd) is given up: counted as ``compute_error``, the robot waits for
-        its next pose, and the simulator holds it still for this one."""
+        """``advance`` under ``_safely``."""
+        return self._safely(robot, partial(self.advance, robot, now))
+
+    def _safely(self, robot: Robot, action: Callable[[], bool]) -> bool:
+        """``action()`` for robot, and a step whose arithmetic fails on what arrived
+        (numbers that are finite but absurd) is given up: counted as ``compute_error``,
+        the robot waits for its next pose, and the simulator holds it still for this
+        one."""
         try:
-            return self.advance(robot, now)
+            return action()
         except (ArithmeticError, ValueError) as err:
             self.world.dropped.drop("compute_error")
             print(f"drhcc agent: robot {robot.id}, step {robot.k}: {err!r}", file=sys.stderr)
-            robot.phase = "pose"
+            robot.phase, robot.cell = "pose", None
             return False
 
     def run(self) -> None:
@@ -818,6 +862,7 @@ class AgentProcess:
             now = time.monotonic()
             self._release_held(now)
             progressed = any([self._advance_safely(r, now) for r in self.robots.values()])
+            self._measure(now)
             self._flush()
             if progressed:
                 continue
