@@ -568,19 +568,22 @@ class Simulator:
         rec.timings["sim_finish"] = time.perf_counter() - t_plans
         self._own_cpu(rec, cpu0, raw_before)
         lock.finish(rec, t0)
-        t_record = time.perf_counter()
+        t_record, cpu_record = time.perf_counter(), time.thread_time()
         self._finish_step(rec, missed)
         rec.timings["sim_record"] = time.perf_counter() - t_record
+        rec.timings["sim_record_cpu"] += time.thread_time() - cpu_record
         return False
 
     def _own_cpu(self, rec: StepRecord, cpu0: float, raw_before: tuple[float, float]) -> None:
         """The step's ``sim_cpu`` [s]: the CPU time of the simulator's own phases since
         cpu0 (its waits take none; the other processes that share its cores take none of
         it), recording excluded; ``sim_record_raw`` [s]: the wall time of the raw samples
-        recorded in them (part of their wall times)."""
+        recorded in them (part of their wall times); ``sim_record_cpu`` [s]: their CPU
+        time, to which the step's own recording adds once written."""
         wall, cpu = self.raw_record_time - raw_before[0], self.raw_record_cpu - raw_before[1]
         rec.timings["sim_cpu"] = time.thread_time() - cpu0 - cpu
         rec.timings["sim_record_raw"] = wall
+        rec.timings["sim_record_cpu"] = cpu
 
     def _failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
         """Update k raised: the error as a world event (and on stderr). A run that failed

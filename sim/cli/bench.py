@@ -381,6 +381,7 @@ def bench_net(
         mid = net.steps[1:-1]
         own = np.array([_own_wall(s) for s in mid])
         record = np.array([_record_wall(s) for s in mid])
+        record_cpu = np.array([s.timings.get("sim_record_cpu", 0.0) for s in mid])
         period = np.array([s.wall + s.timings.get("sim_record", 0.0) for s in mid])
         own_cpu = np.array([s.timings.get("sim_cpu", 0.0) for s in mid])
         rx = net.received_per_robot_step
@@ -400,6 +401,7 @@ def bench_net(
                 float(np.median(own)) * 1e3,
                 float(np.median(own_cpu)) * 1e3,
                 float(np.median(record)) * 1e3,
+                float(np.median(record_cpu)) * 1e3,
                 float(np.median(record / period)),
                 net.missed,
                 net.stale,
@@ -437,6 +439,7 @@ def bench_net(
             "sim own [ms/step]",
             "sim own CPU [ms/step]",
             "sim record [ms/step]",
+            "sim record CPU [ms/step]",
             "record share",
             "missed",
             "stale waits",
@@ -469,8 +472,8 @@ def bench_net(
         + " less the raw samples they record, wall time; sim own CPU: the CPU time of its "
         + "thread in those phases (its waits take none), recording excluded, without the "
         + "time the agent processes sharing the two cores take from it; sim record: the "
-        + "raw samples and the update written to run.mcap, record share: its part of the "
-        + "step's period. "
+        + "raw samples and the update written to run.mcap (wall and CPU time), record "
+        + "share: its wall time's part of the step's period. "
         + "Phase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
