@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import copy
 import math
+import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -34,6 +36,17 @@ PAPER = (
     "paper-lqr-3-far",
     "paper-lqr-20",
 )
+
+
+@contextmanager
+def _scratch(prefix: str, root: Path | None = None) -> Iterator[Path]:
+    """A fresh directory for one bench run's outputs (recordings, keys): under root if
+    given (kept), else a temporary one, removed when the block ends, also on Ctrl-C."""
+    if root is not None:
+        yield Path(tempfile.mkdtemp(prefix=prefix, dir=root))
+        return
+    with tempfile.TemporaryDirectory(prefix=prefix) as path:
+        yield Path(path)
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -364,8 +377,6 @@ def bench_net(
     sizes: (robots, agent processes, updates, step deadline [s]). A step's period is its
     wall time plus the recording after it. Returns the tables as text.
     """
-    import tempfile
-
     from sim.launcher import run_zenoh
 
     rate_rows, phase_rows, secure_rows = [], [], []
@@ -374,10 +385,10 @@ def bench_net(
         sc = _fixed_steps(_swarm_at_scale(n), updates)
         local = run_local(_fixed_steps(sc, min(updates, 10)))
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
-        out = Path(tempfile.mkdtemp(prefix=f"bench-net-{n}-", dir=out_root))
-        net = run_zenoh(sc, out, max_processes=procs, step_timeout=deadline)
-        secure_dir = _keys_for(sc, procs, out / "keys")
-        secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
+        with _scratch(f"bench-net-{n}-", out_root) as out:
+            net = run_zenoh(sc, out, max_processes=procs, step_timeout=deadline)
+            secure_dir = _keys_for(sc, procs, out / "keys")
+            secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
         mid = net.steps[1:-1]
         own = np.array([_own_wall(s) for s in mid])
         record = np.array([_record_wall(s) for s in mid])
@@ -482,8 +493,6 @@ def bench_net(
 def _fault_run(
     plan_table: dict[str, Any] | None, plan_name: str | None, duration: float, step_timeout: float
 ) -> RunResult:
-    import tempfile
-
     from faults.plan import load_plan, plan_from_table
     from sim.launcher import run_zenoh
 
@@ -493,9 +502,8 @@ def _fault_run(
         plan = load_plan(plan_name)
     elif plan_table:
         plan = plan_from_table(plan_table, "bench")
-    return run_zenoh(
-        sc, Path(tempfile.mkdtemp(prefix="bench-faults-")), faults=plan, step_timeout=step_timeout
-    )
+    with _scratch("bench-faults-") as out:
+        return run_zenoh(sc, out, faults=plan, step_timeout=step_timeout)
 
 
 def _names_robot(text: str, rid: int) -> bool:
@@ -634,14 +642,12 @@ def _halves_table(res: RunResult, plan_name: str) -> str:
 def bench_soak(minutes: float = 10.0) -> str:
     """A fault-free 20-robot swarm over Zenoh for ``minutes`` of wall time: any removal
     is a false one (the lease or the staleness rule fired on a healthy robot)."""
-    import tempfile
-
     from sim.launcher import run_zenoh
 
     sc = load_scenario("paper-uniform-20")
     sc = replace(sc, duration=1e6 * sc.params.h_c, residual_tol=1e-12)
-    out = Path(tempfile.mkdtemp(prefix="bench-soak-"))
-    res = run_zenoh(sc, out, wall_limit=minutes * 60.0)
+    with _scratch("bench-soak-") as out:
+        res = run_zenoh(sc, out, wall_limit=minutes * 60.0)
     walls = np.array([s.wall for s in res.steps[1:-1]])
     return table(
         [
@@ -707,7 +713,6 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     import importlib.util
     import subprocess
     import sys
-    import tempfile
 
     from sim.launcher import run_zenoh
     from sim.record.live import LiveView
@@ -716,23 +721,23 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     sc = _fixed_steps(load_scenario("paper-uniform-20"), 30 if quick else 150)
     rows = []
     for rep in range(1 if quick else 2):
-        out = Path(tempfile.mkdtemp(prefix="bench-live-", dir=out_root))
-        plain = run_zenoh(sc, out / "plain")
-        frames = 0
-        with LiveView("127.0.0.1", 0) as view:
-            watcher = None
-            if has_client:
-                code = f"from sim.cli.bench import watch; watch({view.url!r})"
-                watcher = subprocess.Popen(
-                    [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True
-                )
-            try:
-                live = run_zenoh(sc, out / "live", live=view)
-            finally:
-                if watcher is not None:
-                    watcher.terminate()
-                    out_text, _ = watcher.communicate(timeout=30)
-                    frames = int(out_text.strip() or 0)
+        with _scratch("bench-live-", out_root) as out:
+            plain = run_zenoh(sc, out / "plain")
+            frames = 0
+            with LiveView("127.0.0.1", 0) as view:
+                watcher = None
+                if has_client:
+                    code = f"from sim.cli.bench import watch; watch({view.url!r})"
+                    watcher = subprocess.Popen(
+                        [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True
+                    )
+                try:
+                    live = run_zenoh(sc, out / "live", live=view)
+                finally:
+                    if watcher is not None:
+                        watcher.terminate()
+                        out_text, _ = watcher.communicate(timeout=30)
+                        frames = int(out_text.strip() or 0)
         plain_rate, live_rate = 1.0 / _median_period(plain), 1.0 / _median_period(live)
         rows.append([rep + 1, plain_rate, live_rate, live_rate / plain_rate, frames])
     note = "" if has_client else " (websockets not installed: no client)"
