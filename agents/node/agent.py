@@ -697,12 +697,16 @@ class AgentProcess:
         integrated in one batch (``all_cell_metrics``: each robot's numbers, to the bit,
         as ``cell_metrics`` gives them alone), published; they go on to wait for their
         neighbours' centroids. A batch that fails on absurd numbers is done robot by
-        robot, so that only the robot whose cell fails gives up its step."""
+        robot, and each robot's centroid is taken under ``_safely``, so that only the
+        robot whose cell or centroid fails gives up its step."""
         cut = [r for r in self.robots.values() if r.phase == "cut"]
         if not cut:
             return
         t0 = time.perf_counter()
-        cells = [r.cell for r in cut if r.cell is not None]
+        cells = []
+        for robot in cut:
+            assert robot.cell is not None  # set with the cut phase, cleared on leaving it
+            cells.append(robot.cell)
         try:
             metrics = all_cell_metrics(cells, self.setup.density)
         except (ArithmeticError, ValueError):
@@ -711,19 +715,19 @@ class AgentProcess:
             return
         share = (time.perf_counter() - t0) / len(cut)
         for robot, met in zip(cut, metrics, strict=True):
-            self._centroid(robot, met, share, now)
+            self._safely(robot, partial(self._centroid, robot, met, share, now))
 
     def _centroid_alone(self, robot: Robot, now: float) -> bool:
         """``_centroid`` from the robot's cell's metrics computed for it alone."""
         assert robot.cell is not None
         t0 = time.perf_counter()
         met = cell_metrics(robot.cell, self.setup.density)
-        self._centroid(robot, met, time.perf_counter() - t0, now)
-        return True
+        return self._centroid(robot, met, time.perf_counter() - t0, now)
 
-    def _centroid(self, robot: Robot, met: CellMetrics, spent: float, now: float) -> None:
+    def _centroid(self, robot: Robot, met: CellMetrics, spent: float, now: float) -> bool:
         """Robot's centroid of this step from its cell's metrics (``spent`` [s]: its share
-        of computing them): kept, published, and the robot waits for its neighbours'."""
+        of computing them): kept, published, and the robot waits for its neighbours'
+        (True: it moved on)."""
         w, cell = self.world, robot.cell
         assert cell is not None
         robot.timings["centroid"] = spent
@@ -743,6 +747,7 @@ class AgentProcess:
         robot.view = cell.reach + self.setup.view_margin  # for the next step
         robot.cell = None
         self._enter(robot, "centroids", now)
+        return True
 
     def _heard_anew(self, waiting: dict[int, int]) -> bool:
         """Whether anything came of a robot since ``waiting`` counted it (World.heard)."""

@@ -331,8 +331,9 @@ def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
         raise ProtocolError("schema", "payload is not a map")
     if msg.get("v") != VERSION:
         raise ProtocolError("version", f"v = {msg.get('v')!r}, expected {VERSION}")
+    fields = _FIELDS[kind]
     try:  # a comprehension: this runs for every message a process hears
-        out = {name: check(msg[name], name) for name, check in _FIELDS[kind].items()}
+        out = {name: check(msg[name], name) for name, check in fields.items()}
     except KeyError as err:  # the checkers raise ProtocolError only
         raise ProtocolError("schema", f"missing field {err.args[0]!r}") from None
     if len(out) < len(msg):
