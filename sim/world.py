@@ -555,9 +555,7 @@ class Simulator:
             rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
             last = lock.is_last(rec, settled=self.settled(t), forced=forced)
         if last:
-            self._own_cpu(rec, cpu0, raw_before)
-            lock.finish(rec, t0)
-            self._finish_step(rec, [])
+            self._close_step(lock, rec, (t0, cpu0, *raw_before), [])
             return True
         missed = [rid for rid in ids if rid not in self.plans]
         plans = lock.take_plans(rec, [self._result(self.plans.get(rid)) for rid in ids])
@@ -566,24 +564,33 @@ class Simulator:
         rec.timings["sim_wait_plans"] = t_plans - t_cells
         rec.timings["sim_handle"] = self.handle_time - handled_before
         rec.timings["sim_finish"] = time.perf_counter() - t_plans
-        self._own_cpu(rec, cpu0, raw_before)
+        self._close_step(lock, rec, (t0, cpu0, *raw_before), missed)
+        return False
+
+    def _close_step(
+        self,
+        lock: Lockstep,
+        rec: StepRecord,
+        start: tuple[float, float, float, float],
+        missed: list[int],
+    ) -> None:
+        """End update ``rec`` and record it. ``start``: the step's wall and thread CPU
+        clocks and the raw recording's wall and CPU totals when it began [s].
+
+        Timings [s]: ``sim_cpu``, the CPU time of the simulator's own phases (its waits
+        take none; the other processes that share its cores take none of it), recording
+        excluded; ``sim_record_raw``, the wall time of the raw samples recorded in them;
+        ``sim_record``, the wall time of recording the update after it; ``sim_record_cpu``,
+        the CPU time of both recordings."""
+        t0, cpu0, raw_wall0, raw_cpu0 = start
+        raw_cpu = self.raw_record_cpu - raw_cpu0
+        rec.timings["sim_cpu"] = time.thread_time() - cpu0 - raw_cpu
+        rec.timings["sim_record_raw"] = self.raw_record_time - raw_wall0
         lock.finish(rec, t0)
         t_record, cpu_record = time.perf_counter(), time.thread_time()
         self._finish_step(rec, missed)
         rec.timings["sim_record"] = time.perf_counter() - t_record
-        rec.timings["sim_record_cpu"] += time.thread_time() - cpu_record
-        return False
-
-    def _own_cpu(self, rec: StepRecord, cpu0: float, raw_before: tuple[float, float]) -> None:
-        """The step's ``sim_cpu`` [s]: the CPU time of the simulator's own phases since
-        cpu0 (its waits take none; the other processes that share its cores take none of
-        it), recording excluded; ``sim_record_raw`` [s]: the wall time of the raw samples
-        recorded in them (part of their wall times); ``sim_record_cpu`` [s]: their CPU
-        time, to which the step's own recording adds once written."""
-        wall, cpu = self.raw_record_time - raw_before[0], self.raw_record_cpu - raw_before[1]
-        rec.timings["sim_cpu"] = time.thread_time() - cpu0 - cpu
-        rec.timings["sim_record_raw"] = wall
-        rec.timings["sim_record_cpu"] = cpu
+        rec.timings["sim_record_cpu"] = raw_cpu + time.thread_time() - cpu_record
 
     def _failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
         """Update k raised: the error as a world event (and on stderr). A run that failed

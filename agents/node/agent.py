@@ -358,13 +358,10 @@ class AgentProcess:
     def _answer(self, selector: str) -> list[tuple[str, bytes]]:
         """Another process asks for a tile: this process's latest samples that lie in it
         (runs on zenoh's thread: reads only). Every process is asked for every tile a
-        view gains, so the usual selector, ``TileView``'s, is looked up by its tile."""
-        parts = selector.split("/")
-        if len(parts) == 8 and parts[2:5] == ["agent", "*", "tile"] and parts[7] == "*":
-            try:
-                tile = (int(parts[5]), int(parts[6]))
-            except ValueError:
-                return []
+        view gains, so the usual selector, a tile's (``protocol.tile_selector``), is
+        looked up by its tile."""
+        tile = protocol.selector_tile(self.swarm, selector)
+        if tile is not None:
             return [(key, data) for t, key, data in list(self.latest.values()) if t == tile]
         return [
             (key, data)

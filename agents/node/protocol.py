@@ -380,6 +380,23 @@ def tile_key(swarm: str, rid: int, tile: tuple[int, int], kind: str) -> str:
     return key(swarm, "agent", rid, "tile", tile[0], tile[1], kind)
 
 
+def tile_selector(swarm: str, tile: tuple[int, int]) -> str:
+    """Every robot's positions and centroids published in one tile (``tile_key``)."""
+    return key(swarm, "agent", "*", "tile", tile[0], tile[1], "*")
+
+
+def selector_tile(swarm: str, selector: str) -> tuple[int, int] | None:
+    """The tile a ``tile_selector`` names; None for any other selector."""
+    parts = selector.split("/")
+    if len(parts) != 8:
+        return None
+    try:
+        tile = (int(parts[5]), int(parts[6]))
+    except ValueError:
+        return None
+    return tile if tile_selector(swarm, tile) == selector else None
+
+
 def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
     """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3),
     ``agent/3/tile/1/2/position`` -> ("position", 3); None if foreign.

@@ -67,8 +67,7 @@ class TileView:
         self.idle: dict[int, int] = {}  # tile -> steps nobody wanted it
 
     def _selector(self, tile: int) -> str:
-        tx, ty = self.grid.split(tile)
-        return protocol.key(self.swarm, "agent", "*", "tile", tx, ty, "*")
+        return protocol.tile_selector(self.swarm, self.grid.split(tile))
 
     def want(self, rid: int, tiles: set[int]) -> list[int]:
         """Robot rid needs these tiles: subscribe to the ones not heard yet (returned)."""

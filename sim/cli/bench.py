@@ -348,10 +348,14 @@ def _record_wall(step: StepRecord) -> float:
     return step.timings.get("sim_record", 0.0) + step.timings.get("sim_record_raw", 0.0)
 
 
+def _period(step: StepRecord) -> float:
+    """[s] a step's period: its wall time and the recording after it."""
+    return step.wall + step.timings.get("sim_record", 0.0)
+
+
 def _median_period(res: RunResult) -> float:
-    """Median wall time [s] of a step and its recording, first and last left out."""
-    mid = res.steps[1:-1]
-    return float(np.median([s.wall + s.timings.get("sim_record", 0.0) for s in mid]))
+    """Median period [s] of a step (``_period``), first and last left out."""
+    return float(np.median([_period(s) for s in res.steps[1:-1]]))
 
 
 def _keys_for(sc: Scenario, procs: int, root: Path) -> SecureDir:
@@ -393,7 +397,7 @@ def bench_net(
         own = np.array([_own_wall(s) for s in mid])
         record = np.array([_record_wall(s) for s in mid])
         record_cpu = np.array([s.timings.get("sim_record_cpu", 0.0) for s in mid])
-        period = np.array([s.wall + s.timings.get("sim_record", 0.0) for s in mid])
+        period = np.array([_period(s) for s in mid])
         own_cpu = np.array([s.timings.get("sim_cpu", 0.0) for s in mid])
         rx = net.received_per_robot_step
         rate = 1.0 / _median_period(net)
