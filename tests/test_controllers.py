@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from agents.problem import rollout, shift_and_pad
 from agents.voronoi import all_cells, cell_metrics
 from tests.problems import random_positions, unit_square
 
-BASE = dict(xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10)
+BASE: dict[str, Any] = dict(xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10)
 
 
 def _views(positions, centroids, plans=None):
@@ -137,19 +138,35 @@ def test_sum_of_local_costs_equals_centralised_cost() -> None:
 
 
 def test_centralised_qp_minimises_the_centralised_cost() -> None:
-    """CRHCC's plan has a lower cost than random feasible perturbations of it."""
+    """CRHCC's plan has a lower cost than random feasible perturbations of it.
+
+    Each perturbation is feasible by construction: clipping into the input box moves no
+    input farther from u (u is in the box), so every position moves by at most
+    dt N max|dv| per axis, and its distance to an edge of S (unit normals) by at most
+    sqrt(2) times that; the perturbation is scaled so that this stays below half the
+    least slack of u's own trajectory."""
     region, pos, cells, cen = _swarm(8, 2)
     params = ControllerParams(**BASE)
     edges = sorted({(min(i, j), max(i, j)) for i, c in enumerate(cells) for j in c.neighbours})
     u, result = solve_centralised(params, region, pos, cen, edges)
     assert u is not None, result.status
     best = centralised_cost(params, pos, u, cen, edges)
+    slack = float(np.min(region.b - _rollout_all(pos, u, params.dt) @ region.A.T))
+    assert slack > 0.0  # u keeps every robot strictly inside S: there is room to perturb
+    reach = params.dt * params.horizon * math.sqrt(2.0)  # [m] per unit of max|dv| [m/s]
     rng = np.random.default_rng(1)
     for _ in range(20):
-        v = np.clip(u + rng.normal(0, 0.01, u.shape), -params.u_max, params.u_max)
-        p = pos[:, None, :] + params.dt * np.cumsum(v, axis=1)
-        if np.all(p @ region.A.T <= region.b):
-            assert centralised_cost(params, pos, v, cen, edges) >= best - 1e-12
+        dv = rng.normal(0, 0.01, u.shape)
+        dv *= min(1.0, 0.5 * slack / (reach * np.max(np.abs(dv))))
+        v = np.clip(u + dv, -params.u_max, params.u_max)
+        assert np.all(_rollout_all(pos, v, params.dt) @ region.A.T <= region.b)
+        assert np.max(np.abs(v - u)) > 0.0
+        assert centralised_cost(params, pos, v, cen, edges) >= best - 1e-12
+
+
+def _rollout_all(p0: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
+    """Positions (n,N,2) [m] of every robot under controls (n,N,2) [m/s] from p0 (n,2)."""
+    return p0[:, None, :] + dt * np.cumsum(controls, axis=1)
 
 
 def test_lloyd_saturates_keeping_direction() -> None:

@@ -88,14 +88,56 @@ def test_disk_density_spreads_robots_inside_the_disk() -> None:
     assert np.all(np.linalg.norm(res.steps[-1].positions - c, axis=1) < r)
 
 
+def _robot_steps_outside(res: RunResult) -> tuple[int, set[int]]:
+    """Robot-steps (dt steps) outside S, and the robots that made them, recounted from the
+    run's own record: every update's positions and the first m inputs of its plans
+    (zero-order hold, docs/algorithm.md section 3), checked to land on the next update's
+    recorded positions."""
+    sc = res.scenario
+    a, b, dt, m = sc.region.A, sc.region.b, sc.params.dt, sc.params.update_every
+    count, robots = 0, set()
+    for rec, nxt in zip(res.steps, res.steps[1:], strict=False):
+        assert rec.plans is not None and rec.ids == nxt.ids
+        path = rec.positions[:, None, :] + dt * np.cumsum(rec.plans[:, :m, :], axis=1)
+        assert np.allclose(path[:, -1], nxt.positions, rtol=0.0, atol=1e-9)
+        out = np.max(path @ a.T - b, axis=-1) > 1e-9  # (robots, m)
+        count += int(out.sum())
+        robots |= {rec.ids[i] for i in np.flatnonzero(out.any(axis=1))}
+    return count, robots
+
+
+def _dragged_out(res: RunResult) -> set[int]:
+    """The robots whose first update's tracking target lies outside S. At that update
+    every estimated control is zero (Algorithm 1, docs/algorithm.md section 4.5), so
+    phat_j(k) = p_j and robot i's cost (section 4.2) tracks, at every stage before the
+    last, the weighted mean of its neighbours' p_j - d_ij = C_i + (p_j - C_j) (weight
+    xi/2 each) and of C_i (weight xi); LQR ignores S, and a target outside S drags the
+    robot out when its neighbours are far from their centroids (section 6)."""
+    rec, sc = res.steps[0], res.scenario
+    out = set()
+    for i, nbrs in enumerate(rec.neighbours):
+        c = rec.centroids
+        pull = [c[i] + rec.positions[j] - c[j] for j in nbrs]
+        target = (0.5 * np.sum(pull, axis=0) + c[i]) / (0.5 * len(nbrs) + 1.0)
+        if np.max(sc.region.A @ target - sc.region.b) > 0.0:
+            out.add(rec.ids[i])
+    return out
+
+
 def test_lqr_far_offset_report() -> None:
-    """Sec. 8: with > 7 m offsets DRHCC stays in S; the run reports whether LQR left it."""
-    drhcc = _run("paper-lqr-3-far")
-    lqr = _run("paper-lqr-3-far", controller="lqr")
-    assert drhcc.left_region == 0
-    assert lqr.left_region >= 0  # reported; the bench table shows the number
-    near = _run("paper-lqr-3-near", controller="lqr")
-    assert near.converged
+    """Sec. 8: with > 7 m offsets LQR's neighbour coupling drags a robot out of S and
+    DRHCC stays in; with < 7 m offsets neither leaves. left_region is the count of
+    robot-steps outside S that the record itself shows, and the robots that left are
+    those whose first tracking target was outside S."""
+    for name, far in [("paper-lqr-3-far", True), ("paper-lqr-3-near", False)]:
+        drhcc = _run(name)
+        lqr = _run(name, controller="lqr")
+        assert lqr.converged and drhcc.converged
+        assert drhcc.left_region == 0 and _robot_steps_outside(drhcc) == (0, set())
+        count, robots = _robot_steps_outside(lqr)
+        assert lqr.left_region == count
+        assert robots == _dragged_out(lqr)
+        assert (count > 0) == far, (name, count, robots)
 
 
 @pytest.mark.parametrize("controller", ["crhcc", "lloyd", "lqr"])

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -31,6 +32,8 @@ from tests.processes import drhcc, pid_gone, start_run
 
 SWARM = "drhcc/s"
 WAIT = 5.0  # [s] at most, for an event that must come
+#: [s] at most, for a loop of waits to see what it waits for (a route, a sentinel)
+DEADLINE = 20.0
 
 
 @pytest.fixture(scope="module")
@@ -86,11 +89,17 @@ def router(keys: SecureDir) -> Iterator[Router]:
 
 
 def _keys_until(bus: Bus, sentinel: str, kind: str = "put") -> list[str]:
-    """The keys of the events on bus up to and including the sentinel's."""
+    """The keys of the events on bus up to and including the sentinel's, within DEADLINE
+    (and WAIT for each)."""
     seen: list[str] = []
+    deadline = time.monotonic() + DEADLINE
     while True:
-        ev = bus.next_event(WAIT)
-        assert ev is not None, f"the sentinel {sentinel} never came; saw {seen}"
+        left = deadline - time.monotonic()
+        ev = bus.next_event(min(WAIT, left)) if left > 0 else None
+        assert ev is not None, (
+            f"the sentinel {sentinel} never came within {DEADLINE} s; saw {len(seen)} events, "
+            f"the last {seen[-10:]}"
+        )
         if ev.kind == kind or ev.kind == "put":
             seen.append(ev.key)
         if ev.key == sentinel:
@@ -98,10 +107,15 @@ def _keys_until(bus: Bus, sentinel: str, kind: str = "put") -> list[str]:
 
 
 def _route_up(sender: Bus, key: str, *receivers: Bus) -> None:
-    """Put on key until every receiver has it: the route from sender is up (a client's
-    publisher sends only once it has heard of a subscriber). Then drain them."""
+    """Put on key until every receiver has it, within DEADLINE: the route from sender
+    is up (a client's publisher sends only once it has heard of a subscriber). Then
+    drain them."""
     waiting = list(receivers)
+    deadline = time.monotonic() + DEADLINE
     while waiting:
+        assert time.monotonic() < deadline, (
+            f"{len(waiting)} of {len(receivers)} receivers never got {key} within {DEADLINE} s"
+        )
         sender.put(key, b"warm-up")
         for bus in list(waiting):
             ev = bus.next_event(0.2)
@@ -147,7 +161,7 @@ def test_only_the_operator_requests_faults(router: Router) -> None:
     robot0.put(f"{SWARM}/agent/0/plan", b"sentinel")
     operator.put(f"{SWARM}/robot/1/pose", b"forged")  # the operator is not the world
     operator.put(request, b"from the operator")
-    got = []
+    got: list[tuple[str, bytes]] = []
     while len(got) < 2:
         ev = router.bus.next_event(WAIT)
         assert ev is not None, got
@@ -180,7 +194,11 @@ def test_a_reply_with_another_robots_sample_is_dropped(router: Router) -> None:
 
     robot3.answer(f"{SWARM}/agent/*/tile/**", replies)
     got: list[str] = []
+    deadline = time.monotonic() + DEADLINE
     while not got:  # until the queryable's declaration has reached the router
+        assert time.monotonic() < deadline, (
+            f"no reply to a tile query within {DEADLINE} s (robot 3's queryable never seen)"
+        )
         got = [ev.key for ev in asker.query(f"{SWARM}/agent/*/tile/0/0/**", 1.0)]
     assert got == [f"{SWARM}/agent/3/tile/0/0/position"]
 
