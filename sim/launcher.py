@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.arrays import FloatArray
-from agents.node.agent import STALE_LIMIT
+from agents.node.agent import SIM_GRACE, STALE_LIMIT
 from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from agents.node.tls import SIM, SecureDir, SecureDirError
 from faults.link import plan_to_table
@@ -100,11 +100,13 @@ def spawn_agents(
     module: str = "faults.agent",
     lease_ms: int = LEASE_MS,
     secure: SecureDir | None = None,
+    sim_grace: float = SIM_GRACE,
 ) -> list[subprocess.Popen[bytes]]:
     """Start one agent process per group (spawned). Each is its own process group, so a
     Ctrl-C at the terminal reaches only this process, which then stops them: a held run
     can finish its last step with every robot still there. ``secure``: each connects
-    with mutual TLS as the identity that speaks for its robots."""
+    with mutual TLS as the identity that speaks for its robots; ``sim_grace`` [s]: the
+    outage of the simulator each outlives."""
     procs = []
     env = {"ZENOH_RUNTIME": AGENT_RUNTIME, **os.environ, "PYTHONUNBUFFERED": "1"}
     for group in groups:
@@ -120,6 +122,8 @@ def spawn_agents(
             swarm,
             "--lease",
             str(lease_ms),
+            "--sim-grace",
+            repr(sim_grace),
         ]
         if secure is not None:
             cmd += ["--secure", str(secure.root)]
@@ -209,6 +213,7 @@ def run_zenoh(
     on_router: Callable[[str], None] | None = None,
     lease_ms: int = LEASE_MS,
     stale_limit: int = STALE_LIMIT,
+    sim_grace: float = SIM_GRACE,
     finish: threading.Event | None = None,
     scene_hz: float = SCENE_HZ,
     startup_timeout: float = STARTUP_TIMEOUT,
@@ -256,6 +261,8 @@ def run_zenoh(
             swarm,
             step_timeout=step_timeout,
             stale_limit=stale_limit,
+            sim_grace=sim_grace,
+            lease=lease_ms / 1000,
             hold=hold,
             wall_limit=wall_limit,
             seed=faults.seed if faults else 0,
@@ -266,7 +273,10 @@ def run_zenoh(
         if finish is not None:  # set from outside (a signal handler): end at the next step
             sim.finish = finish
         sim.start()
-        procs = spawn_agents(groups, endpoint, swarm, log_dir, lease_ms=lease_ms, secure=secure)
+        spawn = partial(
+            spawn_agents, log_dir=log_dir, lease_ms=lease_ms, secure=secure, sim_grace=sim_grace
+        )
+        procs = spawn(groups, endpoint, swarm)
         if on_started:
             on_started([p.pid for p in procs])
         if on_router:
@@ -274,9 +284,7 @@ def run_zenoh(
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
-                proc = spawn_agents(
-                    [[rid]], endpoint, swarm, log_dir, lease_ms=lease_ms, secure=secure
-                )[0]
+                proc = spawn([[rid]], endpoint, swarm)[0]
                 procs.append(proc)
                 return proc.pid
 

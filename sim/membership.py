@@ -119,11 +119,14 @@ class Membership:
 
     # -- the update ----------------------------------------------------------------------
 
-    def update(self, t: float) -> list[Change]:
-        """Apply the tokens at sim time t [s]: who left, who joined (removals first)."""
+    def update(self, t: float, keep: Iterable[int] = ()) -> list[Change]:
+        """Apply the tokens at sim time t [s]: who left, who joined (removals first).
+        Robots in ``keep`` stay in the world without a token (an outage of the
+        simulator's own, after which their tokens come back)."""
         changes: list[Change] = []
+        kept = set(keep)
         for rid in list(self.world):
-            if rid not in self.alive:
+            if rid not in self.alive and rid not in kept:
                 cause = "departed" if rid in self.departed else "lost"
                 self.absent[rid] = self.world.pop(rid)
                 changes.append(Change("removed", rid, t, cause))

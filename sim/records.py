@@ -34,6 +34,16 @@ class StepRecord:
     timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
     missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
     ids: list[int] = field(default_factory=list)  # robots in the world (rows); [] = the run's
+    #: networked runs: the agents' waits that the step's close ended (they went on with
+    #: older data), and the robots whose centroid the simulator did not take from their
+    #: agent as exact (computed it itself: the agent's was not the true one, or missing)
+    stale: int = 0
+    inexact: list[int] = field(default_factory=list)
+
+    @property
+    def exact(self) -> bool:
+        """Every robot of this update planned on exact data, as in one process."""
+        return not (self.missed or self.stale or self.inexact)
 
 
 @dataclass
@@ -56,6 +66,24 @@ class RunResult:
     #: samples (and bytes) an agent process received per step per hosted robot: median
     #: and max over robots (networked runs)
     received_per_robot_step: dict[str, float] = field(default_factory=dict)
+    #: why the run ended before its time, if it failed (the world emptied): one line
+    failure: str | None = None
+
+    @property
+    def inexact(self) -> int:
+        """Robot-updates whose centroid the simulator could not take from the agent."""
+        return sum(len(s.inexact) for s in self.steps)
+
+    @property
+    def inexact_steps(self) -> int:
+        """Updates in which some robot planned on data that was not exact."""
+        return sum(not s.exact for s in self.steps)
+
+    @property
+    def exact(self) -> bool:
+        """The run is the in-process run of its scenario: no wait ran out (``stale``), no
+        plan was missed, and every centroid the simulator took was the agent's exact one."""
+        return self.stale == 0 and self.missed == 0 and self.inexact_steps == 0
 
     def step_ids(self, step: StepRecord) -> list[int]:
         """The robots of one step's rows (they change when robots leave or join); a step

@@ -28,13 +28,14 @@ from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.errors import DrhccError
 from agents.node import protocol, trust
-from agents.node.agent import STALE_LIMIT
-from agents.node.bus import Bus, Event
+from agents.node.agent import SIM_GRACE, STALE_LIMIT
+from agents.node.bus import LEASE_MS, Bus, Event
 from agents.tessellation import Tessellation, tessellate
 from agents.tiles import TileGrid
 from agents.voronoi import Cell, all_cell_metrics
 from faults.link import partition_at
 from faults.plan import plan_from_table
+from sim.freeze import FreezeWatch, Outage
 from sim.lockstep import Lockstep
 from sim.membership import Membership
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
@@ -45,7 +46,10 @@ from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario
 from sim.truth import Truth
 
-DEFAULT_STEP_TIMEOUT = 2.0  # [s] per wait in lockstep
+#: [s] how long a step may go without news (no robot's first position, centroid or plan of
+#: the step arriving) before the simulator closes it, and then before it gives up the
+#: plans still missing (docs/reliability.md, "Lockstep waits for liveness")
+DEFAULT_STEP_TIMEOUT = 2.0
 STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
 
 
@@ -106,8 +110,12 @@ class SimConfig:
 
     scenario: Scenario
     swarm: str
-    step_timeout: float = DEFAULT_STEP_TIMEOUT  # [s] per wait in lockstep
+    step_timeout: float = DEFAULT_STEP_TIMEOUT  # [s] of silence before a step closes
     stale_limit: int = STALE_LIMIT  # [steps] the agents' staleness rule (served to them)
+    #: [s] an outage the run outlives: an emptied world waits this long for its robots
+    #: to come back, and so does the simulator after its own freeze
+    sim_grace: float = SIM_GRACE
+    lease: float = LEASE_MS / 1000  # [s] the Zenoh lease of every session of the swarm
     hold: bool = False  # run to the end of the duration even once converged
     wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
     seed: int = 0  # for random choices of runtime faults (an added robot's position)
@@ -193,6 +201,15 @@ class Simulator:
     reported: dict[int, dict[str, Any]] = field(default_factory=dict)
     #: the world's robots of step k whose centroid or plan has not come yet
     pending: set[int] = field(default_factory=set)
+    #: (robot, kind) of the step's first positions, centroids and plans heard: news
+    news: set[tuple[int, str]] = field(default_factory=set)
+    last_news: float = 0.0  # [s] monotonic time of the step's latest news
+    step_stale: int = 0  # the agents' waits that the step's close ended, this step
+    #: the simulator's own freezes (FreezeWatch, from start()) and the outage after one
+    watch: FreezeWatch | None = None
+    outage: Outage | None = None
+    #: why the run ended before its time, if it failed (the world emptied): one line
+    failure: str | None = None
     truth: Truth = field(init=False)  # what the agents' messages are checked against
     _finish_at: int | None = field(default=None, init=False)  # the last step, once finish
 
@@ -243,6 +260,7 @@ class Simulator:
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
+        self.watch = FreezeWatch().start()
 
     # -- events ------------------------------------------------------------------------
 
@@ -328,14 +346,24 @@ class Simulator:
             self.members.said_bye(rid, msg["holder"])
         elif kind == "position":
             self.truth.vet_position(rid, msg)
+            self._news(rid, kind, msg["k"])
         elif kind == "centroid":
             exact = self.truth.vet_centroid(rid, msg)
             if msg["k"] == self.k:
                 self.reported[rid] = {**msg, "exact": exact}
                 self._arrived(rid)
+                self._news(rid, kind, msg["k"])
         elif kind == "plan":
             self.truth.vet_plan(rid, msg)
             self._plan(rid, msg)
+            self._news(rid, kind, msg["k"])
+
+    def _news(self, rid: int, kind: str, k: int) -> None:
+        """A vetted message of robot rid: news of the step if it is the robot's first of
+        its kind for the current step (each robot brings at most three per step)."""
+        if k == self.k and (rid, kind) not in self.news:
+            self.news.add((rid, kind))
+            self.last_news = time.monotonic()
 
     def _token(self, ev: Event) -> None:
         """A liveliness token of a robot appeared or vanished; recorded in the log."""
@@ -367,7 +395,9 @@ class Simulator:
     def _plan(self, rid: int, msg: dict[str, Any]) -> None:
         """A vetted ``agent/<rid>/plan``: its counters, and the plan if of this step."""
         self.traffic.agent_dropped[rid] = msg["dropped"]
-        self.traffic.agent_stale[rid] = msg.get("stale", 0)
+        stale = msg.get("stale", 0)  # a running total: what is new is this step's
+        self.step_stale += max(stale - self.traffic.agent_stale.get(rid, 0), 0)
+        self.traffic.agent_stale[rid] = stale
         if "faults" in msg:
             self.traffic.agent_link[rid] = msg["faults"]
         if "rx" in msg:
@@ -384,12 +414,44 @@ class Simulator:
     def _pump(self, until: float, done: Callable[[], bool]) -> None:
         """Handle events until done() or the monotonic deadline."""
         while not done():
+            self._check_freeze()
             remaining = until - time.monotonic()
             if remaining <= 0:
                 return
-            ev = self.bus.next_event(remaining)
+            ev = self.bus.next_event(min(remaining, 0.25))
             if ev is not None:
                 self.handle(ev)
+
+    def _collect(self, k: int, t: float) -> None:
+        """Handle events until every robot in the world that can answer has sent its
+        centroid and plan of step k (``_step_complete``). Lockstep waits for liveness,
+        not for speed: the wait ends early only once the step has gone ``step_timeout``
+        [s] without news (``_news``), which a healthy swarm, however large or slow,
+        never does. Then the step is closed (``sim/control`` ``close``): the agents stop
+        waiting and go on with what they have (the staleness rule), and the simulator
+        waits for their plans until the step has gone ``step_timeout`` without news again;
+        a plan still missing then is missed (the robot holds still). Events that queued
+        up while the simulator did not run (it was busy, or frozen) are handled before
+        the silence is judged."""
+        self.last_news = time.monotonic()
+        if self._quiet_wait():
+            return
+        self.put(f"{self.prefix}/sim/control", self.close_payload(k, t))
+        self.last_news = time.monotonic()
+        self._quiet_wait()
+
+    def _quiet_wait(self) -> bool:
+        """Handle events until the step is complete (True) or has gone ``step_timeout``
+        [s] without news (False)."""
+        timeout = self.config.step_timeout
+        while not self._step_complete():
+            self._check_freeze()
+            ev = self.bus.next_event(max(self.last_news + timeout - time.monotonic(), 0.0))
+            if ev is not None:
+                self.handle(ev)
+            elif time.monotonic() >= self.last_news + timeout:
+                return False
+        return True
 
     def _drain(self) -> None:
         """Handle every event already queued, without waiting."""
@@ -470,7 +532,8 @@ class Simulator:
 
     def _update_membership(self, t: float) -> None:
         """Apply the tokens (adaptivity): leavers and joiners, each a world event."""
-        for ch in self.members.update(t):
+        keep = () if self.outage is None else self.outage.robots
+        for ch in self.members.update(t, keep):
             self._event(t, ch.text, kind=ch.kind, id=ch.id, cause=ch.cause)
 
     def settled(self, t: float) -> bool:
@@ -490,14 +553,18 @@ class Simulator:
         and the result holds every update finished before it."""
         lock = Lockstep(self.scenario)
         previous_neighbours: dict[int, tuple[int, ...]] = {}
-        for k, t in lock.updates():
-            self.k = k
-            try:
-                if self._step(lock, k, t, previous_neighbours):
+        try:
+            for k, t in lock.updates():
+                self.k = k
+                try:
+                    if self._step(lock, k, t, previous_neighbours):
+                        break
+                except Exception as err:  # noqa: BLE001 - any error: recorded, the run ends
+                    self._failed(lock, k, t, err)
                     break
-            except Exception as err:  # noqa: BLE001 - any error: recorded, the run ends
-                self._failed(lock, k, t, err)
-                break
+        finally:
+            if self.watch is not None:
+                self.watch.stop()
         self.put(f"{self.prefix}/sim/control", self.stop_payload())
         steps = lock.steps
         return lock.result(
@@ -510,11 +577,17 @@ class Simulator:
             removed=list(self.members.removed),
             added=list(self.members.added),
             events=list(self.events),
+            failure=self.failure,
         )
 
     def stop_payload(self) -> bytes:
         """This simulator's ``stop`` at the current step (agents check who sends it)."""
         return stop_message(self.bus.nonce, self.k, self.scenario.params.h_c)
+
+    def close_payload(self, k: int, t: float) -> bytes:
+        """This simulator's ``close`` of step k at t [s]: it waits for nobody's data of
+        that step any more, so no agent should."""
+        return protocol.encode("control", k, t, cmd="close", sim=self.bus.nonce)
 
     def _step(
         self, lock: Lockstep, k: int, t: float, previous_neighbours: dict[int, tuple[int, ...]]
@@ -527,26 +600,36 @@ class Simulator:
         if self.before_step is not None:
             self.before_step(self, t)
         self._drain()  # what came in since the last step, tokens too
+        self._check_freeze()
+        self._outlive(t)
         self._update_membership(t)
+        emptied = not self.members.world and not self._await_return(t)
         ids, positions = self.members.ids(), self.members.positions()
         self.plans, self.reported, self.pending = {}, {}, set(ids)
+        self.news, self.step_stale = set(), 0
         self._publish_poses(k, t, ids, positions)
         # while the agents work the sim cuts the cells for the record
         t_pub = time.perf_counter()
         cells = tessellate(self.scenario.region, ids, positions)
         self.truth.cut(cells)
         t_cells = time.perf_counter()
-        self._pump(time.monotonic() + self.config.step_timeout, self._step_complete)
+        self._collect(k, t)
         t_plans = time.perf_counter()
         timings = {"sim_cells": t_cells - t_pub}
         centroids, costs, borrowed = self._centroids(cells)
         rec = lock.measure(k, t, ids, positions, cells, centroids, costs, timings)
+        rec.stale = self.step_stale
+        rec.inexact = [c.owner for c in cells if not self.reported.get(c.owner, {}).get("exact")]
         self._neighbour_events(t, cells, previous_neighbours)
         if self.finish.is_set() and self._finish_at is None:
             self._finish_at = k + 1  # one more step: it takes in what was noticed until now
-        forced = (self._finish_at is not None and k >= self._finish_at) or (
-            self.config.wall_limit is not None
-            and time.perf_counter() - lock.start > self.config.wall_limit
+        forced = (
+            emptied
+            or (self._finish_at is not None and k >= self._finish_at)
+            or (
+                self.config.wall_limit is not None
+                and time.perf_counter() - lock.start > self.config.wall_limit
+            )
         )
         last = lock.is_last(rec, settled=self.settled(t), forced=forced)
         if last and lock.converged and borrowed:
@@ -681,8 +764,74 @@ class Simulator:
                 previous[cell.owner] = cell.neighbours
 
     def _step_complete(self) -> bool:
-        """Every robot in the world has sent its centroid and plan, or is gone."""
-        return self.pending.isdisjoint(self.alive)
+        """Every robot in the world has sent its centroid and plan, or cannot: its token
+        is gone (and the simulator is not in an outage of its own, after which it comes
+        back), or it is paused by a fault (frozen: its token goes once its lease runs
+        out)."""
+        answering = self.alive if self.outage is None else self.alive | self.outage.robots
+        return all(rid not in answering or rid in self.members.paused for rid in self.pending)
+
+    # -- outages -------------------------------------------------------------------------
+
+    def _check_freeze(self) -> None:
+        """If this process did not run for half a lease or more (frozen, or starved), the
+        links of its robots may have run out meanwhile (the simulator's session is their
+        router, or their way to it): an outage starts, during which robots whose tokens
+        vanish are still waited for (docs/reliability.md, "Outages"). The step's silence
+        is counted from now."""
+        if self.watch is None:
+            return
+        frozen, now = self.watch.take(), time.monotonic()
+        if frozen >= self.config.lease / 2:
+            self.last_news = now
+            robots = set(self.members.world) - self.members.departed
+            if self.outage is not None:
+                robots |= self.outage.robots
+            self.outage = Outage(robots, now, frozen, self.config.lease, self.config.sim_grace)
+        elif self.outage is not None and self.outage.over(self.alive, now):
+            self.outage = None
+
+    def _outlive(self, t: float) -> None:
+        """In an outage of the simulator's own, before the tokens are applied at t [s]:
+        wait until every robot of the outage whose token vanished has it back, or the
+        grace ran out, so that no robot whose link ran out during the freeze leaves the
+        world (while the outage lasts, ``_update_membership`` keeps them)."""
+        outage = self.outage
+        if outage is None or outage.robots <= self.alive:
+            return
+        self._event(
+            t,
+            f"the simulator did not run for {outage.frozen:.1f} s: waiting up to "
+            f"{self.config.sim_grace:g} s for robots {sorted(outage.robots - self.alive)} "
+            "to come back",
+            kind="outage",
+        )
+        self._pump(outage.until, lambda: self.finish.is_set() or outage.robots <= self.alive)
+        self._check_freeze()
+
+    def _await_return(self, t: float) -> bool:
+        """The world emptied at t [s]: wait up to ``sim_grace`` [s] for a robot that was
+        lost (not departed) or is expected to come; True if the world has robots again."""
+        may_come = (set(self.members.absent) - self.members.departed) | set(self.members.pending)
+        if may_come:
+            self._event(
+                t,
+                f"the world is empty: waiting up to {self.config.sim_grace:g} s for "
+                f"robots {sorted(may_come)} to come back",
+                kind="outage",
+            )
+            until = time.monotonic() + self.config.sim_grace
+            self._pump(until, lambda: self.finish.is_set() or bool(may_come & self.alive))
+            self._update_membership(t)
+        if self.members.world:
+            return True
+        self.failure = (
+            f"the world emptied at t = {t:g} s: every robot left"
+            + (f" and none came back within {self.config.sim_grace:g} s" if may_come else "")
+            + " (the run ends here; see the removals in summary.json)"
+        )
+        self._event(t, self.failure, kind="error")
+        return False
 
     def _centroids(
         self, cells: Tessellation, borrow: bool = True
@@ -725,7 +874,13 @@ class Simulator:
             scene = scene_due(rec.k, h_c, self.config.scene_hz, final=rec.plans is None)
             for kind, payload in step_messages(rec, ids, cells=scene).items():
                 if kind == "metrics":
-                    payload = {**payload, "missed": missed, "dropped": dropped}
+                    payload = {
+                        **payload,
+                        "missed": missed,
+                        "dropped": dropped,
+                        "stale": rec.stale,
+                        "inexact": rec.inexact,
+                    }
                 self.recorder.write(
                     f"{self.prefix}/world/{kind}",
                     payload,

@@ -60,24 +60,24 @@ from agents.voronoi import Cell, CellMetrics, all_cell_metrics, cell_metrics, vo
 
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)
-#: staleness rule: a neighbour whose message for this step has not come by the deadline
-#: is used with its last one (position, centroid, plan shifted by its age) while that is
-#: at most this many steps old, and dropped from the step after that; nor is it waited
-#: for any more, until a message of it arrives again (a robot whose traffic is all lost
-#: must not cost everyone a wait per step)
+#: staleness rule: a neighbour whose message for this step has not come when the step
+#: closes is used with its last one (position, centroid, plan shifted by its age) while
+#: that is at most this many steps old, and dropped from the step after that; nor is it
+#: waited for any more, until a message of it arrives again (a robot whose traffic is all
+#: lost must not cost everyone a wait per step)
 STALE_LIMIT = 3
-#: an agent waits twice per step (positions, then centroids); each wait gets a third of
-#: the simulator's step deadline, so a robot that waited out both still meets it
-AGENT_WAITS = 3
 #: link-fault decisions per plan message at most (the rest ride on the next ones)
 FAULT_LOG_LIMIT = 1000
-SIM_GRACE = 3.0  # [s] the simulator's token may be missing this long (a reconnect)
+#: [s] how long the simulator's token may be missing (an outage of the simulator, the
+#: router or the link to it) before the agent gives its robots up and exits
+SIM_GRACE = 30.0
 #: a robot hears the tiles within its cell's reach plus this many times the farthest any
 #: robot moves in one update, sqrt(2) u_max m dt [m] (it and its neighbours move, and the
 #: reach with them); a cell that still reaches farther widens the view mid-step
 VIEW_MARGIN_MOVES = 5.0
 #: [tile sides] the view of a robot whose first cell is not known (one added at run time)
 FIRST_VIEW_TILES = 3.0
+IDLE_WAIT = 0.5  # [s] an idle agent looks at least this often whether its simulator is lost
 
 
 class LinkHook(Protocol):
@@ -112,6 +112,11 @@ class World:
     raw: dict[int, list[tuple[str, Any]]] = field(default_factory=dict)  # unchecked
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
+    #: the newest step the simulator has told of (a world or a pose), -1 before any
+    newest: int = -1
+    #: the newest step the simulator closed (``sim/control`` ``close``): it waits no
+    #: longer for anyone, so nobody waits for anything of that step any more
+    closed: int = -1
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
     sim_seen: set[str] = field(default_factory=set)  # nonces of the sim tokens seen alive
     holders: trust.TokenHolders = field(default_factory=trust.TokenHolders)
@@ -151,11 +156,14 @@ class World:
         last = max(entry[0], since) if entry is not None else since
         return k - last > self.stale_limit
 
-    @property
-    def newest(self) -> int:
-        """The newest step the simulator has told of (a world or a pose), -1 before any."""
-        steps = [*self.members, *(k for k, _ in self.poses.values())]
-        return max(steps, default=-1)
+    def told(self, k: int) -> None:
+        """The simulator told of step k (a world or a pose)."""
+        self.newest = max(self.newest, k)
+
+    def over(self, k: int) -> bool:
+        """Whether step k is over for the waits of this process: the simulator closed it,
+        or told of a later step (it starts one only once it is done with the last)."""
+        return self.closed >= k or self.newest > k
 
     def members_at(self, k: int) -> Members | None:
         """The world of step k, else the newest one before it (None: none yet)."""
@@ -202,16 +210,14 @@ class Robot:
     prev_expected: list[int] = field(default_factory=list)
     in_view: dict[int, int] = field(default_factory=dict)  # id -> step it came into view
     awaiting: set[int] = field(default_factory=set)  # expected, not heard yet this step
-    pose_seen: int = -1  # a pose whose world message has not come yet
     exact_view: bool = True  # the world of this step was heard (not an older one)
-    deadline: float = 0.0
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
     own_plan: FloatArray | None = None
     k_plan: int = -1  # the step own_plan was made at
     t_phase: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
-    stale: int = 0  # waits that hit the deadline: the step went on with older data
+    stale: int = 0  # waits the step's close ended: the step went on with older data
     #: the neighbours it waits for in the centroids phase, as World.heard counted them
     waiting: dict[int, int] = field(default_factory=dict)
     #: in the cut phase: its cell of this step, and whether it is exact (its centroid
@@ -316,8 +322,12 @@ class AgentProcess:
         setup: SwarmSetup,
         link: LinkHook | None = None,
         link_factory: LinkFactory | None = None,
+        sim_grace: float = SIM_GRACE,
     ) -> None:
+        """``sim_grace`` [s]: how long the simulator's token may be missing before the
+        process gives its robots up (an outage of the simulator, router or link)."""
         self.bus = bus
+        self.sim_grace = sim_grace
         self.link = link
         self.link_factory = link_factory
         self._held: list[tuple[float, int, Event]] = []  # delayed samples (due, seq, ev)
@@ -409,12 +419,15 @@ class AgentProcess:
             elif kind == "world":
                 m = self._from_sim("world", ev.payload)
                 self.world.members[m["k"]] = Members.of(m["k"], m["ids"], m["tiles"])
+                self.world.told(m["k"])
             elif kind == "control":
                 m = protocol.decode("control", ev.payload)
                 w = self.world
                 trust.check_control(m, self.setup.sim, w.sim_seen, w.newest, w.stale_limit)
                 if m["cmd"] == "stop":
                     w.stop = True
+                elif m["cmd"] == "close":
+                    w.closed = max(w.closed, m["k"])
             elif kind == "faults":
                 self._new_link_table(self._from_sim("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
@@ -434,6 +447,7 @@ class AgentProcess:
                 p = np.array(m["p"])
                 trust.check_pose(p, self.setup.region)
                 self.world.poses[m["id"]] = (m["k"], p)
+                self.world.told(m["k"])
             return
         rid = entry.get("id") if isinstance(entry, dict) else None
         if type(rid) is not int or rid < 0:
@@ -579,8 +593,7 @@ class AgentProcess:
         tiles = self.setup.grid.within(robot.position, robot.view)
         new = self.view.want(robot.id, tiles)
         if new:
-            for ev in self.view.fetch(new):
-                self._receive(ev)
+            self.view.ask(new)  # the replies come as samples, like the subscriptions'
         expected = [j for j in members.in_tiles(tiles) if j != robot.id]
         robot.in_view = {j: robot.in_view.get(j, robot.k) for j in expected}
         robot.expected = expected
@@ -595,16 +608,23 @@ class AgentProcess:
         }
 
     def _enter(self, robot: Robot, phase: str, now: float) -> None:
-        """The robot starts waiting in ``phase``: for at most a third of the step deadline
-        (AGENT_WAITS), from monotonic time ``now`` [s]."""
+        """The robot starts waiting in ``phase`` at monotonic time ``now`` [s]: until what
+        it waits for has come, or the step is over (``World.over``)."""
         robot.phase, robot.t_phase = phase, now
         robot.waiting = {}
-        robot.deadline = now + self.setup.step_timeout / AGENT_WAITS
 
     def advance(self, robot: Robot, now: float) -> bool:
-        """Move one robot through as many phases as its data allows; True if it moved."""
+        """Move one robot through as many phases as its data allows; True if it moved.
+
+        Lockstep waits for liveness, not for speed: a robot waits for what it expects
+        from robots whose tokens are alive until it has come or the step is over
+        (``World.over``: the simulator closed it, having heard nothing new for its step
+        timeout, or moved on). A robot still in a step the simulator has moved on from
+        gives that step up (the simulator held it still) and takes the new one."""
         moved = False
         w = self.world
+        if robot.phase != "pose" and w.newest > robot.k:  # its plan is missed already
+            robot.phase, robot.cell, robot.waiting = "pose", None, {}
         if robot.phase == "pose":
             pose = w.poses.get(robot.id)
             if pose is None or pose[0] <= robot.k:
@@ -612,10 +632,7 @@ class AgentProcess:
             k = pose[0]
             members = w.members.get(k)
             if members is None:  # the world of step k is published just before its poses
-                if robot.pose_seen != k:
-                    robot.pose_seen = k
-                    robot.deadline = now + self.setup.step_timeout / AGENT_WAITS
-                if now < robot.deadline:
+                if not w.over(k):
                     return False
                 members = w.members_at(k)  # lost: the newest world before it
             robot.exact_view = members is not None and members.k == k
@@ -634,7 +651,8 @@ class AgentProcess:
             moved = True
         if robot.phase == "positions":
             missing = robot.awaiting  # emptied as their positions come (handle)
-            if missing and now < robot.deadline:
+            over = w.over(robot.k)
+            if missing and not over:
                 return moved
             t0 = time.perf_counter()
             known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
@@ -642,7 +660,7 @@ class AgentProcess:
             pts = np.array([known[j] for j in others]).reshape(-1, 2)
             cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
             certified = cell.reach <= robot.view
-            if not certified and now < robot.deadline:
+            if not certified and not over:
                 # the cell may depend on robots in tiles not heard: widen, ask, cut again
                 robot.view = cell.reach + self.setup.view_margin
                 members = w.members_at(robot.k)
@@ -659,7 +677,8 @@ class AgentProcess:
             robot.phase = "cut"  # its centroid comes in _measure, with the others' cut now
             return True
         if robot.phase == "centroids":
-            if now < robot.deadline and robot.waiting and not self._heard_anew(robot.waiting):
+            over = w.over(robot.k)
+            if robot.waiting and not over and not self._heard_anew(robot.waiting):
                 return moved
             for j in robot.neighbours:
                 self._decode_pending(j)
@@ -671,15 +690,19 @@ class AgentProcess:
                 and j not in w.gone
                 and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
             ]
+            # a plan of step k-1 rides on the position of step k: once that came without
+            # one, the neighbour has none (it missed step k-1), and nobody waits for it
+            have = w.positions.get(robot.k, {})
             waiting += [
                 j
                 for j in robot.neighbours
                 if j in robot.prev_expected
                 and j not in w.gone
+                and j not in have
                 and robot.k > 0
                 and (robot.k - 1) not in w.plans.get(j, {})
             ]
-            if waiting and now < robot.deadline:
+            if waiting and not over:
                 robot.waiting = {j: w.heard[j] for j in waiting}
                 return moved
             robot.waiting = {}
@@ -818,8 +841,9 @@ class AgentProcess:
         )
 
     def _sim_lost(self) -> bool:
+        """The simulator's token has been missing for longer than ``sim_grace`` [s]."""
         since = self.world.sim_gone_since
-        return since is not None and time.monotonic() - since > SIM_GRACE
+        return since is not None and time.monotonic() - since > self.sim_grace
 
     def _receive(self, ev: Event) -> None:
         """One incoming sample, through the link faults if any (a held one comes later)."""
@@ -868,10 +892,10 @@ class AgentProcess:
             self._flush()
             if progressed:
                 continue
-            deadlines = [r.deadline for r in self.robots.values() if r.phase != "pose"]
-            deadlines += [self._held[0][0]] if self._held else []
-            wait = max(min(deadlines) - now, 0.0) if deadlines else 0.5
-            ev = self.bus.next_event(min(wait, 0.5) if wait > 0 else 0)
+            # nothing to do until something arrives (or a held sample is due); wake up
+            # at least every IDLE_WAIT to see whether the simulator is lost
+            wait = min(self._held[0][0] - now, IDLE_WAIT) if self._held else IDLE_WAIT
+            ev = self.bus.next_event(wait if wait > 0 else 0)
             if ev is not None:
                 self._receive(ev)
                 # drain whatever else already arrived before stepping again
@@ -912,6 +936,13 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         help=f"Zenoh lease [ms]: a freeze or cut link is noticed after it (default {LEASE_MS})",
     )
     parser.add_argument(
+        "--sim-grace",
+        type=float,
+        default=SIM_GRACE,
+        help="[s] keep the robots through an outage of the simulator, the router or the "
+        f"link to them this long, then exit (default {SIM_GRACE:g})",
+    )
+    parser.add_argument(
         "--secure",
         metavar="DIR",
         help="mutual TLS with a certificate of DIR (made by drhcc keys)",
@@ -937,6 +968,12 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             return 2
     if args.id is not None and args.id < 0:
         print("drhcc agent: --id must be non-negative", file=sys.stderr)
+        return 2
+    if not 0 < args.sim_grace < math.inf:
+        print(
+            f"drhcc agent: --sim-grace must be a number of seconds > 0, got {args.sim_grace}",
+            file=sys.stderr,
+        )
         return 2
     if not MIN_LEASE_MS <= args.lease <= MAX_LEASE_MS:
         print(
@@ -996,7 +1033,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
                 )
             else:
                 link = link_factory(message["faults"], ids, setup.params.h_c)
-        agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory)
+        agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory, args.sim_grace)
         for rid in ids:
             bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
         agent.run()

@@ -191,6 +191,28 @@ class Bus:
                     out.append(Event("put", key, payload, time.time_ns()))
         return out
 
+    def ask(self, selectors: Sequence[str], timeout: float) -> None:
+        """``query_all`` without waiting: every reply joins the events as a put event
+        when it comes (replies that are errors, such as the timeout after timeout [s],
+        are left out)."""
+        events = self.events
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                sample = reply.ok
+                events.put(
+                    Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+                )
+
+        for selector in selectors:
+            self.session.get(
+                selector,
+                zenoh.handlers.Callback(on_reply, indirect=not self.inline_callbacks),
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+
     def watch_liveliness(self, key_expr: str) -> None:
         """Queue Event("alive"/"gone", key) for tokens on key_expr, current ones first."""
         events = self.events

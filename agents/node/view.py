@@ -19,14 +19,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.node import protocol
-from agents.node.bus import Bus, Event
+from agents.node.bus import Bus
 from agents.tiles import TileGrid
 
 #: a tile nobody wanted for this many steps is undeclared (not at once: robots near a
 #: tile's edge would subscribe and unsubscribe every step)
 IDLE_STEPS = 20
-#: [s] a ``get`` for a tile waits at most this long for the other processes' replies
-QUERY_TIMEOUT = 0.1
+#: [s] a ``get`` for a tile is answered within this long by every process that heard it
+#: (it does not wait: the replies arrive as samples do, as soon as each process answers;
+#: a frozen process's robots are waited for only while their tokens are alive)
+QUERY_TIMEOUT = 10.0
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,13 @@ class TileView:
             self.idle.pop(t, None)
         return new
 
-    def fetch(self, tiles: Iterable[int]) -> list[Event]:
-        """The latest samples published in these (just subscribed) tiles, asked for."""
-        return self.bus.query_all([self._selector(t) for t in tiles], QUERY_TIMEOUT)
+    def ask(self, tiles: Iterable[int]) -> None:
+        """Ask for the latest samples published in these (just subscribed) tiles: the
+        replies join the bus's events as samples (``Bus.ask``). A sample published before
+        the subscription reached the router comes in a reply, one published after it by
+        the subscription: the subscription is declared before the query, on the same
+        session, so the router has it by the time any process answers."""
+        self.bus.ask([self._selector(t) for t in tiles], QUERY_TIMEOUT)
 
     def prune(self) -> None:
         """One step passed: undeclare the tiles nobody has wanted for IDLE_STEPS steps."""

@@ -121,17 +121,33 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 
 def _write_run(
-    result: RunResult, out_dir: Path, *, with_mcap: bool, scene_hz: float = math.inf
-) -> None:
-    """Summary and figures; the recording too unless a networked recorder wrote it."""
-    from sim.record.outputs import summary_dict, summary_table, write_outputs, write_report
+    result: RunResult, out_dir: Path, name: str, *, with_mcap: bool, scene_hz: float = math.inf
+) -> int:
+    """Summary and figures; the recording too unless a networked recorder wrote it. The
+    exit code: 1 for a run that failed (one line says why), else 0; a run that was not
+    exact ends with one warning line."""
+    from sim.record.outputs import summary_dict, write_outputs, write_report
 
     if with_mcap:
         paths = write_outputs(result, out_dir, scene_hz=scene_hz)
     else:
         paths = {**write_report(result, out_dir), "mcap": out_dir / "run.mcap"}
-    print(summary_table(summary_dict(result)))
+    _print_summary(summary_dict(result), name)
     print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
+    if result.failure is not None:
+        print(f"{name}: {result.failure}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_summary(summary: dict[str, Any], name: str) -> None:
+    """The summary table, and the warning line of a run that was not exact."""
+    from sim.record.outputs import exactness_warning, summary_table
+
+    print(summary_table(summary))
+    warning = exactness_warning(summary)
+    if warning is not None:
+        print(f"{name}: {warning}", file=sys.stderr)
 
 
 def _fault_plan(args: argparse.Namespace, scenario: Scenario) -> FaultPlan | None:
@@ -259,6 +275,12 @@ def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
     return LINK_FAULT_STEP_TIMEOUT if faulty else DEFAULT_STEP_TIMEOUT
 
 
+def _sim_grace(args: argparse.Namespace) -> float:
+    from agents.node.agent import SIM_GRACE
+
+    return SIM_GRACE if args.sim_grace is None else float(args.sim_grace)
+
+
 def _announce_router(swarm: str, endpoint: str) -> None:
     print(
         f"drhcc run: swarm {swarm!r} on router {endpoint} "
@@ -328,6 +350,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 hold=args.hold,
                 lease_ms=args.lease,
                 stale_limit=args.stale_limit,
+                sim_grace=_sim_grace(args),
                 finish=finish,
                 on_router=partial(_announce_router, args.swarm),
                 scene_hz=scene_hz,
@@ -339,8 +362,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress.close()
         if live is not None:
             live.close()
-    _write_run(result, out_dir, with_mcap=args.transport == "local", scene_hz=scene_hz)
-    return 0
+    return _write_run(
+        result, out_dir, "drhcc run", with_mcap=args.transport == "local", scene_hz=scene_hz
+    )
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -379,6 +403,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         args.swarm,
         step_timeout=_step_timeout(args, None),
         stale_limit=args.stale_limit,
+        sim_grace=_sim_grace(args),
+        lease=args.lease / 1000,
         hold=args.hold,
         scene_hz=scene_hz,
     )
@@ -403,12 +429,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             progress.close()
             if live is not None:
                 live.close()
-    _write_run(result, out_dir, with_mcap=False)
-    return 0
+    return _write_run(result, out_dir, "drhcc sim", with_mcap=False)
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from sim.record.outputs import summary_table
     from sim.record.replay import load_recording, replay, republish
 
     path = Path(args.file)
@@ -449,7 +473,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     from sim.record.outputs import summary_dict
 
-    print(summary_table(summary_dict(result)))
+    _print_summary(summary_dict(result), "drhcc replay")
     if not info.complete:
         print(f"(the file is truncated: {info.updates} complete updates recovered)")
     print(f"outputs in {out_dir}/: " + ", ".join(sorted(p.name for p in paths.values())))
@@ -525,10 +549,20 @@ def _net_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--step-timeout",
-        type=float,
+        type=_positive_seconds,
         default=None,
-        help="lockstep deadline of a step [s]; a late robot holds still "
-        "(default 2, or 0.3 with link faults or --hold, where waiting out losses is normal)",
+        help="[s] a step that goes this long without news from any robot is closed: the "
+        "agents go on with what they have, and a robot whose plan is still missing "
+        "holds still (default 2, or 0.3 with link faults or --hold, where waiting out "
+        "losses is normal)",
+    )
+    p.add_argument(
+        "--sim-grace",
+        type=_positive_seconds,
+        default=None,
+        help="[s] an outage of the simulator, router or a link that the swarm outlives: "
+        "agents keep their robots that long, an emptied world waits that long for its "
+        "robots to come back, and so does a simulator that was frozen (default 30)",
     )
 
 

@@ -115,6 +115,9 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "link_faults": dict(result.link),
         "missed": result.missed,
         "stale_waits": result.stale,
+        "inexact_centroids": result.inexact,
+        "inexact_steps": result.inexact_steps,
+        "exact": result.exact,
         "dropped": dict(result.dropped),
         "received_per_robot_step": dict(result.received_per_robot_step),
     }
@@ -252,6 +255,24 @@ def write_outputs(result: RunResult, out_dir: Path, scene_hz: float = math.inf) 
     return {"summary": report.pop("summary"), "mcap": mcap, **report}
 
 
+def exactness_warning(summary: dict[str, Any]) -> str | None:
+    """One line for a run that was not exact (None for one that was): how many updates
+    it touched, what made them inexact, and what to change."""
+    if summary.get("exact", True):
+        return None
+    counts = {
+        "stale waits": summary.get("stale_waits", 0),
+        "missed plans": summary.get("missed", 0),
+        "centroids not the agents' exact ones": summary.get("inexact_centroids", 0),
+    }
+    why = ", ".join(f"{name} {n}" for name, n in counts.items() if n)
+    return (
+        f"warning: not exact: {summary.get('inexact_steps', 0)} of {summary['steps'] + 1} "
+        f"updates planned on data that was not the in-process run's ({why}); with no fault "
+        f"injected, the step timeout ran out: raise --step-timeout"
+    )
+
+
 def summary_table(summary: dict[str, Any]) -> str:
     """A few lines a person reads at the end of a run."""
     rows = [
@@ -271,7 +292,9 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("H* rises", f"{summary['H_star_rises']['count']} of {summary['H_star_rises']['of']}"),
         ("left region [robot-steps]", summary["left_region"]),
         ("fallbacks", summary["fallbacks"]),
-        ("missed deadlines [robot-steps]", summary.get("missed", 0)),
+        ("missed plans [robot-steps]", summary.get("missed", 0)),
+        ("stale waits", summary.get("stale_waits", 0)),
+        ("exact", summary.get("exact", True)),
         (
             "dropped payloads",
             ", ".join(f"{k} {v}" for k, v in summary.get("dropped", {}).items()) or "0",

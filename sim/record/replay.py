@@ -24,7 +24,9 @@ What the replayed summary.json (sim/record/outputs.summary_dict) rebuilds, from 
 - ``t``, ``residual``, ``J``, ``H_star`` (and its rises), ``steps``, ``sim_time``,
   ``final_*``, ``initial_positions``, ``final_positions``, ``ids`` (the robots in the
   world at the last update), ``converged``, ``fallbacks``, ``missed`` (the ``missed``
-  ids of each update's metrics, counted): the world channels, exactly;
+  ids of each update's metrics, counted), ``inexact_centroids``, ``inexact_steps`` and
+  ``exact`` (each update's ``stale`` and ``inexact`` metrics, with ``missed`` and
+  ``stale_waits``): the world channels, exactly;
 - ``left_region``: the recorded positions and plans of each update integrated again
   (sim.lockstep.integrate, the run's own dynamics on the same numbers), exactly;
 - ``dropped``: the last complete update's metrics (the simulator records its running
@@ -222,6 +224,8 @@ def _step(k: int, parts: dict[str, dict[str, Any]]) -> StepRecord:
         wall=float(metrics.get("wall", 0.0)),
         missed=[int(i) for i in metrics.get("missed") or ()],
         ids=ids,
+        stale=int(metrics.get("stale", 0)),
+        inexact=[int(i) for i in metrics.get("inexact") or ()],
     )
 
 
@@ -392,6 +396,8 @@ def inspect_text(path: Path) -> str:
         + (f", {info.dropped_updates} incomplete left out)" if info.dropped_updates else ")"),
         f"dropped     {info.dropped_total} samples ({dropped})",
         f"missed      {info.missed} plans past their deadline",
+        f"stale waits {result.stale}",
+        f"exact       {_exactness(result)}",
         f"raw samples {info.raw_samples}",
         "channels (a * stands for a robot id):",
     ]
@@ -401,6 +407,17 @@ def inspect_text(path: Path) -> str:
         note = f"  ({keys} keys)" if keys > 1 else ""
         lines.append(f"  {pattern:<{width}}  {count:>7}{note}")
     return "\n".join(lines)
+
+
+def _exactness(result: RunResult) -> str:
+    """``yes``, or ``no`` with the updates it touched and the counts that decided it."""
+    if result.exact:
+        return "yes (every update as in one process)"
+    return (
+        f"no: {result.inexact_steps} of {len(result.steps)} updates planned on data that was "
+        f"not exact ({result.stale} stale waits, {result.missed} missed plans, "
+        f"{result.inexact} centroids not the agents' exact ones)"
+    )
 
 
 def _id_ranges(ids: list[int]) -> str:
