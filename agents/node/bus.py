@@ -26,8 +26,8 @@ from agents.node.tls import SecureDir, apply_tls, tls_endpoint
 LEASE_MS = 1000
 MIN_LEASE_MS, MAX_LEASE_MS = 100, 600_000  # below 100 ms a busy machine gives false alarms
 KEEP_ALIVE = 4  # keep-alives per lease
-TX_QUEUE_BATCHES = 8
-WAIT_BEFORE_DROP_US = 10_000  # [us]
+TX_QUEUE_BATCHES = 16
+WAIT_BEFORE_DROP_US = 500_000  # [us]
 #: where ``drhcc sim`` listens and agents and tools connect unless told otherwise
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -85,9 +85,13 @@ def make_config(
     cfg.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
     cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     cfg.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE))
-    # DROP congestion control, but not at the first scheduling hiccup: with 20 processes
-    # on 2 cores the default (2 batches, 1 ms before dropping) shed lockstep messages in
-    # bursts; 8 batches and 10 ms keep them while a frozen peer still cannot stall anyone
+    # DROP congestion control, but not at a scheduling hiccup: a message lost is a wait
+    # that only the step's close ends. With 20 processes on 2 cores the default (2
+    # batches, 1 ms before dropping) shed lockstep messages in bursts, and 8 batches and
+    # 10 ms still lost some at n = 1000 under load (a busy router reads late). A frozen
+    # peer costs one wait: once a message to it has been dropped, zenoh marks its queue
+    # congested and drops the next ones at once, until the queue drains or the peer's
+    # lease runs out
     cfg.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     cfg.insert_json5(
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US)
