@@ -12,12 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agents.node.agent import format_ids, parse_ids
 from sim.local import run_local
 from sim.record.outputs import _step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
     WORLD_KINDS,
-    _id_ranges,
     inspect_text,
     load_recording,
     replay,
@@ -273,8 +273,9 @@ def test_update_without_cells_is_kept(tmp_path: Path) -> None:
 
 def test_id_ranges_fold_runs() -> None:
     """Robot ids print sorted with consecutive runs folded."""
-    assert _id_ranges([9, 0, 1, 2, 4, 7, 8, 12]) == "0-2, 4, 7-9, 12"
-    assert _id_ranges([5]) == "5" and _id_ranges([]) == ""
+    assert format_ids([9, 0, 1, 2, 4, 7, 8, 12], ", ") == "0-2, 4, 7-9, 12"
+    assert format_ids([5]) == "5" and format_ids([]) == ""
+    assert parse_ids(format_ids([9, 0, 1, 2, 4, 7, 8, 12])) == [0, 1, 2, 4, 7, 8, 9, 12]
 
 
 def test_not_a_drhcc_recording_is_refused(tmp_path: Path) -> None:

@@ -247,6 +247,17 @@ def parse_ids(text: str) -> list[int]:
     return sorted(out)
 
 
+def format_ids(ids: Sequence[int], sep: str = ",") -> str:
+    """Sorted unique ids with runs folded, ``0-4,7,9-10``: what ``parse_ids`` reads."""
+    runs: list[list[int]] = []
+    for i in sorted(set(ids)):
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return sep.join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
 @dataclass(frozen=True)
 class SwarmSetup:
     """What an agent needs from the simulator's scenario message."""
@@ -1037,6 +1048,13 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         for rid in ids:
             bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
         agent.run()
+        if not agent.world.stop:  # the simulator's token has been gone for the grace
+            print(
+                f"drhcc agent: robots {format_ids(ids)}: the simulator {setup.sim or ''} "
+                f"has been gone for {args.sim_grace:g} s (--sim-grace); leaving",
+                file=sys.stderr,
+            )
+            return 1
         return 0
     except Stop:
         if bus is not None:  # a graceful departure: say so before the tokens go

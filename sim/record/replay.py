@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from agents.node import protocol
+from agents.node.agent import format_ids
 from agents.node.tls import SIM, SecureDir
 from sim.lockstep import integrate
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
@@ -391,7 +392,7 @@ def inspect_text(path: Path) -> str:
         f"state       {state}",
         f"scenario    {sc.name} (source {sc.source})",
         f"controller  {result.controller}, transport {info.transport}, swarm {info.swarm}",
-        f"robots      {len(info.robots)}: {_id_ranges(info.robots)}",
+        f"robots      {len(info.robots)}: {format_ids(info.robots, ', ')}",
         f"time span   {t0:.3f} .. {t1:.3f} s ({info.updates} complete updates"
         + (f", {info.dropped_updates} incomplete left out)" if info.dropped_updates else ")"),
         f"dropped     {info.dropped_total} samples ({dropped})",
@@ -418,17 +419,6 @@ def _exactness(result: RunResult) -> str:
         f"not exact ({result.stale} stale waits, {result.missed} missed plans, "
         f"{result.inexact} centroids not the agents' exact ones)"
     )
-
-
-def _id_ranges(ids: list[int]) -> str:
-    """Sorted ids with runs folded: ``0-4, 7, 9-12``."""
-    runs: list[list[int]] = []
-    for i in sorted(set(ids)):
-        if runs and i == runs[-1][1] + 1:
-            runs[-1][1] = i
-        else:
-            runs.append([i, i])
-    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def _channel_groups(channels: dict[str, int]) -> dict[str, tuple[int, int]]:
