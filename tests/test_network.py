@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -43,7 +44,7 @@ def test_gaussian_over_zenoh_converges_matches_local_and_replays(
     """Fig. 2 with 20 agent processes: converges, equals the in-process run to the bit,
     and the recording replays to the same final positions."""
     net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path)
-    assert net.converged and net.missed == 0 and net.stale == 0
+    assert net.converged and net.missed == 0 and net.stale == 0 and net.exact
     _same_trajectory(net, gaussian_local)
     replayed, info = load_recording(tmp_path / "run.mcap")
     assert info.complete
@@ -106,7 +107,7 @@ def test_malformed_payloads_are_counted_and_change_nothing(
             bus.close()
     assert net.stale == 0, "an agent went on with old data: a lost or late message"
     _same_trajectory(net, gaussian_local)
-    assert net.converged and net.missed == 0
+    assert net.converged and net.missed == 0 and net.exact
     # DROP congestion control may shed part of a burst; every kind must still be counted
     for reason in sent:
         assert net.dropped.get(reason, 0) >= 1, (reason, net.dropped)
@@ -170,16 +171,24 @@ def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
 def test_sigkilled_simulator_leaves_a_replayable_recording(
     tmp_path: Path, gaussian_local: RunResult
 ) -> None:
-    """SIGKILL mid-run: agents leave by themselves and the truncated MCAP replays a prefix
-    of the trajectory, equal to the in-process run's."""
-    proc, pids = _start_run(tmp_path)
+    """SIGKILL mid-run: the agents keep their robots for their grace (the simulator might
+    come back), then leave by themselves, each with one line, and the truncated MCAP
+    replays a prefix of the trajectory, equal to the in-process run's."""
+    grace = 2.0  # [s]
+    proc, pids = _start_run(tmp_path, "--sim-grace", str(grace))
     try:
         _wait_for_progress(proc)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        assert all(pid_gone(pid, 15.0) for pid in pids)  # noticed the sim's token vanish
+        # the sim's token vanishes within its lease (1 s), then the grace runs out
+        assert all(pid_gone(pid, grace + 15.0) for pid in pids)
     finally:
         _reap(proc)
+    logs = sorted((tmp_path / "logs").glob("agent-*.log"))
+    assert len(logs) == len(pids)
+    for log in logs:
+        lines = log.read_text().splitlines()
+        assert len(lines) == 1 and f"has been gone for {grace:g} s" in lines[0], lines
     replayed, info = load_recording(tmp_path / "run.mcap")
     assert not info.complete
     assert len(replayed.steps) >= 10
@@ -235,3 +244,52 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     bad["stale_limit"] = -1
     with pytest.raises(protocol.ProtocolError, match="stale_limit"):
         setup_from_message(protocol.decode("scenario", msgpack.packb(bad)))
+
+
+BLIND_FROM, BLIND_UNTIL = 0.05, 0.1  # [s] robot 5 hears no position in this window
+
+
+def test_a_run_made_inexact_on_purpose_says_so(tmp_path: Path) -> None:
+    """Every position sent to robot 5 is dropped for a while: it waits for them until the
+    step closes, then goes on with old data. The run says it was not exact, with the
+    counts that decided it, and so do its replay and inspect; the updates before the
+    fault were exact, each of them."""
+    plan = tmp_path / "blind-5.toml"
+    plan.write_text(
+        f'[[events]]\nt = {BLIND_FROM}\nkind = "drop"\nrate = 1.0\nuntil = {BLIND_UNTIL}\n'
+        'keys = "agent/*/position"\nto = [5]\n'
+    )
+    out = tmp_path / "out"
+    run = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "run", "paper-uniform-20", "--duration", "0.2"]
+        + ["--faults", str(plan), "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exact"] is False
+    assert summary["stale_waits"] >= 1 and summary["inexact_centroids"] >= 1
+    blind = round((BLIND_UNTIL - BLIND_FROM) / 0.01)  # updates in the window
+    assert 1 <= summary["inexact_steps"] <= blind + 1, summary["inexact_steps"]
+    warning = [line for line in run.stderr.splitlines() if "not exact" in line]
+    assert len(warning) == 1 and f"{summary['inexact_steps']} of " in warning[0], warning
+    rows = [line.split("  ", 1) for line in run.stdout.splitlines() if "  " in line]
+    table = {key.strip(): value.strip() for key, value in rows}
+    assert table["exact"] == "False" and int(table["stale waits"]) >= 1, table
+    replayed, _ = load_recording(out / "run.mcap")
+    assert not replayed.exact and replayed.inexact_steps == summary["inexact_steps"]
+    assert replayed.inexact == summary["inexact_centroids"]
+    before = [s for s in replayed.steps if s.t < BLIND_FROM - 1e-9]
+    assert before and all(s.exact for s in before)
+    assert all(s.exact for s in replayed.steps if s.t > BLIND_UNTIL + 0.05)  # it recovers
+    shown = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "inspect", str(out / "run.mcap")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert f"exact       no: {summary['inexact_steps']} of" in shown.stdout, shown.stdout
