@@ -61,11 +61,8 @@ class Outage:
     during it has said so); at most ``grace`` [s] after the freeze: a robot not back by
     then is gone."""
 
-    def __init__(
-        self, robots: set[int], now: float, frozen: float, lease: float, grace: float
-    ) -> None:
+    def __init__(self, robots: set[int], now: float, lease: float, grace: float) -> None:
         self.robots = robots  # [ids] in the world when the simulator froze
-        self.frozen = frozen  # [s] how long it did not run
         self.settled = now + lease  # [s] monotonic
         self.until = now + grace  # [s] monotonic
 

@@ -28,7 +28,7 @@ from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.errors import DrhccError
 from agents.node import protocol, trust
-from agents.node.agent import SIM_GRACE, STALE_LIMIT
+from agents.node.agent import SIM_GRACE, STALE_LIMIT, format_ids
 from agents.node.bus import LEASE_MS, Bus, Event
 from agents.tessellation import Tessellation, tessellate
 from agents.tiles import TileGrid
@@ -787,7 +787,10 @@ class Simulator:
             robots = set(self.members.world) - self.members.departed
             if self.outage is not None:
                 robots |= self.outage.robots
-            self.outage = Outage(robots, now, frozen, self.config.lease, self.config.sim_grace)
+            self.outage = Outage(robots, now, self.config.lease, self.config.sim_grace)
+            if frozen >= self.config.lease:  # the links ran out (a shorter one: a hiccup)
+                t = self.k * self.scenario.params.h_c
+                self._event(t, f"the simulator did not run for {frozen:.1f} s", kind="outage")
         elif self.outage is not None and self.outage.over(self.alive, now):
             self.outage = None
 
@@ -801,9 +804,8 @@ class Simulator:
             return
         self._event(
             t,
-            f"the simulator did not run for {outage.frozen:.1f} s: waiting up to "
-            f"{self.config.sim_grace:g} s for robots {sorted(outage.robots - self.alive)} "
-            "to come back",
+            f"after the simulator's outage: waiting up to {self.config.sim_grace:g} s for "
+            f"robots {format_ids(sorted(outage.robots - self.alive))} to come back",
             kind="outage",
         )
         self._pump(outage.until, lambda: self.finish.is_set() or outage.robots <= self.alive)

@@ -101,7 +101,6 @@ def _under_barrage(tmp_path: Path, secure: SecureDir | None = None, identity: st
             on_step=send,
             max_processes=PROCESSES,
             secure=secure,
-            step_timeout=10.0,  # no wait may run out: the secure run must equal the local
         )
     finally:
         for bus in stranger:

@@ -205,12 +205,12 @@ def _gone_robot(text: str) -> int | None:
     return None
 
 
-CUT = 1.5  # [s] of wall time host B's link is down: past the 1 s lease, within SIM_GRACE
+CUT = 5.0  # [s] of wall time host B's link is down: five leases, within the agents' grace
 
 
 @pytest.mark.timeout(180)
 def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Path) -> None:
-    """Host B's link goes down for 1.5 s mid-run: its 10 robots are noticed by the lease
+    """Host B's link goes down for 5 s mid-run: its 10 robots are noticed by the lease
     and removed (cause lost) and are in no neighbour set while gone; when the link is
     back B reconnects, its robots return, and the 20 converge again."""
     out = tmp_path / "run"

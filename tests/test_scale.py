@@ -72,7 +72,6 @@ def _mismatches(sc: Scenario, net: RunResult, reports: dict[tuple[int, int], dic
     return counts
 
 
-EXACT_STEP_TIMEOUT = 10.0  # [s]
 CASES = {
     "gaussian-20": (lambda: load_scenario("paper-gaussian-20"), 60),
     "swarm-200": (lambda: load_scenario("swarm-200"), 20),
@@ -87,11 +86,12 @@ def test_every_agent_cuts_the_simulators_cell_on_every_step(case: str, tmp_path:
     run to the bit; each process received a share of the swarm's samples, not all."""
     make, updates = CASES[case]
     sc = _steps(make(), updates)
-    # a long deadline: exactness is the property here, and an agent's wait runs out after
-    # a quarter of it (a 0.5 s stall of a loaded machine made one go on with old data)
-    net = run_zenoh(sc, tmp_path, step_timeout=EXACT_STEP_TIMEOUT)
+    # the default step timeout: lockstep waits for liveness, so a loaded machine is slow,
+    # not inexact
+    net = run_zenoh(sc, tmp_path)
     local = run_local(sc)
-    assert net.missed == 0 and len(net.steps) == len(local.steps)
+    assert net.exact and net.missed == 0 and net.stale == 0 and net.inexact == 0
+    assert len(net.steps) == len(local.steps)
     for a, b in zip(net.steps, local.steps, strict=True):
         assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
     counts = _mismatches(sc, net, _agent_centroids(tmp_path / "run.mcap"))

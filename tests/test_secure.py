@@ -227,10 +227,10 @@ def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
     scenario = load_scenario("triangle-uniform-10", duration=0.3)
     make_keys(tmp_path / "keys", scenario.ids)
     keys = SecureDir.load(tmp_path / "keys")
-    # a long deadline: equality is the property, not speed (no wait may run out)
-    secure = run_zenoh(scenario, tmp_path / "secure", secure=keys, step_timeout=10.0)
-    plain = run_zenoh(scenario, tmp_path / "plain", step_timeout=10.0)
-    assert secure.missed == 0 and secure.stale == 0
+    # the default step timeout: lockstep waits for liveness, so no wait runs out
+    secure = run_zenoh(scenario, tmp_path / "secure", secure=keys)
+    plain = run_zenoh(scenario, tmp_path / "plain")
+    assert secure.exact and plain.exact and secure.missed == 0 and secure.stale == 0
     assert len(secure.steps) == len(plain.steps) > 0
     for a, b in zip(secure.steps, plain.steps, strict=True):
         assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"

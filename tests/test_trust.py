@@ -177,7 +177,7 @@ def test_a_stranger_changes_nothing_and_is_counted(tmp_path: Path) -> None:
     for reason in stranger.sent:
         assert summary["dropped"].get(reason, 0) >= 1, (reason, summary["dropped"])
     assert summary["dropped"].get("agents", 0) >= 1  # they dropped what reached them
-    assert summary["removed"] == [] and summary["missed"] == 0
+    assert summary["removed"] == [] and summary["missed"] == 0 and summary["exact"] is True
     assert all(math.isfinite(x) for x in summary["residual"] + summary["J"])
     assert all(h is None or math.isfinite(h) for h in summary["H_star"])
     alone = run_local(load_scenario(SCENARIO, duration=float(DURATION)))
