@@ -66,3 +66,16 @@ def test_the_protocol_counts_by_reason_and_names_the_field(
     with pytest.raises(protocol.ProtocolError) as err:
         protocol.decode("control", msgpack.packb(msg))
     assert err.value.reason == reason and f"{reason}: {field}:" in str(err.value)
+
+
+@pytest.mark.parametrize("carried", [{"u": [[0.0, 0.0]] * 10}, {"uk": 0}])
+def test_a_position_carries_its_plan_and_the_plans_step_together(carried: dict) -> None:
+    """A position with a plan but not its step (or the step alone) is "schema": a
+    receiver that took it would have a plan of no step (once a KeyError that ended the
+    simulator's run); both together pass."""
+    msg = {"v": protocol.VERSION, "k": 1, "t": 0.0, "id": 3, "p": [0.5, 0.5], **carried}
+    with pytest.raises(protocol.ProtocolError) as err:
+        protocol.decode("position", msgpack.packb(msg), 3)
+    assert err.value.reason == "schema" and "come together" in str(err.value)
+    both = {**msg, "u": [[0.0, 0.0]] * 10, "uk": 0}
+    assert protocol.decode("position", msgpack.packb(both), 3)["uk"] == 0

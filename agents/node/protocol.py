@@ -238,6 +238,8 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     # need not subscribe to plans at all: one message fewer per robot and step
     "position": {"u": _points, "uk": _int},
 }
+#: optional fields that come together or not at all
+TOGETHER: dict[str, tuple[str, ...]] = {"position": ("u", "uk")}
 
 
 #: every kind's required fields, the head's first
@@ -345,6 +347,9 @@ def _validate(kind: str, msg: Mapping[str, Any]) -> dict[str, Any]:
                 out[name] = optional[name](value, name)
             else:
                 raise ProtocolError("schema", f"unknown field {name!r}")
+        together = TOGETHER.get(kind, ())
+        if together and len({name in out for name in together}) > 1:
+            raise ProtocolError("schema", f"{' and '.join(together)} come together")
     return out
 
 

@@ -22,6 +22,7 @@ from agents.controllers import RobotView, build_local_problem
 from agents.node.tls import SecureDir
 from agents.qp import QPSolver
 from agents.voronoi import all_cells, cell_metrics, voronoi_cell
+from sim.cli.cpu import CpuMeter
 from sim.local import run_local
 from sim.records import RunResult, StepRecord
 from sim.scenario import Scenario, load_scenario, scenario_from_table
@@ -320,16 +321,13 @@ def _fixed_steps(sc: Scenario, updates: int) -> Scenario:
     return replace(sc, duration=updates * sc.params.h_c, residual_tol=1e-12)
 
 
-#: (robots, agent processes, updates, step deadline [s]) of ``drhcc bench net``; --quick
-#: takes a fifth of the updates. A step of 1000 robots needs more CPU time than the
-#: default deadline on 2 cores, and once plans miss it the swarm works harder (the
-#: simulator computes the missing centroids, agents wait out old data and ask for it),
-#: so that size also runs with a deadline it meets: its rate is then the lockstep's
+#: (robots, agent processes, updates, step timeout [s]) of ``drhcc bench net``; --quick
+#: takes a fifth of the updates. Every size runs with the default step timeout: lockstep
+#: waits for liveness, so a slow step is slow, not inexact (the ``exact`` column)
 NET_SIZES = (
     (20, 20, 150, DEFAULT_STEP_TIMEOUT),
     (100, 20, 100, DEFAULT_STEP_TIMEOUT),
     (1000, 20, 20, DEFAULT_STEP_TIMEOUT),
-    (1000, 20, 20, 10.0),
 )
 #: the simulator's own phases of a step: publish the world and the poses, cut the true
 #: cells, handle the agents' samples, trust or compute the centroids and integrate; the
@@ -387,10 +385,19 @@ def bench_net(
     for n, procs, updates, deadline in sizes:
         updates = max(updates // 5, 6) if quick else updates
         sc = _fixed_steps(_swarm_at_scale(n), updates)
-        local = run_local(_fixed_steps(sc, min(updates, 10)))
+        local_cpu = CpuMeter()
+        local = run_local(_fixed_steps(sc, min(updates, 10)), on_step=local_cpu.on_step)
         local_walls = np.array([s.wall for s in local.steps[1:-1]])
+        net_cpu = CpuMeter()
         with _scratch(f"bench-net-{n}-", out_root) as out:
-            net = run_zenoh(sc, out, max_processes=procs, step_timeout=deadline)
+            net = run_zenoh(
+                sc,
+                out,
+                max_processes=procs,
+                step_timeout=deadline,
+                on_started=net_cpu.on_started,
+                on_step=net_cpu.on_step,
+            )
             secure_dir = _keys_for(sc, procs, out / "keys")
             secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
         mid = net.steps[1:-1]
@@ -402,6 +409,7 @@ def bench_net(
         rx = net.received_per_robot_step
         rate = 1.0 / _median_period(net)
         local_rate = 1.0 / float(np.median(local_walls))
+        cpu, cpu_local = net_cpu.per_robot_step(n), local_cpu.per_robot_step(n)
         rate_rows.append(
             [
                 n,
@@ -418,8 +426,12 @@ def bench_net(
                 float(np.median(record)) * 1e3,
                 float(np.median(record_cpu)) * 1e3,
                 float(np.median(record / period)),
+                cpu * 1e3,
+                cpu_local * 1e3,
+                cpu / cpu_local,
                 net.missed,
                 net.stale,
+                net.exact,
             ]
         )
         secure_rate = 1.0 / _median_period(secure)
@@ -456,8 +468,12 @@ def bench_net(
             "sim record [ms/step]",
             "sim record CPU [ms/step]",
             "record share",
+            "CPU/robot-step [ms]",
+            "in-process CPU/robot-step [ms]",
+            "CPU ratio",
             "missed",
             "stale waits",
+            "exact",
         ],
         rate_rows,
     )
@@ -488,7 +504,10 @@ def bench_net(
         + "thread in those phases (its waits take none), recording excluded, without the "
         + "time the agent processes sharing the two cores take from it; sim record: the "
         + "raw samples and the update written to run.mcap (wall and CPU time), record "
-        + "share: its wall time's part of the step's period. "
+        + "share: its wall time's part of the step's period; CPU/robot-step: user plus "
+        + "system time of every process of the run (the simulator with its router, every "
+        + "agent), from its third update to its last, over updates x robots, beside the "
+        + "same for the in-process run (sim/cli/cpu.py). "
         + "Phase split per step (agent phases are each robot's own wall time):\n\n"
         + phases
     )
