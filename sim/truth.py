@@ -26,7 +26,7 @@ import numpy as np
 
 from agents.arrays import FloatArray, Point
 from agents.integrate import polygon_moments
-from agents.node import trust
+from agents.node import protocol, trust
 from agents.node.trust import NOT_MEMBER, WRONG_CENTROID, WRONG_POSITION, WRONG_STEP, refuse
 from agents.region import ConvexRegion
 from agents.tessellation import Tessellation
@@ -102,7 +102,7 @@ class Truth:
         if "u" in msg:
             if msg["uk"] >= msg["k"]:
                 raise refuse(WRONG_STEP, f"a plan of step {msg['uk']} sent at {msg['k']}")
-            trust.check_plan(msg["u"], self.horizon, self.bound)
+            trust.check_plan(protocol.points(msg["u"], "u"), self.horizon, self.bound)
 
     def vet_plan(self, rid: int, msg: dict[str, Any]) -> None:
         """A decoded ``plan``: of a posed step and a member, and feasible."""

@@ -59,6 +59,10 @@ class StartupError(DrhccError, RuntimeError):
     exit_code = 1
 
 
+#: a step that goes quiet is closed in the order its data flows: first the waits for
+#: positions end (those robots then publish their centroids), then every wait
+CLOSING: tuple[str | None, ...] = ("positions", None)
+
 #: the kinds of message only the simulator publishes
 SIM_KINDS = ("pose", "world", "control", "scenario", "metrics", "faults")
 
@@ -427,17 +431,21 @@ class Simulator:
         centroid and plan of step k (``_step_complete``). Lockstep waits for liveness,
         not for speed: the wait ends early only once the step has gone ``step_timeout``
         [s] without news (``_news``), which a healthy swarm, however large or slow,
-        never does. Then the step is closed (``sim/control`` ``close``): the agents stop
-        waiting and go on with what they have (the staleness rule), and the simulator
-        waits for their plans until the step has gone ``step_timeout`` without news again;
-        a plan still missing then is missed (the robot holds still). Events that queued
+        never does. Then the step is closed (``sim/control`` ``close``) in the order its
+        data flows (``CLOSING``): first the agents stop waiting for positions and cut
+        their cells from what they have, so every robot's centroid comes; after another
+        ``step_timeout`` without news they stop waiting for anything (the staleness rule),
+        and the simulator waits for their plans until the step has gone ``step_timeout``
+        without news once more; a plan still missing then is missed (the robot holds
+        still). Events that queued
         up while the simulator did not run (it was busy, or frozen) are handled before
         the silence is judged."""
         self.last_news = time.monotonic()
-        if self._quiet_wait():
-            return
-        self.put(f"{self.prefix}/sim/control", self.close_payload(k, t))
-        self.last_news = time.monotonic()
+        for phase in CLOSING:
+            if self._quiet_wait():
+                return
+            self.put(f"{self.prefix}/sim/control", self.close_payload(k, t, phase))
+            self.last_news = time.monotonic()
         self._quiet_wait()
 
     def _quiet_wait(self) -> bool:
@@ -584,10 +592,11 @@ class Simulator:
         """This simulator's ``stop`` at the current step (agents check who sends it)."""
         return stop_message(self.bus.nonce, self.k, self.scenario.params.h_c)
 
-    def close_payload(self, k: int, t: float) -> bytes:
-        """This simulator's ``close`` of step k at t [s]: it waits for nobody's data of
-        that step any more, so no agent should."""
-        return protocol.encode("control", k, t, cmd="close", sim=self.bus.nonce)
+    def close_payload(self, k: int, t: float, phase: str | None) -> bytes:
+        """This simulator's ``close`` of step k at t [s]: the agents stop waiting for the
+        positions of that step (``phase="positions"``), or for anything of it (None)."""
+        extra = {} if phase is None else {"phase": phase}
+        return protocol.encode("control", k, t, cmd="close", sim=self.bus.nonce, **extra)
 
     def _step(
         self, lock: Lockstep, k: int, t: float, previous_neighbours: dict[int, tuple[int, ...]]

@@ -130,8 +130,10 @@ class Stranger:
             if ev.key.endswith("/sim/world"):
                 world = protocol.decode("world", ev.payload)
                 self.forge(world["k"], world["ids"], world["tiles"])
-            elif ev.key.endswith("/sim/control"):
-                return time.monotonic()  # the simulator's: its own are not heard back
+            elif ev.key.endswith("/sim/control"):  # the simulator's (its own come back
+                # to nobody but others): its stop ends the run, a close only a step
+                if protocol.decode("control", ev.payload)["cmd"] == "stop":
+                    return time.monotonic()
             else:
                 self.echo(ev.key, ev.payload)
         raise AssertionError("the run never said stop")

@@ -107,15 +107,18 @@ class World:
     members: dict[int, Members] = field(default_factory=dict)  # k -> sim/world of step k
     positions: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # k -> id -> p
     centroids: dict[int, dict[int, FloatArray]] = field(default_factory=dict)
-    plans: dict[int, dict[int, FloatArray]] = field(default_factory=dict)  # id -> k -> u
+    #: id -> k -> u (N,2) [m/s]; a plan that rode on a position stays the list it came
+    #: as until a hosted robot uses it (``AgentProcess._checked_plan``)
+    plans: dict[int, dict[int, FloatArray | list[Any]]] = field(default_factory=dict)
     poses: dict[int, tuple[int, FloatArray]] = field(default_factory=dict)  # id -> (k, p)
     raw: dict[int, list[tuple[str, Any]]] = field(default_factory=dict)  # unchecked
     dropped: protocol.DropCounter = field(default_factory=protocol.DropCounter)
     stop: bool = False
     #: the newest step the simulator has told of (a world or a pose), -1 before any
     newest: int = -1
-    #: the newest step the simulator closed (``sim/control`` ``close``): it waits no
-    #: longer for anyone, so nobody waits for anything of that step any more
+    #: the newest steps the simulator closed (``sim/control`` ``close``): for the waits
+    #: for positions (and the world), and for every wait (the centroids')
+    closed_positions: int = -1
     closed: int = -1
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
     sim_seen: set[str] = field(default_factory=set)  # nonces of the sim tokens seen alive
@@ -160,10 +163,12 @@ class World:
         """The simulator told of step k (a world or a pose)."""
         self.newest = max(self.newest, k)
 
-    def over(self, k: int) -> bool:
-        """Whether step k is over for the waits of this process: the simulator closed it,
-        or told of a later step (it starts one only once it is done with the last)."""
-        return self.closed >= k or self.newest > k
+    def over(self, k: int, positions: bool = False) -> bool:
+        """Whether step k is over for the waits of this process (``positions``: for the
+        waits for positions and the world): the simulator closed it, or told of a later
+        step (it starts one only once it is done with the last)."""
+        closed = max(self.closed, self.closed_positions) if positions else self.closed
+        return closed >= k or self.newest > k
 
     def members_at(self, k: int) -> Members | None:
         """The world of step k, else the newest one before it (None: none yet)."""
@@ -188,11 +193,9 @@ class World:
                 for old in sorted(by_step)[:-PLAN_MEMORY]:
                     del by_step[old]
 
-    def latest_plan_before(self, rid: int, k: int) -> tuple[int, FloatArray] | None:
-        """(k_plan, u) of robot rid's newest plan made before step k."""
-        by_step = self.plans.get(rid, {})
-        earlier = [s for s in by_step if s < k]
-        return (max(earlier), by_step[max(earlier)]) if earlier else None
+    def latest_plan_before(self, rid: int, k: int) -> int | None:
+        """The step of robot rid's newest plan made before step k (None: none)."""
+        return max((s for s in self.plans.get(rid, {}) if s < k), default=None)
 
 
 @dataclass
@@ -437,6 +440,8 @@ class AgentProcess:
                 trust.check_control(m, self.setup.sim, w.sim_seen, w.newest, w.stale_limit)
                 if m["cmd"] == "stop":
                     w.stop = True
+                elif m["cmd"] == "close" and m.get("phase") == "positions":
+                    w.closed_positions = max(w.closed_positions, m["k"])
                 elif m["cmd"] == "close":
                     w.closed = max(w.closed, m["k"])
             elif kind == "faults":
@@ -471,14 +476,14 @@ class AgentProcess:
             return
         m = protocol.check("position", entry)
         p = np.array(m["p"])
-        u = self._vet_position(m, p)
+        self._vet_position(m, p)
         self.world.positions.setdefault(m["k"], {})[rid] = p
         self.world.remember(self.world.latest_pos, rid, m["k"], p)
         for robot in self.robots.values():
             if robot.k == m["k"]:
                 robot.awaiting.discard(rid)
-        if u is not None:
-            self.world.plans.setdefault(rid, {})[m["uk"]] = u
+        if "u" in m:  # checked once a hosted robot uses it (_checked_plan)
+            self.world.plans.setdefault(rid, {})[m["uk"]] = m["u"]
 
     def _from_sim(self, kind: str, raw: bytes) -> dict[str, Any]:
         """A decoded world or link-fault table, checked by ``_sim_says``."""
@@ -515,21 +520,18 @@ class AgentProcess:
             raise trust.refuse(trust.NOT_MEMBER, f"robot {rid} is not in the world of step {k}")
         return members
 
-    def _vet_position(self, m: dict[str, Any], p: FloatArray) -> FloatArray | None:
+    def _vet_position(self, m: dict[str, Any], p: FloatArray) -> None:
         """A decoded position p [m] checked against what this agent knows (its world's
         step, members and tiles: ``wrong_step``, ``not_member``, ``wrong_position``),
-        and the plan it carries (``infeasible_plan``); returns that plan (N,2) [m/s]."""
+        and the step of the plan it carries; the plan itself is checked when it is used
+        (``_checked_plan``)."""
         rid, k = m["id"], m["k"]
         trust.check_pose(p, self.setup.region)
         members = self._world_of(rid, k)
         if members is not None and members.tiles[members.order[rid]] != self.setup.grid.index(p):
             raise trust.refuse(trust.WRONG_POSITION, f"robot {rid} is not in that tile")
-        if "u" not in m:
-            return None
-        if m["uk"] >= k:
+        if "uk" in m and m["uk"] >= k:
             raise trust.refuse(trust.WRONG_STEP, f"a plan of step {m['uk']} sent at step {k}")
-        trust.check_plan(m["u"], self.setup.params.horizon, self.setup.input_bound)
-        return np.array(m["u"], dtype=float)
 
     def _new_link_table(self, table: dict[str, Any]) -> None:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
@@ -643,7 +645,7 @@ class AgentProcess:
             k = pose[0]
             members = w.members.get(k)
             if members is None:  # the world of step k is published just before its poses
-                if not w.over(k):
+                if not w.over(k, positions=True):
                     return False
                 members = w.members_at(k)  # lost: the newest world before it
             robot.exact_view = members is not None and members.k == k
@@ -662,7 +664,7 @@ class AgentProcess:
             moved = True
         if robot.phase == "positions":
             missing = robot.awaiting  # emptied as their positions come (handle)
-            over = w.over(robot.k)
+            over = w.over(robot.k, positions=True)
             if missing and not over:
                 return moved
             t0 = time.perf_counter()
@@ -785,12 +787,33 @@ class AgentProcess:
         heard = self.world.heard
         return any(heard[j] != seen for j, seen in waiting.items())
 
+    def _checked_plan(self, j: int, k_plan: int) -> FloatArray | None:
+        """Robot j's plan of step k_plan (N,2) [m/s], checked the first time it is used
+        (one that rode on a position comes as it arrived); one that fails is dropped,
+        counted, and forgotten."""
+        u = self.world.plans[j][k_plan]
+        if isinstance(u, np.ndarray):
+            return u
+        try:
+            pts = protocol.points(u, "u")
+            trust.check_plan(pts, self.setup.params.horizon, self.setup.input_bound)
+        except protocol.ProtocolError as err:
+            self.world.dropped.drop(err.reason)
+            del self.world.plans[j][k_plan]
+            return None
+        checked = np.array(pts, dtype=float)
+        self.world.plans[j][k_plan] = checked
+        return checked
+
     def _neighbour_plan(self, j: int, k: int) -> FloatArray | None:
         """j's plan as if made at k-1: an older one is shifted by its extra age."""
-        entry = self.world.latest_plan_before(j, k)
-        if entry is None:
-            return None
-        k_plan, u = entry
+        while True:  # a plan that fails its check is forgotten: then the one before it
+            k_plan = self.world.latest_plan_before(j, k)
+            if k_plan is None:
+                return None
+            u = self._checked_plan(j, k_plan)
+            if u is not None:
+                break
         if k - 1 - k_plan > self.world.stale_limit:
             return None
         extra = (k - 1 - k_plan) * self.setup.params.update_every

@@ -16,8 +16,7 @@ import re
 import socket
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -32,10 +31,11 @@ WAIT_BEFORE_DROP_US = 500_000  # [us]
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-@dataclass(frozen=True)
-class Event:
+class Event(NamedTuple):
     """One thing that arrived: a sample (``kind="put"``) or a liveliness change
-    (``"alive"`` / ``"gone"``) on ``key``; ``recv_ns`` is the wall-clock receive time."""
+    (``"alive"`` / ``"gone"``) on ``key``; ``recv_ns`` is the wall-clock receive time.
+    (A named tuple: one is made on zenoh's thread for every sample, and a frozen
+    dataclass costs several times as much to make.)"""
 
     kind: str
     key: str

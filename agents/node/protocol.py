@@ -136,6 +136,19 @@ def _points(v: Any, name: str) -> list[list[float]]:
     return [_point(p, f"{name}[{i}]") for i, p in enumerate(v)]
 
 
+def points(v: Any, name: str) -> list[list[float]]:
+    """A list of points [[x, y], ...] of finite floats, checked (``schema``,
+    ``non_finite``): for a position's plan ``u``, which the schema takes as any list and
+    whoever uses it checks (most receivers do not: only neighbours' plans are used)."""
+    return _points(v, name)
+
+
+def _list(v: Any, name: str) -> list[Any]:
+    if type(v) is not list:
+        raise ProtocolError("schema", f"{name}: expected a list")
+    return v
+
+
 def _ids(v: Any, name: str) -> list[int]:
     if not isinstance(v, list):
         raise ProtocolError("schema", f"{name}: expected a list of ids")
@@ -228,15 +241,16 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     # sim: the nonce of the simulator's token (alive/sim/<sim>), whose controls count
     "scenario": {"faults": _map, "stale_limit": _int, "sim": _str},
     # the simulator names itself in everything only it publishes to agents
-    "control": {"sim": _str},
+    "control": {"sim": _str, "phase": _str},
     "pose": {"sim": _str},
     "world": {"sim": _str},
     "faults": {"sim": _str},
     # the cell was cut from this step's position of every robot in the world
     "centroid": {"exact": _bool},
     # a position also carries the robot's latest plan (made at step uk), so neighbours
-    # need not subscribe to plans at all: one message fewer per robot and step
-    "position": {"u": _points, "uk": _int},
+    # need not subscribe to plans at all: one message fewer per robot and step. Its
+    # points are checked where it is used (``points``): most receivers never use it
+    "position": {"u": _list, "uk": _int},
 }
 #: optional fields that come together or not at all
 TOGETHER: dict[str, tuple[str, ...]] = {"position": ("u", "uk")}

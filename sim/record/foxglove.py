@@ -56,7 +56,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from sim.record.recording import Recorder
+from sim.record.recording import JSON, PROTOBUF, Recorder, json_schema_data
 from sim.records import StepRecord
 
 __all__ = [
@@ -64,6 +64,8 @@ __all__ = [
     "LOG_LEVELS",
     "METRICS_SCHEMA",
     "scene_topic",
+    "foxglove_channels",
+    "swarm_of",
     "scene_update",
     "density_grid",
     "log_message",
@@ -113,6 +115,7 @@ METRICS_SCHEMA: dict[str, Any] = {
     "required": ["k", "t", "residual", "J", "H_star"],
 }
 """JSON Schema of the ``foxglove/metrics`` channel."""
+_METRICS_NAME = "drhcc.Metrics"
 
 _SCENE_SCHEMA = SceneUpdate.get_schema()
 _LOG_SCHEMA = Log.get_schema()
@@ -347,6 +350,29 @@ def _topic(swarm: str, kind: str) -> str:
     return f"drhcc/{swarm}/foxglove/{kind}"
 
 
+def foxglove_channels(swarm: str) -> dict[str, tuple[str, tuple[str, str, bytes]]]:
+    """Every Foxglove channel of a swarm's recording, as the recorder hands its messages
+    to a live view: topic -> (message encoding, (schema name, schema encoding, schema
+    data)). The scene, the density, the log and the metrics."""
+    proto = {"scene": _SCENE_SCHEMA, "density": _GRID_SCHEMA, "log": _LOG_SCHEMA}
+    channels = {
+        _topic(swarm, kind): (PROTOBUF, (schema.name, PROTOBUF, bytes(schema.data)))
+        for kind, schema in proto.items()
+    }
+    metrics = (_METRICS_NAME, "jsonschema", json_schema_data(METRICS_SCHEMA))
+    channels[_topic(swarm, "metrics")] = (JSON, metrics)
+    return channels
+
+
+def swarm_of(topic: str) -> str | None:
+    """The swarm whose Foxglove channel topic is (``drhcc/<swarm>/foxglove/<kind>``,
+    one of ``foxglove_channels``), or None for any other topic."""
+    parts = topic.split("/")
+    if len(parts) != 4 or parts[0] != "drhcc" or parts[2] != "foxglove" or not parts[1]:
+        return None
+    return parts[1] if topic in foxglove_channels(parts[1]) else None
+
+
 def write_foxglove(
     recorder: Recorder,
     rec: StepRecord,
@@ -423,7 +449,7 @@ def write_metrics(
     recorder.write_json(
         _topic(swarm, "metrics"),
         metrics_message(rec),
-        schema_name="drhcc.Metrics",
+        schema_name=_METRICS_NAME,
         schema=METRICS_SCHEMA,
         log_time_ns=t_ns if log_time_ns is None else log_time_ns,
         publish_time_ns=t_ns,

@@ -7,6 +7,20 @@ WebSocket server (foxglove-sdk, subprotocol ``foxglove.sdk.v1``): open Foxglove,
 connection", Foxglove WebSocket, ``ws://HOST:PORT``. ``drhcc replay FILE --live``
 serves a recording the same way, paced by its log times (``serve_recording``).
 The server listens on 127.0.0.1 unless told otherwise.
+
+What a client gets: every message logged on a channel after the server accepted the
+client's subscription to it (the SDK queues up to 1024 messages a client and drops the
+oldest beyond that), and the density again with every scene update. The server accepts
+every subscription to a channel that existed when the client connected (foxglove-sdk
+0.30 advertises those before it reads anything from the client). It can refuse one to a
+channel made while the client is connected (a status "Unknown channel ID"; the client
+then goes without that channel for the run): the SDK queues the channel's advertisement
+before it files the channel for the client, and on a loaded machine the client's
+subscription is read in between often enough. So the view makes all of a swarm's
+channels (``sim.record.foxglove.foxglove_channels``) with the first message of any of
+them, which the recorder writes as it opens (the density), and ``serve_recording`` all
+of a recording's before its first message: a client that connects after that is served
+every channel.
 """
 
 from __future__ import annotations
@@ -16,6 +30,7 @@ from pathlib import Path
 
 import foxglove
 
+from sim.record.foxglove import foxglove_channels, swarm_of
 from sim.record.recording import read_messages
 
 DEFAULT_HOST = "127.0.0.1"
@@ -42,8 +57,10 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 class LiveView:
-    """Foxglove's WebSocket server with one channel per recorded Foxglove topic (made on
-    the topic's first message). Close it (or use ``with``) to stop the server."""
+    """Foxglove's WebSocket server with one channel per recorded Foxglove topic: a
+    swarm's channels all made with the first message of any of them, any other topic's
+    with its first message (the module's docstring says why). Close it (or use
+    ``with``) to stop the server."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "drhcc"):
         self._context = foxglove.Context()  # its own: two views never share channels
@@ -79,6 +96,20 @@ class LiveView:
                 self._channels[name].log(latched, log_time=at)
         channel = self._channels.get(topic)
         if channel is None:
+            channel = self.declare(topic, encoding, schema)
+            swarm = swarm_of(topic)
+            if swarm is not None:  # and the swarm's other channels (the module's docstring)
+                for other, (other_encoding, other_schema) in foxglove_channels(swarm).items():
+                    self.declare(other, other_encoding, other_schema)
+        channel.log(data, log_time=log_time_ns)
+
+    def declare(
+        self, topic: str, encoding: str, schema: tuple[str, str, bytes]
+    ) -> foxglove.Channel:
+        """Make topic's channel now, if not made yet, advertised to every client (before a
+        message on it; a client that connects later is sure to be served it)."""
+        channel = self._channels.get(topic)
+        if channel is None:
             name, schema_encoding, schema_data = schema
             channel = foxglove.Channel(
                 topic,
@@ -87,7 +118,7 @@ class LiveView:
                 context=self._context,
             )
             self._channels[topic] = channel
-        channel.log(data, log_time=log_time_ns)
+        return channel
 
     def close(self) -> None:
         for channel in self._channels.values():
@@ -111,6 +142,9 @@ def serve_recording(path: Path, view: LiveView, speed: float = 1.0) -> int:
     shown = [m for m in messages if m.schema is not None and "/foxglove/" in m.topic]
     if not shown:
         return 0
+    for m in shown:  # every channel before the first message (the module's docstring)
+        assert m.schema is not None
+        view.declare(m.topic, m.encoding, m.schema)
     start, t0 = time.monotonic(), shown[0].log_time_ns
     for m in shown:
         wait = start + (m.log_time_ns - t0) / 1e9 / speed - time.monotonic()

@@ -48,6 +48,7 @@ __all__ = [
     "PROTOBUF",
     "Recorder",
     "RecordedMessage",
+    "json_schema_data",
     "read_messages",
     "read_metadata",
 ]
@@ -93,6 +94,12 @@ def _check_time(name: str, value: int) -> None:
         raise TypeError(f"{name} must be an integer number of [ns], got {type(value).__name__}")
     if not 0 <= int(value) < _U64:
         raise ValueError(f"{name} must be in [0, 2**64) [ns], got {value}")
+
+
+def json_schema_data(schema: dict[str, Any]) -> bytes:
+    """A JSON Schema's bytes as a ``jsonschema`` channel records them (and hands them to a
+    live view): compact, keys sorted."""
+    return json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
 
 
 @dataclass(frozen=True)
@@ -247,7 +254,7 @@ class Recorder:
         data = json.dumps(
             payload, separators=(",", ":"), allow_nan=False, default=_to_builtin
         ).encode()
-        blob = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+        blob = json_schema_data(schema)
         with self._lock:
             self._known_channel(topic, JSON, schema_name)  # refuse before registering
             self._schema(schema_name, "jsonschema", blob)
