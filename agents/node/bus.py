@@ -9,11 +9,13 @@ to a thread-safe queue that the main loop drains.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import queue
 import re
 import socket
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -50,6 +52,23 @@ AGENT_RUNTIME = (
     "(app: (worker_threads: 1), acc: (worker_threads: 1), "
     "tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
 )
+
+
+_KEPT: set[int] = set()  # the zenoh threads whose Python thread state is kept
+
+
+def _keep_thread_state() -> None:
+    """Keep the Python thread state of the zenoh thread that calls back now. Zenoh runs
+    an inline callback on a thread of its own, and each call made a Python thread state
+    for that thread and tore it down again (PyO3's with_gil on a thread Python did not
+    start): about 20 us of a sample's 29 us of CPU, measured with one publisher and one
+    subscriber on loopback; 9 us with the state kept. One PyGILState_Ensure, never
+    released, keeps it for the thread's later calls (the session is closed before the
+    interpreter ends, and with it the callbacks)."""
+    tid = threading.get_ident()
+    if tid not in _KEPT:
+        _KEPT.add(tid)
+        ctypes.pythonapi.PyGILState_Ensure()
 
 
 def host_name() -> str:
@@ -135,9 +154,11 @@ class Bus:
         """Queue every sample on key_expr as Event("put", ...); returns the subscriber
         (``undeclare`` it to stop, or let ``close`` do it). ``remote_only``: not the
         samples this session publishes itself."""
-        events = self.events
+        events, inline = self.events, self.inline_callbacks
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if inline:
+                _keep_thread_state()
             events.put(
                 Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
             )
@@ -199,9 +220,11 @@ class Bus:
         """``query_all`` without waiting: every reply joins the events as a put event
         when it comes (replies that are errors, such as the timeout after timeout [s],
         are left out)."""
-        events = self.events
+        events, inline = self.events, self.inline_callbacks
 
         def on_reply(reply: zenoh.Reply) -> None:
+            if inline:
+                _keep_thread_state()
             if reply.ok is not None:
                 sample = reply.ok
                 events.put(

@@ -80,7 +80,7 @@ def _live(args: argparse.Namespace, name: str) -> LiveView | None:
     except ValueError as err:
         raise UsageError(str(err)) from err
     try:
-        view = LiveView(host, port)
+        view = LiveView(host, port, swarm=getattr(args, "swarm", None))
     except Exception as err:  # the SDK's own error: the port is taken, say
         raise UsageError(f"--live {args.live}: cannot serve there ({err})") from err
     print(

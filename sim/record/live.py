@@ -16,11 +16,11 @@ every subscription to a channel that existed when the client connected (foxglove
 channel made while the client is connected (a status "Unknown channel ID"; the client
 then goes without that channel for the run): the SDK queues the channel's advertisement
 before it files the channel for the client, and on a loaded machine the client's
-subscription is read in between often enough. So the view makes all of a swarm's
-channels (``sim.record.foxglove.foxglove_channels``) with the first message of any of
-them, which the recorder writes as it opens (the density), and ``serve_recording`` all
-of a recording's before its first message: a client that connects after that is served
-every channel.
+subscription is read in between often enough. So ``drhcc run/sim --live`` makes all
+of its swarm's channels (``sim.record.foxglove.foxglove_channels``) before the server
+starts, a view made without a swarm makes a swarm's channels with the first message of
+any of them, and ``serve_recording`` all of a recording's before its first message: a
+client that connects after that is served every channel.
 """
 
 from __future__ import annotations
@@ -62,10 +62,21 @@ class LiveView:
     with its first message (the module's docstring says why). Close it (or use
     ``with``) to stop the server."""
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "drhcc"):
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        name: str = "drhcc",
+        swarm: str | None = None,
+    ):
+        """``swarm``: the swarm whose channels to make now, before the server starts, so
+        that every client, however early it connects, is served all of them."""
         self._context = foxglove.Context()  # its own: two views never share channels
         self._channels: dict[str, foxglove.Channel] = {}
         self._latched: dict[str, tuple[bytes, int]] = {}  # topic -> its last message
+        if swarm is not None:
+            for topic, (encoding, schema) in foxglove_channels(swarm).items():
+                self.declare(topic, encoding, schema)
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self._context)
         self.host = host
 
