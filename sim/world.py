@@ -437,9 +437,8 @@ class Simulator:
         ``step_timeout`` without news they stop waiting for anything (the staleness rule),
         and the simulator waits for their plans until the step has gone ``step_timeout``
         without news once more; a plan still missing then is missed (the robot holds
-        still). Events that queued
-        up while the simulator did not run (it was busy, or frozen) are handled before
-        the silence is judged."""
+        still). Events that queued up while the simulator did not run (it was busy, or
+        frozen) are handled before the silence is judged."""
         self.last_news = time.monotonic()
         for phase in CLOSING:
             if self._quiet_wait():

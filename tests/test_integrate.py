@@ -164,8 +164,6 @@ def _trapezoids(vertices: np.ndarray) -> np.ndarray:
 def _reference(vertices, table: dict, p) -> tuple[np.ndarray, np.ndarray]:
     """[M, Lx, Ly, J] = int [1, x, y, 1/2 |q - p|^2] phi(q) dq over the polygon, and the
     reference's error estimate of each (scipy.integrate.cubature, REF_RTOL)."""
-    if not hasattr(scipy.integrate, "cubature"):
-        pytest.skip(f"scipy.integrate.cubature needs scipy >= 1.15 (have {scipy.__version__})")
     phi = _phi(table)
     xa, xb, la, lb, ha, hb = np.concatenate(
         [_trapezoids(v) for v in _pieces(np.asarray(vertices, dtype=float), table)]
