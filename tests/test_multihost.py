@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import os
+import select
+import signal
 import subprocess
 import sys
 import time
@@ -206,13 +208,26 @@ def _gone_robot(text: str) -> int | None:
 
 
 CUT = 5.0  # [s] of wall time host B's link is down: five leases, within the agents' grace
+SETTLED = 3  # [updates] after host B's robots are back, the residual must fall under tol
 
 
-@pytest.mark.timeout(180)
+def _next_line(proc: subprocess.Popen[str], until: float, waiting_for: str) -> str:
+    """The next line proc prints, by the monotonic deadline (else fail naming it)."""
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], max(until - time.monotonic(), 0.0))
+    line = proc.stdout.readline() if ready else ""
+    if not line:
+        pytest.fail(f"the swarm watcher saw no {waiting_for} in time (or ended)")
+    return line
+
+
+@pytest.mark.timeout(300)
 def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Path) -> None:
     """Host B's link goes down for 5 s mid-run: its 10 robots are noticed by the lease
-    and removed (cause lost) and are in no neighbour set while gone; when the link is
-    back B reconnects, its robots return, and the 20 converge again."""
+    and removed (cause lost) and are in no neighbour set while gone. B's agent keeps its
+    robots (the outage is within its grace); when the link is back it reconnects, its
+    robots return, and the 20 converge again. A watcher on the sim's host awaits the
+    tokens and the residual, so the held run is ended (Ctrl-C) once that happened."""
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -220,10 +235,11 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     sim_cmd = [
         "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
-        "--out", str(out), "--startup-timeout", "120", "--hold", "--duration", "4",
+        "--out", str(out), "--startup-timeout", "120", "--hold", "--duration", "600",
     ]  # fmt: skip
     procs: dict[str, subprocess.Popen[str]] = {}
     files = []
+    b_ids = {str(i) for i in range(10, 20)}  # as the watcher prints them
     try:
         procs["sim"] = subprocess.Popen(
             hosts.exec_argv("sim", [sys.executable, *sim_cmd]),
@@ -232,6 +248,16 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
+            text=True,
+        )
+        watch = [sys.executable, "-m", "tests.swarm_watch", endpoint, SWARM]
+        procs["watch"] = subprocess.Popen(
+            hosts.exec_argv("sim", watch),
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
             text=True,
         )
         for name, host, ids in (("agent-a", "a", "0-9"), ("agent-b", "b", "10-19")):
@@ -247,24 +273,42 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
                 stderr=stderr,
                 text=True,
             )
-        sim_err = procs["sim"].stderr
-        assert sim_err is not None
-        lines: list[str] = []
-        while "residual" not in (line := sim_err.readline()):  # the first tenth is done
-            assert line, "".join(lines)
-            lines.append(line)
+        until = time.monotonic() + SIM_WAIT
+        while not (words := _next_line(procs["watch"], until, "step 20").split()) or not (
+            words[0] == "metrics" and int(words[1]) >= 20  # the swarm is under way
+        ):
+            pass
         cut_ns = time.time_ns()
         hosts.set_link("b", up=False)
         time.sleep(CUT)  # the fault itself lasts this long; nothing is awaited here
         hosts.set_link("b", up=True)
+        # await B's robots gone (noticed by the lease), back, and the swarm converged
+        left: set[str] = set()
+        back: set[str] = set()
+        back_at: int | None = None  # the last metrics step seen when all were back
+        tol = 1e-3 * np.sqrt(2.0)  # paper-uniform-20: residual_tol diam(S)
+        while True:
+            word, *rest = _next_line(procs["watch"], until, "return of host B").split()
+            if word == "gone" and rest[0] in b_ids:
+                left.add(rest[0])
+            elif word == "alive" and rest[0] in left:
+                back.add(rest[0])
+            elif word == "metrics" and back == b_ids:
+                k, residual = int(rest[0]), float(rest[1])
+                back_at = k if back_at is None else back_at
+                if k >= back_at + SETTLED and residual < tol:
+                    break
+        procs["sim"].send_signal(signal.SIGINT)  # a held run: it ends at the next step
         try:
-            rest = procs["sim"].communicate(timeout=SIM_WAIT)[1]
+            rest_err = procs["sim"].communicate(timeout=SIM_WAIT)[1]
         except subprocess.TimeoutExpired:
             pytest.fail(f"the simulator did not finish within {SIM_WAIT:.0f} s")
-        assert procs["sim"].returncode == 0, rest[-2000:]
+        assert procs["sim"].returncode == 0, rest_err[-2000:]
         for name in ("agent-a", "agent-b"):
             assert procs[name].wait(timeout=AGENTS_WAIT) == 0, _tail(logs / f"{name}.err")
     finally:
+        if "watch" in procs and procs["watch"].stdin is not None:
+            procs["watch"].stdin.close()  # it ends when its stdin closes
         stop_processes(list(procs.values()))
         for f in files:
             f.close()

@@ -30,7 +30,7 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Protocol
@@ -357,6 +357,11 @@ class AgentProcess:
         #: the messages of this round, by (kind, tile or None), sent by ``_flush``
         self.outbox: dict[tuple[str, tuple[int, int] | None], list[dict[str, Any]]] = {}
         self._pruned_at = -1  # the last step whose old tables were dropped
+        #: hosted robots to advance in the next round: those something came for since
+        #: (``_heard_of``, a pose, a world, a close) and those that moved in the last one
+        self._due: set[int] = set(self.robots)
+        #: robot -> the hosted robots waiting for something of it (``_wait_on``)
+        self._waiters: dict[int, set[int]] = {}
         self.rx = 0  # samples received, all kinds
         self.rx_bytes = 0
         self._first_views()
@@ -412,9 +417,9 @@ class AgentProcess:
                     self.world.gone.discard(token_id)
                 elif self.world.holders.gone(token_id, holder):
                     self.world.gone.add(token_id)  # nobody waits for it any more
-                    self.world.heard[token_id] += 1
                     for robot in self.robots.values():
                         robot.awaiting.discard(token_id)
+                    self._heard_of(token_id)
             return
         if ev.kind != "put":
             return
@@ -434,6 +439,7 @@ class AgentProcess:
                 m = self._from_sim("world", ev.payload)
                 self.world.members[m["k"]] = Members.of(m["k"], m["ids"], m["tiles"])
                 self.world.told(m["k"])
+                self._due.update(self.robots)
             elif kind == "control":
                 m = protocol.decode("control", ev.payload)
                 w = self.world
@@ -442,8 +448,10 @@ class AgentProcess:
                     w.stop = True
                 elif m["cmd"] == "close" and m.get("phase") == "positions":
                     w.closed_positions = max(w.closed_positions, m["k"])
+                    self._due.update(self.robots)
                 elif m["cmd"] == "close":
                     w.closed = max(w.closed, m["k"])
+                    self._due.update(self.robots)
             elif kind == "faults":
                 self._new_link_table(self._from_sim("faults", ev.payload)["faults"])
         except protocol.ProtocolError as err:
@@ -464,12 +472,13 @@ class AgentProcess:
                 trust.check_pose(p, self.setup.region)
                 self.world.poses[m["id"]] = (m["k"], p)
                 self.world.told(m["k"])
+                self._due.add(m["id"])
             return
         rid = entry.get("id") if isinstance(entry, dict) else None
         if type(rid) is not int or rid < 0:
             raise protocol.ProtocolError("schema", f"a {kind} without a robot id")
         self.world.holders.check_batch(key_id, rid)
-        self.world.heard[rid] += 1
+        self._heard_of(rid)
         if kind in ("centroid", "plan"):
             # checked only when a hosted robot needs it (most are not neighbours)
             self.world.raw.setdefault(rid, []).append((kind, entry))
@@ -655,7 +664,7 @@ class AgentProcess:
             self._look(robot, members or Members.of(k, [], []))
             w.positions.setdefault(robot.k, {})[robot.id] = robot.position
             w.remember(w.latest_pos, robot.id, robot.k, robot.position)
-            w.heard[robot.id] += 1  # for the robots hosted here too
+            self._heard_of(robot.id)  # for the robots hosted here too
             plan: dict[str, Any] = {}
             if robot.own_plan is not None:
                 plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
@@ -666,6 +675,7 @@ class AgentProcess:
             missing = robot.awaiting  # emptied as their positions come (handle)
             over = w.over(robot.k, positions=True)
             if missing and not over:
+                self._wait_on(robot, missing)
                 return moved
             t0 = time.perf_counter()
             known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
@@ -692,6 +702,7 @@ class AgentProcess:
         if robot.phase == "centroids":
             over = w.over(robot.k)
             if robot.waiting and not over and not self._heard_anew(robot.waiting):
+                self._wait_on(robot, robot.waiting)
                 return moved
             for j in robot.neighbours:
                 self._decode_pending(j)
@@ -717,6 +728,7 @@ class AgentProcess:
             ]
             if waiting and not over:
                 robot.waiting = {j: w.heard[j] for j in waiting}
+                self._wait_on(robot, robot.waiting)
                 return moved
             robot.waiting = {}
             robot.stale += bool(waiting)
@@ -735,6 +747,7 @@ class AgentProcess:
         cut = [r for r in self.robots.values() if r.phase == "cut"]
         if not cut:
             return
+        self._due.update(r.id for r in cut)  # on to the centroids phase (or given up)
         t0 = time.perf_counter()
         cells = []
         for robot in cut:
@@ -767,7 +780,7 @@ class AgentProcess:
         robot.centroid, robot.neighbours = met.centroid, cell.neighbours
         w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
         w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
-        w.heard[robot.id] += 1
+        self._heard_of(robot.id)
         self._publish_in_tile(
             "centroid",
             robot,
@@ -781,6 +794,22 @@ class AgentProcess:
         robot.cell = None
         self._enter(robot, "centroids", now)
         return True
+
+    def _heard_of(self, rid: int) -> None:
+        """Something of robot rid came (a sample's entry, its token gone, or a message
+        of a robot hosted here): counted in ``World.heard``, and the hosted robots that
+        wait for something of rid are due to be advanced."""
+        self.world.heard[rid] += 1
+        waiters = self._waiters.pop(rid, None)
+        if waiters:
+            self._due |= waiters
+
+    def _wait_on(self, robot: Robot, ids: Iterable[int]) -> None:
+        """The robot waits for something of these robots: it is due again once anything
+        of one of them comes (``_heard_of``), a world or a close comes, or at the latest
+        after IDLE_WAIT with nothing at all."""
+        for j in ids:
+            self._waiters.setdefault(j, set()).add(robot.id)
 
     def _heard_anew(self, waiting: dict[int, int]) -> bool:
         """Whether anything came of a robot since ``waiting`` counted it (World.heard)."""
@@ -848,7 +877,7 @@ class AgentProcess:
         self.view.want(robot.id, self.setup.grid.within(robot.position, reach))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
-        w.heard[robot.id] += 1
+        self._heard_of(robot.id)
         self._publish(
             "plan",
             robot.id,
@@ -921,16 +950,21 @@ class AgentProcess:
         while not (self.world.stop or self._sim_lost()):
             now = time.monotonic()
             self._release_held(now)
-            progressed = any([self._advance_safely(r, now) for r in self.robots.values()])
+            due, self._due = self._due, set()
+            for robot in self.robots.values():  # in the hosts' order, as always
+                if robot.id in due and self._advance_safely(robot, now):
+                    self._due.add(robot.id)  # it may move on further in the next round
             self._measure(now)
             self._flush()
-            if progressed:
+            if self._due:
                 continue
             # nothing to do until something arrives (or a held sample is due); wake up
             # at least every IDLE_WAIT to see whether the simulator is lost
             wait = min(self._held[0][0] - now, IDLE_WAIT) if self._held else IDLE_WAIT
             ev = self.bus.next_event(wait if wait > 0 else 0)
-            if ev is not None:
+            if ev is None:  # a quiet spell: every robot looks again, whatever it waits for
+                self._due.update(self.robots)
+            else:
                 self._receive(ev)
                 # drain whatever else already arrived before stepping again
                 while (ev := self.bus.next_event(0)) is not None:

@@ -416,6 +416,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         sim = make_simulator(
             bus, sim_config, rec, on_step=lambda r: progress.update(r.t, r.residual)
         )
+        if args.hold:  # as drhcc run --hold: Ctrl-C ends it at the next step
+            sim.finish = _finish_on_ctrl_c("drhcc sim")
         sim.start()
         print(
             f"drhcc sim: swarm {args.swarm!r}, waiting for robots {list(scenario.ids)}",
@@ -802,7 +804,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _finish_on_ctrl_c() -> threading.Event:
+def _finish_on_ctrl_c(name: str = "drhcc run") -> threading.Event:
     """For a held run: the first Ctrl-C ends it at the next step, with every output
     written; a second one aborts as usual."""
     finish = threading.Event()
@@ -812,7 +814,7 @@ def _finish_on_ctrl_c() -> threading.Event:
             raise KeyboardInterrupt("SIGINT")
         finish.set()
         print(
-            "\ndrhcc run: finishing at the next step (Ctrl-C again to abort)",
+            f"\n{name}: finishing at the next step (Ctrl-C again to abort)",
             file=sys.stderr,
             flush=True,
         )
