@@ -32,7 +32,7 @@ from typing import Any
 
 from agents.node import protocol
 from agents.node.bus import Event
-from faults.plan import FaultEvent, FaultPlan, plan_from_table
+from faults.plan import MESSAGE_KINDS, FaultEvent, FaultPlan, plan_from_table
 
 Delivery = tuple[float, Event]  # (delay [s] wall time, the sample to deliver)
 
@@ -166,6 +166,20 @@ class LinkFaults:
                 self._count("duplicate", rel, k)
                 out = out + out
         return out
+
+    def lossy(self, k: int) -> bool:
+        """Whether samples may be lost or held back on their way to this process at step
+        k: a message fault (drop, delay, duplicate, reorder, corrupt) acts on it, or a
+        partition is in force. (A ``slow`` robot is late, not lost: it is waited for.)"""
+        t = k * self.h_c
+        if partition_at(self.plan, t) is not None:
+            return True
+        hosts = set(self.hosts)
+        for e in self.plan.events:
+            to = e.params.get("to", ())
+            if e.kind in MESSAGE_KINDS and e.active(t) and (not to or hosts & set(to)):
+                return True
+        return False
 
     def extra_compute(self, rid: int, k: int) -> float:
         """Extra seconds robot rid's step takes at step k (the ``slow`` fault)."""

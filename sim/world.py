@@ -59,10 +59,6 @@ class StartupError(DrhccError, RuntimeError):
     exit_code = 1
 
 
-#: a step that goes quiet is closed in the order its data flows: first the waits for
-#: positions end (those robots then publish their centroids), then every wait
-CLOSING: tuple[str | None, ...] = ("positions", None)
-
 #: the kinds of message only the simulator publishes
 SIM_KINDS = ("pose", "world", "control", "scenario", "metrics", "faults")
 
@@ -432,20 +428,33 @@ class Simulator:
         not for speed: the wait ends early only once the step has gone ``step_timeout``
         [s] without news (``_news``), which a healthy swarm, however large or slow,
         never does. Then the step is closed (``sim/control`` ``close``) in the order its
-        data flows (``CLOSING``): first the agents stop waiting for positions and cut
-        their cells from what they have, so every robot's centroid comes; after another
-        ``step_timeout`` without news they stop waiting for anything (the staleness rule),
-        and the simulator waits for their plans until the step has gone ``step_timeout``
-        without news once more; a plan still missing then is missed (the robot holds
-        still). Events that queued up while the simulator did not run (it was busy, or
-        frozen) are handled before the silence is judged."""
+        data flows: first in part, naming the robots whose centroids are still to come
+        (``_centroids_due``): the agents stop waiting for positions and cut their cells
+        from what they have, so those centroids come, and wait for no other centroid;
+        after another ``step_timeout`` without news, for good: they stop waiting for
+        anything (the staleness rule). The simulator then waits for their plans until
+        the step has gone ``step_timeout`` without news once more; a plan still missing
+        then is missed (the robot holds still). Events that queued up while the
+        simulator did not run (it was busy, or frozen) are handled before the silence is
+        judged."""
         self.last_news = time.monotonic()
-        for phase in CLOSING:
+        for due in (self._centroids_due, None):  # in part, then for good
             if self._quiet_wait():
                 return
-            self.put(f"{self.prefix}/sim/control", self.close_payload(k, t, phase))
+            names = None if due is None else due()
+            self.put(f"{self.prefix}/sim/control", self.close_payload(k, t, names))
             self.last_news = time.monotonic()
         self._quiet_wait()
+
+    def _centroids_due(self) -> list[int]:
+        """The robots of the step that can answer and whose centroid has not come yet:
+        blocked, most likely, on a position that was lost."""
+        answering = self.alive if self.outage is None else self.alive | self.outage.robots
+        return sorted(
+            rid
+            for rid in self.pending
+            if rid not in self.reported and rid in answering and rid not in self.members.paused
+        )
 
     def _quiet_wait(self) -> bool:
         """Handle events until the step is complete (True) or has gone ``step_timeout``
@@ -591,10 +600,11 @@ class Simulator:
         """This simulator's ``stop`` at the current step (agents check who sends it)."""
         return stop_message(self.bus.nonce, self.k, self.scenario.params.h_c)
 
-    def close_payload(self, k: int, t: float, phase: str | None) -> bytes:
-        """This simulator's ``close`` of step k at t [s]: the agents stop waiting for the
-        positions of that step (``phase="positions"``), or for anything of it (None)."""
-        extra = {} if phase is None else {"phase": phase}
+    def close_payload(self, k: int, t: float, due: list[int] | None = None) -> bytes:
+        """This simulator's ``close`` of step k at t [s]: in part (``due``: the robots
+        whose centroids are still to come, the only ones still waited for), or for good
+        (None: nobody waits for anything of that step any more)."""
+        extra = {} if due is None else {"due": due}
         return protocol.encode("control", k, t, cmd="close", sim=self.bus.nonce, **extra)
 
     def _step(

@@ -233,3 +233,21 @@ def test_same_plan_and_seed_record_the_same_decisions_in_two_runs(tmp_path: Path
     assert all(da[s] == db[s] for s in common)
     overlap = len(upto(a) & upto(c)) / len(upto(a))
     assert overlap < 0.5, overlap
+
+
+def test_a_process_knows_when_its_links_may_lose_samples() -> None:
+    """LinkFaults.lossy: true while a message fault acts on what reaches the process (its
+    window, its receivers) or a partition is in force; a slowed robot is late, not
+    lost. Only then do an agent's waits end on a deadline (agents.node.agent)."""
+    events = [
+        {"t": 0.1, "kind": "drop", "rate": 0.5, "until": 0.2, "to": [5]},
+        {"t": 0.3, "kind": "partition", "groups": [[0, 1], [2, 3]]},
+        {"t": 0.4, "kind": "heal"},
+        {"t": 0.5, "kind": "slow", "extra": 0.1},
+    ]
+    plan = plan_from_table({"name": "windows", "events": events}, "test")
+    five, seven = LinkFaults(plan, [5], H_C), LinkFaults(plan, [7], H_C)
+    assert [five.lossy(k) for k in (5, 10, 19, 20, 25)] == [False, True, True, False, False]
+    assert not any(seven.lossy(k) for k in (10, 15, 19))  # the drop is only to robot 5
+    assert all(seven.lossy(k) for k in (30, 35, 39)) and not seven.lossy(40)  # split
+    assert not five.lossy(55)  # slow

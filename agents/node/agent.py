@@ -78,6 +78,10 @@ VIEW_MARGIN_MOVES = 5.0
 #: [tile sides] the view of a robot whose first cell is not known (one added at run time)
 FIRST_VIEW_TILES = 3.0
 IDLE_WAIT = 0.5  # [s] an idle agent looks at least this often whether its simulator is lost
+#: while a link fault may lose samples, each of a step's waits (the world, positions,
+#: centroids) also ends after a third of the step timeout, the deadline the user chose
+#: for a lossy swarm, so that a robot that waited out all three still meets it
+LOSSY_WAITS = 3
 
 
 class LinkHook(Protocol):
@@ -87,6 +91,8 @@ class LinkHook(Protocol):
     log: list[list[Any]]
 
     def filter(self, ev: Event, swarm: str) -> list[tuple[float, Event]]: ...
+
+    def lossy(self, k: int) -> bool: ...
 
     def extra_compute(self, rid: int, k: int) -> float: ...
 
@@ -116,10 +122,13 @@ class World:
     stop: bool = False
     #: the newest step the simulator has told of (a world or a pose), -1 before any
     newest: int = -1
-    #: the newest steps the simulator closed (``sim/control`` ``close``): for the waits
-    #: for positions (and the world), and for every wait (the centroids')
-    closed_positions: int = -1
+    #: the newest step the simulator closed for good (``sim/control`` ``close``): nobody
+    #: waits for anything of it any more
     closed: int = -1
+    #: the newest step closed in part (a ``close`` with ``due``), and its due robots: the
+    #: waits for positions end, and those for centroids but the due robots' (to come)
+    closed_part: tuple[int, frozenset[int]] = (-1, frozenset())
+    closes: int = 0  # how many closes came: a waiting robot looks again after one
     sim_gone_since: float | None = None  # [s] monotonic time the sim's token vanished
     sim_seen: set[str] = field(default_factory=set)  # nonces of the sim tokens seen alive
     holders: trust.TokenHolders = field(default_factory=trust.TokenHolders)
@@ -165,10 +174,18 @@ class World:
 
     def over(self, k: int, positions: bool = False) -> bool:
         """Whether step k is over for the waits of this process (``positions``: for the
-        waits for positions and the world): the simulator closed it, or told of a later
-        step (it starts one only once it is done with the last)."""
-        closed = max(self.closed, self.closed_positions) if positions else self.closed
-        return closed >= k or self.newest > k
+        waits for positions and the world, which a close in part ends too): the
+        simulator closed it, or told of a later step (it starts one only once it is done
+        with the last)."""
+        if self.closed >= k or self.newest > k:
+            return True
+        return positions and self.closed_part[0] >= k
+
+    def released(self, k: int, rid: int) -> bool:
+        """Whether a wait for robot rid's centroid (or plan) of step k is over: a close
+        in part of step k that does not name rid among the robots still to come."""
+        part_k, due = self.closed_part
+        return part_k >= k and rid not in due
 
     def members_at(self, k: int) -> Members | None:
         """The world of step k, else the newest one before it (None: none yet)."""
@@ -214,6 +231,10 @@ class Robot:
     in_view: dict[int, int] = field(default_factory=dict)  # id -> step it came into view
     awaiting: set[int] = field(default_factory=set)  # expected, not heard yet this step
     exact_view: bool = True  # the world of this step was heard (not an older one)
+    pose_seen: int = -1  # a pose whose world has not come yet
+    #: [s] monotonic: while a link fault may lose what it waits for, a wait ends then too
+    #: (the user's short deadline: a third of the step timeout), else never (inf)
+    deadline: float = math.inf
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
     own_plan: FloatArray | None = None
@@ -221,8 +242,10 @@ class Robot:
     t_phase: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     stale: int = 0  # waits the step's close ended: the step went on with older data
-    #: the neighbours it waits for in the centroids phase, as World.heard counted them
+    #: the neighbours it waits for in the centroids phase, as World.heard counted them,
+    #: and how many closes had come when it began to (World.closes)
     waiting: dict[int, int] = field(default_factory=dict)
+    closes_seen: int = 0
     #: in the cut phase: its cell of this step, and whether it is exact (its centroid
     #: may stand for the true one); its metrics come with the others' of the round
     cell: Cell | None = None
@@ -446,11 +469,12 @@ class AgentProcess:
                 trust.check_control(m, self.setup.sim, w.sim_seen, w.newest, w.stale_limit)
                 if m["cmd"] == "stop":
                     w.stop = True
-                elif m["cmd"] == "close" and m.get("phase") == "positions":
-                    w.closed_positions = max(w.closed_positions, m["k"])
-                    self._due.update(self.robots)
                 elif m["cmd"] == "close":
-                    w.closed = max(w.closed, m["k"])
+                    if "due" not in m:
+                        w.closed = max(w.closed, m["k"])
+                    elif m["k"] >= w.closed_part[0]:
+                        w.closed_part = (m["k"], frozenset(m["due"]))
+                    w.closes += 1
                     self._due.update(self.robots)
             elif kind == "faults":
                 self._new_link_table(self._from_sim("faults", ev.payload)["faults"])
@@ -631,9 +655,19 @@ class AgentProcess:
 
     def _enter(self, robot: Robot, phase: str, now: float) -> None:
         """The robot starts waiting in ``phase`` at monotonic time ``now`` [s]: until what
-        it waits for has come, or the step is over (``World.over``)."""
+        it waits for has come, or the step is over (``World.over``), or, while a link
+        fault may lose it (``LinkHook.lossy``), a third of the step timeout has passed."""
         robot.phase, robot.t_phase = phase, now
         robot.waiting = {}
+        robot.deadline = self._deadline(robot.k, now)
+
+    def _deadline(self, k: int, now: float) -> float:
+        """[s] monotonic end of a wait begun at ``now`` in step k: the user's short
+        deadline (``LOSSY_WAITS`` per step timeout) while this process's links may lose
+        samples, else none: lockstep waits for liveness."""
+        if self.link is not None and self.link.lossy(k):
+            return now + self.setup.step_timeout / LOSSY_WAITS
+        return math.inf
 
     def advance(self, robot: Robot, now: float) -> bool:
         """Move one robot through as many phases as its data allows; True if it moved.
@@ -641,12 +675,14 @@ class AgentProcess:
         Lockstep waits for liveness, not for speed: a robot waits for what it expects
         from robots whose tokens are alive until it has come or the step is over
         (``World.over``: the simulator closed it, having heard nothing new for its step
-        timeout, or moved on). A robot still in a step the simulator has moved on from
-        gives that step up (the simulator held it still) and takes the new one."""
+        timeout, or moved on), or, while a link fault may lose it, its deadline passed
+        (``_deadline``). A robot still in a step the simulator has moved on from gives
+        that step up (the simulator held it still) and takes the new one."""
         moved = False
         w = self.world
         if robot.phase != "pose" and w.newest > robot.k:  # its plan is missed already
             robot.phase, robot.cell, robot.waiting = "pose", None, {}
+            robot.deadline = math.inf
         if robot.phase == "pose":
             pose = w.poses.get(robot.id)
             if pose is None or pose[0] <= robot.k:
@@ -654,8 +690,11 @@ class AgentProcess:
             k = pose[0]
             members = w.members.get(k)
             if members is None:  # the world of step k is published just before its poses
-                if not w.over(k, positions=True):
+                if robot.pose_seen != k:
+                    robot.pose_seen, robot.deadline = k, self._deadline(k, now)
+                if not w.over(k, positions=True) and now < robot.deadline:
                     return False
+                robot.deadline = math.inf
                 members = w.members_at(k)  # lost: the newest world before it
             robot.exact_view = members is not None and members.k == k
             robot.k, robot.position = k, pose[1]
@@ -673,7 +712,7 @@ class AgentProcess:
             moved = True
         if robot.phase == "positions":
             missing = robot.awaiting  # emptied as their positions come (handle)
-            over = w.over(robot.k, positions=True)
+            over = w.over(robot.k, positions=True) or now >= robot.deadline
             if missing and not over:
                 self._wait_on(robot, missing)
                 return moved
@@ -700,8 +739,13 @@ class AgentProcess:
             robot.phase = "cut"  # its centroid comes in _measure, with the others' cut now
             return True
         if robot.phase == "centroids":
-            over = w.over(robot.k)
-            if robot.waiting and not over and not self._heard_anew(robot.waiting):
+            over = w.over(robot.k) or now >= robot.deadline
+            if (
+                robot.waiting
+                and not over
+                and robot.closes_seen == w.closes
+                and not self._heard_anew(robot.waiting)
+            ):
                 self._wait_on(robot, robot.waiting)
                 return moved
             for j in robot.neighbours:
@@ -726,14 +770,16 @@ class AgentProcess:
                 and robot.k > 0
                 and (robot.k - 1) not in w.plans.get(j, {})
             ]
+            waiting = [j for j in waiting if not w.released(robot.k, j)]
             if waiting and not over:
                 robot.waiting = {j: w.heard[j] for j in waiting}
+                robot.closes_seen = w.closes
                 self._wait_on(robot, robot.waiting)
                 return moved
             robot.waiting = {}
             robot.stale += bool(waiting)
             self._solve(robot, now)
-            robot.phase = "pose"
+            robot.phase, robot.deadline = "pose", math.inf
             moved = True
         return moved
 
@@ -942,7 +988,7 @@ class AgentProcess:
         except (ArithmeticError, ValueError) as err:
             self.world.dropped.drop("compute_error")
             print(f"drhcc agent: robot {robot.id}, step {robot.k}: {err!r}", file=sys.stderr)
-            robot.phase, robot.cell = "pose", None
+            robot.phase, robot.cell, robot.deadline = "pose", None, math.inf
             return False
 
     def run(self) -> None:
@@ -958,11 +1004,12 @@ class AgentProcess:
             self._flush()
             if self._due:
                 continue
-            # nothing to do until something arrives (or a held sample is due); wake up
-            # at least every IDLE_WAIT to see whether the simulator is lost
-            wait = min(self._held[0][0] - now, IDLE_WAIT) if self._held else IDLE_WAIT
-            ev = self.bus.next_event(wait if wait > 0 else 0)
-            if ev is None:  # a quiet spell: every robot looks again, whatever it waits for
+            # nothing to do until something arrives, a held sample or a lossy wait is due;
+            # wake up at least every IDLE_WAIT to see whether the simulator is lost
+            wakes = [IDLE_WAIT + now, *(r.deadline for r in self.robots.values())]
+            wakes += [self._held[0][0]] if self._held else []
+            ev = self.bus.next_event(max(min(wakes) - now, 0.0))
+            if ev is None:  # a quiet spell or a deadline: every robot looks again
                 self._due.update(self.robots)
             else:
                 self._receive(ev)

@@ -241,7 +241,8 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
     # sim: the nonce of the simulator's token (alive/sim/<sim>), whose controls count
     "scenario": {"faults": _map, "stale_limit": _int, "sim": _str},
     # the simulator names itself in everything only it publishes to agents
-    "control": {"sim": _str, "phase": _str},
+    # due: in a close, the robots whose centroids of step k are still to come
+    "control": {"sim": _str, "due": _ids},
     "pose": {"sim": _str},
     "world": {"sim": _str},
     "faults": {"sim": _str},
