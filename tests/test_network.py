@@ -131,7 +131,7 @@ def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]
 
 
 def _wait_for_progress(proc: subprocess.Popen[str]) -> None:
-    """Block until the run prints its first progress line (a tenth of the way)."""
+    """Block until the run prints its first progress line (after its first step)."""
     assert proc.stderr is not None
     lines = []
     while "residual" not in (line := proc.stderr.readline()):  # after the router line

@@ -32,7 +32,7 @@ def test_a_frozen_simulator_keeps_its_robots_and_the_swarm_converges(tmp_path: P
         assert run.stderr is not None
         pids = _pids(run.stderr.readline())
         lines: list[str] = []
-        while "residual" not in (line := run.stderr.readline()):  # a tenth of the run done
+        while "residual" not in (line := run.stderr.readline()):  # stepping has begun
             assert line, "".join(lines)
             lines.append(line)
         os.kill(run.pid, signal.SIGSTOP)

@@ -10,7 +10,8 @@ class Progress:
     """Redraws ``[#####.....] t = 0.12 / 3.00 s  residual 1.2e-03 m`` in place.
 
     On a terminal the line is redrawn at most every ``every`` updates; elsewhere (logs,
-    CI) a line is written each time another tenth of the duration has passed.
+    CI) a line is written after the first update, so a log shows at once that the run
+    is stepping, and then each time another tenth of the duration has passed.
     """
 
     def __init__(
@@ -35,7 +36,7 @@ class Progress:
         if self.tty and self._count % self.every == 0:
             self.stream.write("\r" + self._last)
             self.stream.flush()
-        elif not self.tty and int(frac * 10) > self._tenths:
+        elif not self.tty and (self._count == 1 or int(frac * 10) > self._tenths):
             self._tenths = int(frac * 10)
             self.stream.write(self._last + "\n")
             self.stream.flush()
