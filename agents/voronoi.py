@@ -17,10 +17,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from agents.arrays import FloatArray
 from agents.density import Density
@@ -31,6 +31,9 @@ from agents.integrate import (
     polygon_moments_uniform,
 )
 from agents.region import ConvexRegion
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 BOUNDARY = -1
 #: relative edge length [1/m * diam] below which a shared edge is a mere touch
@@ -232,6 +235,10 @@ def all_cells(region: ConvexRegion, ids: Sequence[int], positions: FloatArray) -
             voronoi_cell(region, rid, positions[i], ids[:i] + ids[i + 1 :], positions[rows != i])
             for i, rid in enumerate(ids)
         ]
+    # imported here: scipy.spatial costs about 0.3 s of CPU to import, paid by every agent
+    # process at start-up otherwise, and agents never tessellate the whole swarm
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(positions)
     dist, near = tree.query(positions, k=FIRST_K + 1)
     rows = np.arange(n)

@@ -130,13 +130,17 @@ def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]
     return proc, [int(p) for p in line.split("pids")[1].split()]
 
 
-def _wait_for_progress(proc: subprocess.Popen[str]) -> None:
-    """Block until the run prints its first progress line (after its first step)."""
+def _wait_for_progress(proc: subprocess.Popen[str], t: float = 0.0) -> None:
+    """Block until the run prints a progress line at sim time >= t [s] (the first comes
+    after its first step, then one each tenth of the duration)."""
     assert proc.stderr is not None
     lines = []
-    while "residual" not in (line := proc.stderr.readline()):  # after the router line
-        assert line, lines  # EOF: the run ended without stepping
+    while True:
+        line = proc.stderr.readline()
+        assert line, lines  # EOF: the run ended without getting there
         lines.append(line)
+        if "residual" in line and float(line.split("t = ")[1].split()[0]) >= t:
+            return
 
 
 def _reap(proc: subprocess.Popen[str]) -> None:
@@ -177,7 +181,9 @@ def test_sigkilled_simulator_leaves_a_replayable_recording(
     grace = 2.0  # [s]
     proc, pids = _start_run(tmp_path, "--sim-grace", str(grace))
     try:
-        _wait_for_progress(proc)
+        # 30 updates done: the first 10 were written 20 networked steps ago, far more
+        # than the recorder's flush interval (0.1 s), so they are on disk
+        _wait_for_progress(proc, t=0.3)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         # the sim's token vanishes within its lease (1 s), then the grace runs out

@@ -74,16 +74,17 @@ def _mismatches(sc: Scenario, net: RunResult, reports: dict[tuple[int, int], dic
 
 CASES = {
     "gaussian-20": (lambda: load_scenario("paper-gaussian-20"), 60),
-    "swarm-200": (lambda: load_scenario("swarm-200"), 20),
+    "swarm-1000": (lambda: load_scenario("swarm-1000"), 10),
     "corner-60": (lambda: _corner_swarm(60), 80),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_every_agent_cuts_the_simulators_cell_on_every_step(case: str, tmp_path: Path) -> None:
-    """Fault-free lockstep with 20 agent processes: no agent's neighbour set or centroid
-    differs from the simulator's, on any step, and the trajectory equals the in-process
-    run to the bit; each process received a share of the swarm's samples, not all."""
+    """Fault-free lockstep with 20 agent processes, up to 1000 robots at the default
+    options: no agent's neighbour set or centroid differs from the simulator's, on any
+    step, and the trajectory equals the in-process run to the bit; each process received
+    a share of the swarm's samples, not all."""
     make, updates = CASES[case]
     sc = _steps(make(), updates)
     # the default step timeout: lockstep waits for liveness, so a loaded machine is slow,
