@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from agents.node import protocol
+from agents.node.bus import LEASE_MS
 from agents.voronoi import all_cells, cell_metrics
 from sim.launcher import run_zenoh
 from sim.local import run_local
@@ -82,14 +83,17 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES))
 def test_every_agent_cuts_the_simulators_cell_on_every_step(case: str, tmp_path: Path) -> None:
     """Fault-free lockstep with 20 agent processes, up to 1000 robots at the default
-    options: no agent's neighbour set or centroid differs from the simulator's, on any
+    step timeout: no agent's neighbour set or centroid differs from the simulator's, on any
     step, and the trajectory equals the in-process run to the bit; each process received
     a share of the swarm's samples, not all."""
     make, updates = CASES[case]
     sc = _steps(make(), updates)
     # the default step timeout: lockstep waits for liveness, so a loaded machine is slow,
-    # not inexact
-    net = run_zenoh(sc, tmp_path)
+    # not inexact. The first steps of 1000 robots saturate the 2 cores for seconds, and a
+    # 1 s lease (the default) then lapses now and then: a robot's token vanishes for a
+    # moment and the step does not wait for it (docs/reliability.md, "Lease lapses")
+    lease = 4000 if len(sc.ids) >= 1000 else LEASE_MS
+    net = run_zenoh(sc, tmp_path, lease_ms=lease)
     local = run_local(sc)
     assert net.exact and net.missed == 0 and net.stale == 0 and net.inexact == 0
     assert len(net.steps) == len(local.steps)

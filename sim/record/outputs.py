@@ -269,7 +269,8 @@ def exactness_warning(summary: dict[str, Any]) -> str | None:
     return (
         f"warning: not exact: {summary.get('inexact_steps', 0)} of {summary['steps'] + 1} "
         f"updates planned on data that was not the in-process run's ({why}); with no fault "
-        f"injected, the step timeout ran out: raise --step-timeout"
+        "injected, the machine stalled for longer than the step timeout, or a robot's link "
+        "lapsed under load (its lease): raise --step-timeout, or --lease"
     )
 
 
