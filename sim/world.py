@@ -449,12 +449,16 @@ class Simulator:
     def _centroids_due(self) -> list[int]:
         """The robots of the step that can answer and whose centroid has not come yet:
         blocked, most likely, on a position that was lost."""
+        can = self._can_answer()
+        return sorted(rid for rid in self.pending if rid not in self.reported and can(rid))
+
+    def _can_answer(self) -> Callable[[int], bool]:
+        """Whether a robot can answer this step, so is waited for: its token is alive
+        (or the simulator is in an outage of its own, after which it comes back), and it
+        is not paused by a fault (frozen: its token goes once its lease runs out)."""
         answering = self.alive if self.outage is None else self.alive | self.outage.robots
-        return sorted(
-            rid
-            for rid in self.pending
-            if rid not in self.reported and rid in answering and rid not in self.members.paused
-        )
+        paused = self.members.paused
+        return lambda rid: rid in answering and rid not in paused
 
     def _quiet_wait(self) -> bool:
         """Handle events until the step is complete (True) or has gone ``step_timeout``
@@ -782,12 +786,10 @@ class Simulator:
                 previous[cell.owner] = cell.neighbours
 
     def _step_complete(self) -> bool:
-        """Every robot in the world has sent its centroid and plan, or cannot: its token
-        is gone (and the simulator is not in an outage of its own, after which it comes
-        back), or it is paused by a fault (frozen: its token goes once its lease runs
-        out)."""
-        answering = self.alive if self.outage is None else self.alive | self.outage.robots
-        return all(rid not in answering or rid in self.members.paused for rid in self.pending)
+        """Every robot in the world has sent its centroid and plan, or cannot
+        (``_can_answer``)."""
+        can = self._can_answer()
+        return not any(can(rid) for rid in self.pending)
 
     # -- outages -------------------------------------------------------------------------
 

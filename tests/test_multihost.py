@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -61,6 +62,16 @@ def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in path if p))
 
 
+def _start(hosts: Hosts, host: str, args: list[str], **streams: Any) -> subprocess.Popen[str]:
+    """``python args`` in host's namespace, from the repository with ``_env()``; stdin,
+    stdout and stderr go to DEVNULL unless ``streams`` names them."""
+    std = {"stdin": subprocess.DEVNULL, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    return subprocess.Popen(
+        hosts.exec_argv(host, [sys.executable, *args]), cwd=ROOT, env=_env(), text=True,
+        **{**std, **streams},
+    )  # fmt: skip
+
+
 def _tail(path: Path, lines: int = 40) -> str:
     try:
         text = path.read_text(errors="replace")
@@ -92,7 +103,6 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
-    env = _env()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     secure: list[str] = []
     if size.endswith("secure"):
@@ -125,15 +135,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
             stdout = (logs / f"{name}.out").open("w")
             stderr = (logs / f"{name}.err").open("w")
             files += [stdout, stderr]
-            procs[name] = subprocess.Popen(
-                hosts.exec_argv(host, [sys.executable, *args]),
-                cwd=ROOT,
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=stdout,
-                stderr=stderr,
-                text=True,
-            )
+            procs[name] = _start(hosts, host, args, stdout=stdout, stderr=stderr)
         try:
             sim_rc = procs["sim"].wait(timeout=SIM_WAIT)
         except subprocess.TimeoutExpired:
@@ -231,7 +233,6 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     out = tmp_path / "run"
     logs = tmp_path / "logs"
     logs.mkdir()
-    env = _env()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     sim_cmd = [
         "-m", "sim.cli", "sim", SCENARIO, "--listen", endpoint, "--swarm", SWARM,
@@ -241,38 +242,14 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     files = []
     b_ids = {str(i) for i in range(10, 20)}  # as the watcher prints them
     try:
-        procs["sim"] = subprocess.Popen(
-            hosts.exec_argv("sim", [sys.executable, *sim_cmd]),
-            cwd=ROOT,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        watch = [sys.executable, "-m", "tests.swarm_watch", endpoint, SWARM]
-        procs["watch"] = subprocess.Popen(
-            hosts.exec_argv("sim", watch),
-            cwd=ROOT,
-            env=env,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-        )
+        procs["sim"] = _start(hosts, "sim", sim_cmd, stderr=subprocess.PIPE)
+        watch = ["-m", "tests.swarm_watch", endpoint, SWARM]
+        procs["watch"] = _start(hosts, "sim", watch, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         for name, host, ids in (("agent-a", "a", "0-9"), ("agent-b", "b", "10-19")):
             stderr = (logs / f"{name}.err").open("w")
             files.append(stderr)
-            argv = [sys.executable, "-m", "agents.node.agent", "--ids", ids]
-            procs[name] = subprocess.Popen(
-                hosts.exec_argv(host, [*argv, "--connect", endpoint, "--swarm", SWARM]),
-                cwd=ROOT,
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=stderr,
-                text=True,
-            )
+            argv = ["-m", "agents.node.agent", "--ids", ids, "--connect", endpoint]
+            procs[name] = _start(hosts, host, [*argv, "--swarm", SWARM], stderr=stderr)
         until = time.monotonic() + SIM_WAIT
         while not (words := _next_line(procs["watch"], until, "step 20").split()) or not (
             words[0] == "metrics" and int(words[1]) >= 20  # the swarm is under way

@@ -251,6 +251,11 @@ class Robot:
     cell: Cell | None = None
     cell_exact: bool = False
 
+    def to_pose(self) -> None:
+        """The robot leaves its step (done, given up or failed): it waits for its next
+        pose, with no cell, no wait and no deadline."""
+        self.phase, self.cell, self.waiting, self.deadline = "pose", None, {}, math.inf
+
 
 def parse_ids(text: str) -> list[int]:
     """``"3"``, ``"0-9"`` or ``"0-4,7,9-10"`` -> sorted unique ids."""
@@ -681,8 +686,7 @@ class AgentProcess:
         moved = False
         w = self.world
         if robot.phase != "pose" and w.newest > robot.k:  # its plan is missed already
-            robot.phase, robot.cell, robot.waiting = "pose", None, {}
-            robot.deadline = math.inf
+            robot.to_pose()
         if robot.phase == "pose":
             pose = w.poses.get(robot.id)
             if pose is None or pose[0] <= robot.k:
@@ -776,10 +780,9 @@ class AgentProcess:
                 robot.closes_seen = w.closes
                 self._wait_on(robot, robot.waiting)
                 return moved
-            robot.waiting = {}
             robot.stale += bool(waiting)
             self._solve(robot, now)
-            robot.phase, robot.deadline = "pose", math.inf
+            robot.to_pose()
             moved = True
         return moved
 
@@ -988,7 +991,7 @@ class AgentProcess:
         except (ArithmeticError, ValueError) as err:
             self.world.dropped.drop("compute_error")
             print(f"drhcc agent: robot {robot.id}, step {robot.k}: {err!r}", file=sys.stderr)
-            robot.phase, robot.cell, robot.deadline = "pose", None, math.inf
+            robot.to_pose()
             return False
 
     def run(self) -> None:
