@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -170,6 +171,33 @@ def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
         assert all(pid_gone(pid, 15.0) for pid in pids)
     finally:
         _reap(proc)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_an_agent_still_waiting_for_its_router_obeys_a_signal(sig: signal.Signals) -> None:
+    """An agent started before its router waits for it without end, and still leaves at
+    once, cleanly, on SIGTERM or Ctrl-C. The listener here is a bare TCP socket that
+    speaks no Zenoh: its accept shows the agent is past start-up and connecting."""
+    with socket.create_server(("127.0.0.1", 0)) as listener:
+        port = listener.getsockname()[1]
+        listener.settimeout(60)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "agents.node.agent", "--ids", "0"]
+            + ["--connect", f"tcp/127.0.0.1:{port}"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            conn, _ = listener.accept()
+            conn.close()
+            proc.send_signal(sig)
+            assert proc.wait(timeout=15) == 0, proc.stderr.read() if proc.stderr else ""
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=30)
 
 
 def test_sigkilled_simulator_leaves_a_replayable_recording(

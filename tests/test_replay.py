@@ -295,7 +295,7 @@ class _FakeBus:
 
     instances: list[_FakeBus] = []
 
-    def __init__(self, config: Any) -> None:
+    def __init__(self, config: Any, inline_callbacks: bool = False) -> None:
         self.config = config
         self.put_calls: list[tuple[str, bytes]] = []
         self.closed = False

@@ -49,6 +49,7 @@ from agents.node.bus import (
     Bus,
     Event,
     make_config,
+    open_when_reachable,
 )
 from agents.node.tls import SecureDir, SecureDirError
 from agents.node.view import Members, TileView
@@ -1105,9 +1106,14 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
     try:
-        bus = Bus(
-            make_config(
-                "client", connect=connect, lease_ms=args.lease, secure=secure, identity=identity
+        bus = open_when_reachable(
+            lambda timeout_ms: make_config(
+                "client",
+                connect=connect,
+                lease_ms=args.lease,
+                connect_timeout_ms=timeout_ms,
+                secure=secure,
+                identity=identity,
             ),
             inline_callbacks=True,
         )

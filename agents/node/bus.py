@@ -29,6 +29,7 @@ MIN_LEASE_MS, MAX_LEASE_MS = 100, 600_000  # below 100 ms a busy machine gives f
 KEEP_ALIVE = 4  # keep-alives per lease
 TX_QUEUE_BATCHES = 16
 WAIT_BEFORE_DROP_US = 500_000  # [us]
+CONNECT_TRY_MS = 1000  # [ms] one try of a client that waits for its router
 #: where ``drhcc sim`` listens and agents and tools connect unless told otherwise
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -124,6 +125,22 @@ def make_config(
     if access is not None:
         cfg.insert_json5("access_control", json.dumps(access))
     return cfg
+
+
+def open_when_reachable(
+    config: Callable[[int], zenoh.Config], inline_callbacks: bool = False
+) -> Bus:
+    """A client's Bus, however long its router takes to come up: ``config(timeout_ms)``
+    makes the config of one try of ``CONNECT_TRY_MS``. Between tries this thread runs
+    Python again, so a SIGTERM or Ctrl-C stops a process whose router is not up yet; a
+    single unbounded ``zenoh.open`` waits in Rust, and the signal's handler with it,
+    until a router answers. Errors other than an unreachable router are raised."""
+    while True:
+        try:
+            return Bus(config(CONNECT_TRY_MS), inline_callbacks)
+        except zenoh.ZError as err:
+            if "Unable to connect" not in str(err):
+                raise
 
 
 class Bus:

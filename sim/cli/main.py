@@ -31,6 +31,7 @@ from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
+    from agents.node.bus import Bus
     from agents.node.tls import SecureDir
     from faults.plan import FaultPlan
     from sim.record.live import LiveView
@@ -367,10 +368,40 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
 
 
-def _cmd_sim(args: argparse.Namespace) -> int:
-    from agents.node.bus import Bus, make_config
+def _sim_bus(args: argparse.Namespace, secure: SecureDir | None) -> Bus:
+    """``drhcc sim``'s session: a client of ``--connect`` (it waits for that router,
+    still obeying signals), else a router listening on ``--listen``."""
+    from agents.node.bus import Bus, make_config, open_when_reachable
     from agents.node.tls import SIM
     from sim.access import access_control
+
+    if args.connect:
+        return open_when_reachable(
+            lambda timeout_ms: make_config(
+                "client",
+                connect=args.connect,
+                lease_ms=args.lease,
+                connect_timeout_ms=timeout_ms,
+                secure=secure,
+                identity=SIM,
+            )
+        )
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    if secure is None:
+        _warn_if_open(listen)
+    access = access_control(secure) if secure is not None else None
+    config = make_config(
+        "router",
+        listen=listen,
+        lease_ms=args.lease,
+        secure=secure,
+        identity=SIM,
+        access=access,
+    )
+    return Bus(config)
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
@@ -380,23 +411,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     secure = _secure(args)
-    if args.connect:
-        config = make_config(
-            "client", connect=args.connect, lease_ms=args.lease, secure=secure, identity=SIM
-        )
-    else:
-        listen = args.listen or [DEFAULT_ENDPOINT]
-        if secure is None:
-            _warn_if_open(listen)
-        access = access_control(secure) if secure is not None else None
-        config = make_config(
-            "router",
-            listen=listen,
-            lease_ms=args.lease,
-            secure=secure,
-            identity=SIM,
-            access=access,
-        )
     progress = Progress(scenario.duration)
     sim_config = SimConfig(
         scenario,
@@ -410,7 +424,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     )
     live = _live(args, "drhcc sim")
     with (
-        Bus(config) as bus,
+        _sim_bus(args, secure) as bus,
         open_recorder(out_dir / "run.mcap", scenario, args.swarm, live) as rec,
     ):
         sim = make_simulator(
