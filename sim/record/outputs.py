@@ -175,7 +175,10 @@ def write_mcap(
         },
     }
     region = sc.region.vertices
-    with Recorder(path, metadata=meta) as rec:
+    # chunks close by size only, not every flush interval of wall time: written after
+    # the run, the file is the same bytes however busy the machine (a truncated copy
+    # keeps the same updates)
+    with Recorder(path, metadata=meta, flush_interval=math.inf) as rec:
         write_density(rec, sc.density, region, swarm)
         h_c = sc.params.h_c
         events = sorted(result.events, key=lambda e: e[0])
