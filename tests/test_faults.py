@@ -14,7 +14,7 @@ from sim.launcher import run_zenoh
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario
-from tests.processes import drhcc
+from tests.processes import drhcc, reap, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,7 +96,6 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
     """`drhcc faults kill 3` finds robot 3's process by its token and kills it; the
     running swarm removes it and goes on."""
     import json
-    import os
     import signal
 
     from sim.launcher import free_port
@@ -108,25 +107,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
         '[region]\nbox = [0, 0, 1, 1]\n[density]\nkind = "uniform"\n'
         "[robots]\ncount = 20\nseed = 1\n[timing]\nduration = 60.0\n"
     )
-    run = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sim.cli.main",
-            "run",
-            str(scenario),
-            "--hold",
-            "--port",
-            str(port),
-            "--out",
-            str(tmp_path / "out"),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    run = start_run(str(scenario), "--hold", "--port", str(port), "--out", str(tmp_path / "out"))
     try:
         assert run.stderr is not None
         lines = [run.stderr.readline() for _ in range(3)]  # agents, router, stepping
@@ -140,9 +121,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
         stdout, stderr = run.communicate(timeout=180)
         assert run.returncode == 0, stderr[-2000:]
     finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
     assert (tmp_path / "out" / "summary.json").exists(), stdout[-2000:] + stderr[-2000:]
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert [r["id"] for r in summary["removed"]] == [3]

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -19,29 +18,27 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from sim.local import run_local
 from sim.record.foxglove import METRICS_SCHEMA, log_message, write_foxglove
 from sim.record.outputs import scene_due, write_mcap
 from sim.record.recording import Recorder
 from sim.record.replay import inspect_text, load_recording
 from sim.records import RunResult
-from sim.scenario import load_scenario
 
 SWARM = "local"
 SCENE_HZ = 20.0  # every 5th update at h_c = 0.01 s, plus the last
 EVENTS = [(0.0, "arrived robot 20"), (0.035, "removed robot 3 (lost)"), (0.07, "fault: cut")]
 
 
-@cache
-def _result() -> RunResult:
-    result = run_local(load_scenario("paper-uniform-20", duration=0.1))
-    return dataclasses.replace(result, events=list(EVENTS))
+@pytest.fixture(scope="module")
+def result(uniform_run: RunResult) -> RunResult:
+    """The shared local run, with a few events of each kind."""
+    return dataclasses.replace(uniform_run, events=list(EVENTS))
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def recording(tmp_path_factory: pytest.TempPathFactory, result: RunResult) -> Path:
     path = tmp_path_factory.mktemp("fox") / "run.mcap"
-    write_mcap(path, _result(), scene_hz=SCENE_HZ)
+    write_mcap(path, result, scene_hz=SCENE_HZ)
     return path
 
 
@@ -68,14 +65,13 @@ def _topic(kind: str) -> str:
     return f"drhcc/{SWARM}/foxglove/{kind}"
 
 
-def test_scene_spheres_are_the_recorded_positions(recording: Path) -> None:
+def test_scene_spheres_are_the_recorded_positions(recording: Path, result: RunResult) -> None:
     """One protobuf SceneUpdate per scene update (the scene rate's), each robot's sphere
     at exactly the world/positions of the same update, cube at its centroid."""
     msgs = _read(recording)
     scenes = msgs[_topic("scene")]
     positions = {m[3]["k"]: m[3] for m in msgs[f"drhcc/{SWARM}/world/positions"]}
     centroids = {m[3]["k"]: m[3] for m in msgs[f"drhcc/{SWARM}/world/centroids"]}
-    result = _result()
     h_c = result.scenario.params.h_c
     want = [s.k for s in result.steps if scene_due(s.k, h_c, SCENE_HZ, final=s.plans is None)]
     assert 2 < len(want) < len(result.steps)
@@ -101,13 +97,12 @@ def test_scene_spheres_are_the_recorded_positions(recording: Path) -> None:
         assert (robots[0].timestamp.seconds, robots[0].timestamp.nanos) == divmod(t_ns, 10**9)
 
 
-def test_cells_close_and_plans_start_at_the_robot(recording: Path) -> None:
+def test_cells_close_and_plans_start_at_the_robot(recording: Path, result: RunResult) -> None:
     """Each cell is a LINE_LOOP of the recorded cell's vertices (closed by the type,
     the first vertex not repeated); the plan a LINE_STRIP from the position; the
     region a LINE_LOOP of its vertices."""
     msgs = _read(recording)
     cells = {m[3]["k"]: m[3] for m in msgs[f"drhcc/{SWARM}/world/cells"]}
-    result = _result()
     region = result.scenario.region.vertices
     for _, _, message, scene in msgs[_topic("scene")]:
         k = round(message.publish_time / 1e9 / result.scenario.params.h_c)
@@ -147,10 +142,9 @@ def test_log_is_the_run_events(recording: Path) -> None:
         assert log.name == "drhcc"
 
 
-def test_metrics_channel_every_update(recording: Path) -> None:
+def test_metrics_channel_every_update(recording: Path, result: RunResult) -> None:
     """JSON metrics for Foxglove's plots: every update's residual, J, H* as run."""
     metrics = _read(recording)[_topic("metrics")]
-    result = _result()
     assert len(metrics) == len(result.steps)
     for (schema, channel, _, payload), step in zip(metrics, result.steps, strict=True):
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
@@ -164,12 +158,12 @@ def test_metrics_channel_every_update(recording: Path) -> None:
         }
 
 
-def test_density_grid_once(recording: Path) -> None:
+def test_density_grid_once(recording: Path, result: RunResult) -> None:
     """One foxglove.Grid of phi (float32) over the region's bounding box."""
     (grid_msg,) = _read(recording)[_topic("density")]
     schema, _, _, grid = grid_msg
     assert schema.name == "foxglove.Grid"
-    sc = _result().scenario
+    sc = result.scenario
     lo = sc.region.vertices.min(axis=0)
     hi = sc.region.vertices.max(axis=0)
     cols = grid.column_count
@@ -184,17 +178,17 @@ def test_density_grid_once(recording: Path) -> None:
     assert math.isclose(float(phi[1, 2]), want, rel_tol=1e-6)
 
 
-def test_replay_and_inspect_still_read_it(recording: Path) -> None:
+def test_replay_and_inspect_still_read_it(recording: Path, result: RunResult) -> None:
     """The Foxglove channels do not disturb replay and inspect."""
     replayed, info = load_recording(recording)
-    assert info.complete and len(replayed.steps) == len(_result().steps)
+    assert info.complete and len(replayed.steps) == len(result.steps)
     text = inspect_text(recording)
     assert _topic("scene") in text and _topic("log") in text
 
 
-def test_scene_skips_unknown_robots(tmp_path: Path) -> None:
+def test_scene_skips_unknown_robots(tmp_path: Path, result: RunResult) -> None:
     """A robot with NaN position and centroid and an empty cell has an empty entity."""
-    step = _result().steps[0]
+    step = result.steps[0]
     positions = step.positions.copy()
     centroids = step.centroids.copy()
     positions[3] = np.nan
@@ -203,7 +197,7 @@ def test_scene_skips_unknown_robots(tmp_path: Path) -> None:
     cells[3] = np.zeros((0, 2))
     rec = dataclasses.replace(step, positions=positions, centroids=centroids, cells=cells)
     with Recorder(tmp_path / "x.mcap") as recorder:
-        write_foxglove(recorder, rec, _result().ids, SWARM, dt=0.01)
+        write_foxglove(recorder, rec, result.ids, SWARM, dt=0.01)
     ((_, _, _, scene),) = _read(tmp_path / "x.mcap")[_topic("scene")]
     entity = scene.entities[3]
     assert entity.id == "robot/3"

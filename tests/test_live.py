@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import signal
 import struct
 import subprocess
@@ -25,7 +24,7 @@ from sim.launcher import free_port
 from sim.record.foxglove import foxglove_channels
 from sim.record.live import LiveView, parse_address
 from sim.record.recording import read_messages
-from tests.processes import ROOT, drhcc, start_run
+from tests.processes import ROOT, drhcc, reap, start_run
 
 SWARM = "live"
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -199,9 +198,7 @@ def test_a_running_swarm_is_seen_live(tmp_path: Path) -> None:
         if fault is not None and fault.poll() is None:
             fault.kill()
             fault.wait(timeout=30)
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
     assert client.ops[0] == "serverInfo" and "advertise" in client.ops
     assert not client.statuses, client.statuses  # no subscription refused
     for suffix in ("scene", "log", "metrics", "density"):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -13,31 +12,23 @@ import pytest
 from PIL import Image, ImageChops
 
 from sim.cli.main import main
-from sim.local import run_local
 from sim.record.figures import _colors
 from sim.record.movie import Movie, frame_steps, step_cells, write_movie
 from sim.record.outputs import _step_messages, write_outputs
 from sim.record.recording import Recorder
 from sim.record.replay import WORLD_KINDS, load_recording
 from sim.records import RunResult, StepRecord
-from sim.scenario import load_scenario
 from tests.processes import drhcc
 
 GONE = 7  # the robot removed in the zenoh-shaped recording
 GONE_AT = 4  # ... at this update
 
 
-@cache
-def _run() -> RunResult:
-    """paper-uniform-20 for 0.1 s in process: 11 updates."""
-    return run_local(load_scenario("paper-uniform-20", duration=0.1))
-
-
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def recording(tmp_path_factory: pytest.TempPathFactory, uniform_run: RunResult) -> Path:
     """The local run's run.mcap, its cells recorded at the first and last update only."""
     out = tmp_path_factory.mktemp("run")
-    write_outputs(_run(), out, scene_hz=0.0)
+    write_outputs(uniform_run, out, scene_hz=0.0)
     return out / "run.mcap"
 
 
@@ -65,14 +56,16 @@ def test_frame_steps_spread_evenly_with_the_first_and_last() -> None:
     assert len(set(np.diff(steps))) <= 2  # strides of 6 and 7
 
 
-def test_cells_missing_from_the_recording_are_cut_again(recording: Path) -> None:
+def test_cells_missing_from_the_recording_are_cut_again(
+    recording: Path, uniform_run: RunResult
+) -> None:
     """An update recorded without cells gets them from its positions, the same as the
     run's own (the local run cuts them with the same all_cells)."""
     result, _ = load_recording(recording)
     middle = result.steps[5]
     assert all(len(c) == 0 for c in middle.cells)
     cut = step_cells(result, middle)
-    for got, want in zip(cut, _run().steps[5].cells, strict=True):
+    for got, want in zip(cut, uniform_run.steps[5].cells, strict=True):
         np.testing.assert_allclose(got, want, atol=1e-12)
     first = result.steps[0]  # recorded with its cells: drawn as recorded
     assert all(len(c) >= 3 for c in first.cells)
@@ -104,11 +97,11 @@ def test_movie_of_a_local_run_shows_the_robots_where_they_were(
     assert moved.sum() > 10
 
 
-def _with_removal(path: Path) -> RunResult:
+def _with_removal(path: Path, uniform_run: RunResult) -> RunResult:
     """A recording shaped like a zenoh run's (swarm s1) of the local run's first 8
     updates in which robot GONE is lost at update GONE_AT: absent from its rows from
     then on, a ``removed`` world event at its time; cells at the first and last update."""
-    run = _run()
+    run = uniform_run
     sc = run.scenario
     meta = {
         "scenario": {"name": sc.name, "source": sc.source, "table": json.dumps(sc.table)},
@@ -154,11 +147,13 @@ def _is_red(pixels: np.ndarray) -> bool:
     return bool((np.abs(pixels.astype(float) - red).max(axis=-1) < 30).any())
 
 
-def test_a_removal_is_marked_from_the_frame_of_its_event_on(tmp_path: Path) -> None:
+def test_a_removal_is_marked_from_the_frame_of_its_event_on(
+    tmp_path: Path, uniform_run: RunResult
+) -> None:
     """The red X of a removed robot appears at its last position in the frame of the
     removal and stays; before, nothing red is there (the robot itself is)."""
     path = tmp_path / "zenoh.mcap"
-    original = _with_removal(path)
+    original = _with_removal(path, uniform_run)
     result, _ = load_recording(path)
     assert [r["id"] for r in result.removed] == [GONE]
     movie: Movie = write_movie(result, tmp_path / "removal.gif")
@@ -176,7 +171,9 @@ def test_a_removal_is_marked_from_the_frame_of_its_event_on(tmp_path: Path) -> N
     assert not np.array_equal(around[GONE_AT - 1], around[GONE_AT])
 
 
-def test_replay_writes_the_movie_of_a_truncated_recording(recording: Path, tmp_path: Path) -> None:
+def test_replay_writes_the_movie_of_a_truncated_recording(
+    recording: Path, tmp_path: Path, uniform_run: RunResult
+) -> None:
     """`drhcc replay cut.mcap --movie m.gif --frames 4`: the GIF of the updates the cut
     file still holds, at most 4 frames, and the command says where it is."""
     cut = tmp_path / "cut.mcap"
@@ -184,7 +181,7 @@ def test_replay_writes_the_movie_of_a_truncated_recording(recording: Path, tmp_p
     with cut.open("r+b") as f:
         f.truncate(int(0.6 * cut.stat().st_size))
     updates = len(load_recording(cut)[0].steps)
-    assert 4 < updates < len(_run().steps)
+    assert 4 < updates < len(uniform_run.steps)
     gif = tmp_path / "m.gif"
     out = drhcc("replay", str(cut), "--out", str(tmp_path / "rep"), "--movie", str(gif),
                 "--frames", "4", "--fps", "5", timeout=120)  # fmt: skip

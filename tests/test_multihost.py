@@ -9,7 +9,6 @@ host B .3); no traffic goes anywhere else.
 from __future__ import annotations
 
 import json
-import os
 import select
 import signal
 import subprocess
@@ -26,8 +25,8 @@ from agents.node import protocol
 from sim.record.recording import read_messages
 from tests.foxglove_log import log_text
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
+from tests.processes import ROOT, project_env
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "paper-uniform-20"
 SWARM = "mh"
 PORT = 7447
@@ -56,18 +55,12 @@ def hosts() -> Iterator[Hosts]:
         assert net.leftovers() == [], "namespaces left behind"
 
 
-def _env() -> dict[str, str]:
-    """This environment, with the project importable in every namespace's processes."""
-    path = [str(ROOT), os.environ.get("PYTHONPATH")]
-    return dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in path if p))
-
-
 def _start(hosts: Hosts, host: str, args: list[str], **streams: Any) -> subprocess.Popen[str]:
-    """``python args`` in host's namespace, from the repository with ``_env()``; stdin,
+    """``python args`` in host's namespace, from the repository with ``project_env()``; stdin,
     stdout and stderr go to DEVNULL unless ``streams`` names them."""
     std = {"stdin": subprocess.DEVNULL, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     return subprocess.Popen(
-        hosts.exec_argv(host, [sys.executable, *args]), cwd=ROOT, env=_env(), text=True,
+        hosts.exec_argv(host, [sys.executable, *args]), cwd=ROOT, env=project_env(), text=True,
         **{**std, **streams},
     )  # fmt: skip
 

@@ -22,7 +22,7 @@ from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import load_scenario
-from tests.processes import pid_gone
+from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,38 +116,9 @@ def test_malformed_payloads_are_counted_and_change_nothing(
 
 
 def _start_run(out: Path, *extra: str) -> tuple[subprocess.Popen[str], list[int]]:
-    """`drhcc run` in its own session; returns it and its agents' pids (from stderr)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "run", "paper-gaussian-20", "--out", str(out), *extra],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    assert proc.stderr is not None
-    line = proc.stderr.readline()
-    assert "agent processes, pids" in line, line
-    return proc, [int(p) for p in line.split("pids")[1].split()]
-
-
-def _wait_for_progress(proc: subprocess.Popen[str], t: float = 0.0) -> None:
-    """Block until the run prints a progress line at sim time >= t [s] (the first comes
-    after its first step, then one each tenth of the duration)."""
-    assert proc.stderr is not None
-    lines = []
-    while True:
-        line = proc.stderr.readline()
-        assert line, lines  # EOF: the run ended without getting there
-        lines.append(line)
-        if "residual" in line and float(line.split("t = ")[1].split()[0]) >= t:
-            return
-
-
-def _reap(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=30)
+    """`drhcc run paper-gaussian-20` in its own session, and its agents' pids."""
+    proc = start_run("paper-gaussian-20", "--out", str(out), *extra)
+    return proc, agent_pids(proc)
 
 
 def test_no_process_left_after_a_normal_run(tmp_path: Path) -> None:
@@ -158,19 +129,19 @@ def test_no_process_left_after_a_normal_run(tmp_path: Path) -> None:
         assert len(pids) == 20
         assert all(pid_gone(pid, 10.0) for pid in pids)
     finally:
-        _reap(proc)
+        reap(proc)
 
 
 def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
     """SIGINT to the run's process group (Ctrl-C) ends the run and all its agents."""
     proc, pids = _start_run(tmp_path)
     try:
-        _wait_for_progress(proc)
+        wait_for_progress(proc)
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=60)
         assert all(pid_gone(pid, 15.0) for pid in pids)
     finally:
-        _reap(proc)
+        reap(proc)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -211,13 +182,13 @@ def test_sigkilled_simulator_leaves_a_replayable_recording(
     try:
         # 30 updates done: the first 10 were written 20 networked steps ago, far more
         # than the recorder's flush interval (0.1 s), so they are on disk
-        _wait_for_progress(proc, t=0.3)
+        wait_for_progress(proc, t=0.3)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         # the sim's token vanishes within its lease (1 s), then the grace runs out
         assert all(pid_gone(pid, grace + 15.0) for pid in pids)
     finally:
-        _reap(proc)
+        reap(proc)
     logs = sorted((tmp_path / "logs").glob("agent-*.log"))
     assert len(logs) == len(pids)
     for log in logs:

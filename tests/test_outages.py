@@ -11,14 +11,9 @@ import time
 from pathlib import Path
 
 from sim.record.replay import load_recording
-from tests.processes import pid_gone, start_run
+from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 FREEZE = 6.0  # [s] of wall time the simulator is stopped: six leases
-
-
-def _pids(stderr_line: str) -> list[int]:
-    assert "agent processes, pids" in stderr_line, stderr_line
-    return [int(p) for p in stderr_line.split("pids")[1].split()]
 
 
 def test_a_frozen_simulator_keeps_its_robots_and_the_swarm_converges(tmp_path: Path) -> None:
@@ -29,12 +24,8 @@ def test_a_frozen_simulator_keeps_its_robots_and_the_swarm_converges(tmp_path: P
     out = tmp_path / "out"
     run = start_run("paper-uniform-20", "--out", str(out), "--swarm", "freeze")
     try:
-        assert run.stderr is not None
-        pids = _pids(run.stderr.readline())
-        lines: list[str] = []
-        while "residual" not in (line := run.stderr.readline()):  # stepping has begun
-            assert line, "".join(lines)
-            lines.append(line)
+        pids = agent_pids(run)
+        wait_for_progress(run)  # stepping has begun
         os.kill(run.pid, signal.SIGSTOP)
         time.sleep(FREEZE)  # the fault itself lasts this long; nothing is awaited here
         os.kill(run.pid, signal.SIGCONT)
@@ -42,9 +33,7 @@ def test_a_frozen_simulator_keeps_its_robots_and_the_swarm_converges(tmp_path: P
         assert run.returncode == 0, stderr[-2000:]
         assert all(pid_gone(pid, 15.0) for pid in pids)
     finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["removed"] == [] and summary["added"] == [], summary["removed"]
     assert summary["ids"] == list(range(20))
@@ -70,9 +59,7 @@ def test_a_world_that_empties_ends_the_run_with_exit_1(tmp_path: Path) -> None:
     try:
         stdout, stderr = run.communicate(timeout=300)
     finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
     assert run.returncode == 1, stderr[-2000:]
     said = [line for line in stderr.splitlines() if "the world emptied" in line]
     assert len(said) == 1 and "none came back within 1 s" in said[0], stderr[-2000:]

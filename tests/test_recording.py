@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from sim.record.recording import RecordedMessage, Recorder, read_messages, read_metadata
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.processes import ROOT, project_env
 
 LOG_SCHEMA = {
     "type": "object",
@@ -202,16 +201,13 @@ def _lines(stream: object, out: queue.Queue[str | None]) -> None:
 def test_sigkilled_writer_loses_only_the_last_flush(tmp_path: Path) -> None:
     """A writer killed with SIGKILL leaves a file that still yields every flushed message."""
     path = tmp_path / "crash.mcap"
-    env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
-    )
     proc = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
-        env=env,
+        env=project_env(),
         start_new_session=True,
     )
     lines: queue.Queue[str | None] = queue.Queue()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import types
-from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ from sim.record.replay import (
     republish,
 )
 from sim.records import RunResult
-from sim.scenario import load_scenario, scenario_from_table
+from sim.scenario import scenario_from_table
 from tests.processes import drhcc
 
 SAME_KEYS = (
@@ -48,16 +47,11 @@ NOT_RECORDED = ("wall_time",)
 """Summary fields a recording cannot rebuild (see the sim.record.replay docstring)."""
 
 
-@cache
-def _result() -> RunResult:
-    return run_local(load_scenario("paper-uniform-20", duration=0.1))
-
-
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run_dir(tmp_path_factory: pytest.TempPathFactory, uniform_run: RunResult) -> Path:
     """A short local run's outputs (summary.json, run.mcap, figures)."""
     out = tmp_path_factory.mktemp("run")
-    write_outputs(_result(), out)
+    write_outputs(uniform_run, out)
     return out
 
 
@@ -69,14 +63,16 @@ def _summary(path: Path) -> dict[str, Any]:
 # -- replay of a local run ----------------------------------------------------------------
 
 
-def test_replay_reproduces_the_runs_summary_and_figures(run_dir: Path, tmp_path: Path) -> None:
+def test_replay_reproduces_the_runs_summary_and_figures(
+    run_dir: Path, tmp_path: Path, uniform_run: RunResult
+) -> None:
     """Replaying run.mcap gives the run's summary (floats exactly) and the four figures."""
     paths = replay(run_dir / "run.mcap", tmp_path / "replay")
     original = _summary(run_dir / "summary.json")
     replayed = _summary(paths["summary"])
     for key in SAME_KEYS:
         assert replayed[key] == original[key], key
-    assert replayed["steps"] == len(_result().steps) - 1
+    assert replayed["steps"] == len(uniform_run.steps) - 1
     for fig in FIGURES:
         assert paths[fig].stat().st_size > 1000
     assert not (tmp_path / "replay" / "run.mcap").exists()
@@ -113,10 +109,10 @@ def test_replay_counts_steps_outside_the_region_between_updates(tmp_path: Path) 
         assert replayed[key] == original[key], key
 
 
-def test_loaded_steps_equal_the_runs_steps(run_dir: Path) -> None:
+def test_loaded_steps_equal_the_runs_steps(run_dir: Path, uniform_run: RunResult) -> None:
     """load_recording rebuilds every StepRecord field that is recorded, exactly."""
     result, info = load_recording(run_dir / "run.mcap")
-    original = _result()
+    original = uniform_run
     assert info.complete and info.updates == len(original.steps)
     assert result.ids == original.ids and result.controller == original.controller
     assert result.fallbacks == original.fallbacks
@@ -142,7 +138,9 @@ def test_loaded_steps_equal_the_runs_steps(run_dir: Path) -> None:
             np.testing.assert_array_equal(got.plans, want.plans)
 
 
-def test_truncated_recording_replays_a_prefix(run_dir: Path, tmp_path: Path) -> None:
+def test_truncated_recording_replays_a_prefix(
+    run_dir: Path, tmp_path: Path, uniform_run: RunResult
+) -> None:
     """A run.mcap cut at 60% replays as a prefix of the run's updates."""
     cut = tmp_path / "cut.mcap"
     shutil.copy(run_dir / "run.mcap", cut)
@@ -151,7 +149,7 @@ def test_truncated_recording_replays_a_prefix(run_dir: Path, tmp_path: Path) -> 
         f.truncate(int(0.6 * size))
     paths = replay(cut, tmp_path / "replay")
     summary = _summary(paths["summary"])
-    original = _result()
+    original = uniform_run
     n = summary["steps"]
     assert 0 <= n < len(original.steps) - 1
     assert summary["t"] == [s.t for s in original.steps[: n + 1]]
@@ -178,13 +176,15 @@ def test_inspect_names_every_channel_and_the_robots(run_dir: Path) -> None:
 # -- zenoh-shaped recordings -------------------------------------------------------------
 
 
-def _zenoh_recording(path: Path, *, missing_last: tuple[str, ...] = ()) -> RunResult:
+def _zenoh_recording(
+    path: Path, uniform_run: RunResult, *, missing_last: tuple[str, ...] = ()
+) -> RunResult:
     """A recording shaped like a zenoh run's: swarm s1, raw samples, missed/dropped.
 
     The last of its 5 updates lacks the world channels ``missing_last``, like an update
     cut by a killed writer.
     """
-    result = _result()
+    result = uniform_run
     sc = result.scenario
     meta = {
         "scenario": {"name": sc.name, "source": sc.source, "table": json.dumps(sc.table)},
@@ -227,10 +227,12 @@ def _zenoh_recording(path: Path, *, missing_last: tuple[str, ...] = ()) -> RunRe
     return result
 
 
-def test_zenoh_recording_counts_raw_samples_missed_and_dropped(tmp_path: Path) -> None:
+def test_zenoh_recording_counts_raw_samples_missed_and_dropped(
+    tmp_path: Path, uniform_run: RunResult
+) -> None:
     """A zenoh-shaped recording: world channels of its swarm, raw samples only counted."""
     path = tmp_path / "zenoh.mcap"
-    original = _zenoh_recording(path)
+    original = _zenoh_recording(path, uniform_run)
     result, info = load_recording(path)
     assert (info.swarm, info.transport) == ("s1", "zenoh")
     assert info.updates == 5 and info.dropped_updates == 0
@@ -248,21 +250,23 @@ def test_zenoh_recording_counts_raw_samples_missed_and_dropped(tmp_path: Path) -
 
 
 @pytest.mark.parametrize("missing", [("plans",), ("plans", "metrics"), ("neighbours",)])
-def test_incomplete_update_is_dropped(tmp_path: Path, missing: tuple[str, ...]) -> None:
+def test_incomplete_update_is_dropped(
+    tmp_path: Path, missing: tuple[str, ...], uniform_run: RunResult
+) -> None:
     """An update missing some world channel is left out; the ones before it are kept."""
     path = tmp_path / "partial.mcap"
-    original = _zenoh_recording(path, missing_last=missing)
+    original = _zenoh_recording(path, uniform_run, missing_last=missing)
     result, info = load_recording(path)
     assert info.updates == 4 and info.dropped_updates == 1
     assert [s.k for s in result.steps] == [s.k for s in original.steps[:4]]
     assert "1 incomplete left out" in inspect_text(path)
 
 
-def test_update_without_cells_is_kept(tmp_path: Path) -> None:
+def test_update_without_cells_is_kept(tmp_path: Path, uniform_run: RunResult) -> None:
     """Cells are recorded at the scene's rate only: an update without them is complete
     and replays with empty cells, the rest of it exact."""
     path = tmp_path / "sparse.mcap"
-    original = _zenoh_recording(path, missing_last=("cells",))
+    original = _zenoh_recording(path, uniform_run, missing_last=("cells",))
     result, info = load_recording(path)
     assert info.updates == 5 and info.dropped_updates == 0
     last, want = result.steps[-1], original.steps[4]
@@ -311,7 +315,7 @@ class _FakeBus:
 
 
 def test_republish_sends_raw_samples_paced_by_log_time(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, uniform_run: RunResult
 ) -> None:
     """Through a real Zenoh router on loopback: the raw samples arrive in log-time order
     with their bytes unchanged, spaced by dt / speed (a fake clock, so the test does not
@@ -321,7 +325,7 @@ def test_republish_sends_raw_samples_paced_by_log_time(
     from sim.launcher import free_port
 
     path = tmp_path / "zenoh.mcap"
-    _zenoh_recording(path)
+    _zenoh_recording(path, uniform_run)
     messages, _ = read_messages(path)
     raw = [m for m in messages if "/agent/" in m.topic]
 

@@ -17,7 +17,7 @@ from faults.plan import FaultPlanError
 from faults.runtime import describe, stamp
 from sim.launcher import free_port
 from sim.record.replay import load_recording
-from tests.processes import drhcc, pid_gone, start_run
+from tests.processes import drhcc, pid_gone, reap, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = "rt"
@@ -138,9 +138,7 @@ def test_faults_injected_at_runtime_reach_the_swarm_and_the_recording(tmp_path: 
         assert run.returncode == 0, stderr[-2000:]
         assert "finishing at the next step" in stderr
     finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
         if added_pid is not None and not pid_gone(added_pid, 15.0):
             os.kill(added_pid, signal.SIGKILL)
             pytest.fail(f"the added agent (pid {added_pid}) outlived the swarm")

@@ -28,7 +28,7 @@ from sim.keys import make_keys, plan_identities
 from sim.launcher import free_port, run_zenoh
 from sim.record.replay import republish
 from sim.scenario import load_scenario
-from tests.processes import drhcc, pid_gone, start_run
+from tests.processes import drhcc, pid_gone, reap, start_run
 
 SWARM = "drhcc/s"
 WAIT = 5.0  # [s] at most, for an event that must come
@@ -393,9 +393,7 @@ def test_the_operator_steers_a_secure_swarm_and_a_robot_cannot(tmp_path: Path) -
         _, stderr = run.communicate(timeout=240)
         assert run.returncode == 0, stderr[-2000:]
     finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait(timeout=30)
+        reap(run)
         if added_pid is not None and not pid_gone(added_pid, 15.0):
             os.kill(added_pid, signal.SIGKILL)
             pytest.fail(f"the added agent (pid {added_pid}) outlived the swarm")

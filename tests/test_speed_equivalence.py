@@ -53,7 +53,7 @@ def _assert_same_cells(got: list[Cell], ref: list[Cell]) -> None:
         assert a.reach == b.reach
 
 
-def _clustered(n: int, seed: int) -> np.ndarray:
+def _clusters_and_loners(n: int, seed: int) -> np.ndarray:
     """Tight clusters plus a few lone robots: cells of very different sizes."""
     rng = np.random.default_rng(seed)
     centres = rng.uniform(0.1, 0.9, (4, 2))
@@ -100,7 +100,7 @@ CASES = {
     ),
     "uniform-300": lambda: (unit_square(), random_positions(unit_square(), 300, 0)),
     "hexagon-200": lambda: (hexagon(), random_positions(hexagon(), 200, 1)),
-    "clustered-250": lambda: (unit_square(), _clustered(250, 2)),
+    "clustered-250": lambda: (unit_square(), _clusters_and_loners(250, 2)),
     "lattice-17": lambda: (unit_square(), _lattice(17)),
     "outside-and-double": lambda: (
         unit_square(),
@@ -175,7 +175,7 @@ DENSITIES: dict[str, dict[str, Any]] = {
 def _metric_cells() -> list[Cell]:
     """Cells of 3 to 10+ vertices, large and tiny, and empty ones (robots outside S)."""
     region = unit_square()
-    pos = np.vstack([_clustered(150, 5), random_positions(region, 60, 6), [[3.0, 3.0]]])
+    pos = np.vstack([_clusters_and_loners(150, 5), random_positions(region, 60, 6), [[3.0, 3.0]]])
     cells = all_cells(region, list(range(len(pos))), pos)
     assert {len(c.vertices) for c in cells} >= {0, 3, 4, 5, 6, 7, 8, 9}
     return cells

@@ -15,7 +15,7 @@ from tests.problems import hexagon, random_positions, unit_square
 REGIONS = {"square": unit_square, "hexagon": hexagon}
 
 
-def _clustered(region: ConvexRegion, n: int, seed: int) -> np.ndarray:
+def _gaussian_clusters(region: ConvexRegion, n: int, seed: int) -> np.ndarray:
     """n points in a few tight Gaussian clusters (sd 1 % of the diameter), inside S."""
     rng = np.random.default_rng(seed)
     centres = random_positions(region, 4, seed + 100)
@@ -33,7 +33,11 @@ def _case(region_name: str, kind: str, n: int, coincident: bool) -> tuple[np.nda
     """Positions and the reference cells (all_cells: voronoi_cell from all others)."""
     region = REGIONS[region_name]()
     seed = 7 * n + (kind == "clustered")
-    pos = random_positions(region, n, seed) if kind == "random" else _clustered(region, n, seed)
+    pos = (
+        random_positions(region, n, seed)
+        if kind == "random"
+        else _gaussian_clusters(region, n, seed)
+    )
     if coincident and n >= 4:
         pos[1] = pos[0]  # pairs on one spot
         pos[n - 1] = pos[n // 2]
