@@ -91,7 +91,7 @@ one; ``heal`` needs an earlier ``partition``; partition groups name known robots
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -128,6 +128,8 @@ PROCESS_KINDS = (*SIGNAL_KINDS, "add")
 #: link faults on single messages: they take keys, robots (senders) and to (receivers)
 MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt")
 LINK_KINDS = (*MESSAGE_KINDS, "partition", "heal", "slow")
+#: link faults that act over a window of sim time (``until``)
+WINDOW_KINDS = (*MESSAGE_KINDS, "slow")
 #: key pattern of link faults without ``keys``, under drhcc/<swarm>/: all agent traffic
 DEFAULT_KEYS = "agent/**"
 DEFAULT_SEED = 0
@@ -136,6 +138,13 @@ _TOP_KEYS = ("name", "description", "seed", "events")
 #: per kind: the keys it takes besides t and kind, required ones first
 _KIND_KEYS = {kind: required + optional for kind, (required, optional) in _KINDS.items()}
 _REQUIRED = {kind: required for kind, (required, _) in _KINDS.items()}
+
+
+def required_keys(kind: str) -> tuple[str, ...]:
+    """The keys an event of ``kind`` must have besides t and kind (e.g. ``("rate",)``)."""
+    return _REQUIRED[kind]
+
+
 _KEY_FORBIDDEN = set("#?$ \t\r\n")
 
 
@@ -259,6 +268,23 @@ def plan_from_scenario_table(
     return _plan(faults, f"{source}#faults", "faults.", default_name or Path(source).stem)
 
 
+def check_pause_resume(
+    kind: str, robots: Iterable[int], paused: Collection[int], key: str, when: str = ""
+) -> None:
+    """The rule of pause and resume, for a plan's timeline and for a live request alike: a
+    robot is paused only while it runs, and resumed only while paused. ``key`` names
+    the field in the error, ``when`` says when (e.g. `` at t=0.5``)."""
+    for r in robots:
+        if kind == "pause" and r in paused:
+            raise FaultPlanError(
+                f"{key}: robot {r} is already paused{when} (resume it first, or leave it out)"
+            )
+        if kind == "resume" and r not in paused:
+            raise FaultPlanError(
+                f"{key}: robot {r} is not paused{when} (pause it first, or leave it out)"
+            )
+
+
 def check_against(
     plan: FaultPlan,
     *,
@@ -310,21 +336,14 @@ def check_against(
             ever.add(rid)
             continue
         if e.kind == "partition":
-            groups = e.params["groups"]
-            seen: dict[int, int] = {}
-            for g, group in enumerate(groups):
+            # (that the groups do not overlap is checked where they are parsed: _groups)
+            for g, group in enumerate(e.params["groups"]):
                 for r in group:
                     if r not in known:
                         raise FaultPlanError(
                             f"{w}.groups[{g}]: unknown robot id {r} at t={e.t:g} "
                             f"(known: {_ids_text(known)})"
                         )
-                    if r in seen:
-                        raise FaultPlanError(
-                            f"{w}.groups: robot {r} is in groups [{seen[r]}] and [{g}] "
-                            "(groups must not overlap)"
-                        )
-                    seen[r] = g
             partitioned = True
             continue
         if e.kind == "heal":
@@ -350,22 +369,12 @@ def check_against(
                 raise FaultPlanError(
                     f"{w}.robots: robot {r} was {gone[r]} (remove it from this {e.kind})"
                 )
-        if e.kind == "pause":
-            for r in e.robots:
-                if r in paused:
-                    raise FaultPlanError(
-                        f"{w}.robots: robot {r} is already paused at t={e.t:g} "
-                        "(resume it first or remove it)"
-                    )
-            paused.update(e.robots)
-        elif e.kind == "resume":
-            for r in e.robots:
-                if r not in paused:
-                    raise FaultPlanError(
-                        f"{w}.robots: robot {r} is not paused at t={e.t:g} "
-                        "(pause it earlier or remove it from this resume)"
-                    )
-            paused.difference_update(e.robots)
+        if e.kind in ("pause", "resume"):
+            check_pause_resume(e.kind, e.robots, paused, f"{w}.robots", f" at t={e.t:g}")
+            if e.kind == "pause":
+                paused.update(e.robots)
+            else:
+                paused.difference_update(e.robots)
         else:  # kill, terminate
             verb = "killed" if e.kind == "kill" else "terminated"
             for r in e.robots:

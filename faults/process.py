@@ -87,6 +87,15 @@ class ProcessInjector:
                 pass
 
 
+def join_position(
+    region: ConvexRegion, others: Sequence[FloatArray], seed: int, rid: int
+) -> FloatArray:
+    """Where robot ``rid``, added without a position, starts [m]: a random free position
+    (``random_free_position``) drawn from a generator seeded by (the plan's seed, the
+    robot's id), so a plan replays to the same start however the robot was added."""
+    return random_free_position(region, others, np.random.default_rng([seed, rid]))
+
+
 def random_free_position(
     region: ConvexRegion,
     others: Sequence[FloatArray],

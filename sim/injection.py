@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents.node import protocol
-from faults.plan import LINK_KINDS, FaultPlanError
-from faults.process import random_free_position
+from faults.plan import LINK_KINDS, FaultPlanError, check_pause_resume
+from faults.process import join_position
 from faults.runtime import describe, stamp, with_event
 
 if TYPE_CHECKING:
@@ -74,10 +74,9 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
     if kind == "add":
         rid = request.setdefault("id", max(ever, default=-1) + 1)
         if request.get("position") is None:
-            seed = [sim.config.seed, rid if isinstance(rid, int) and rid >= 0 else 0]
+            valid = rid if isinstance(rid, int) and rid >= 0 else 0  # stamp refuses a bad id
             others = list(members.world.values())
-            rng = np.random.default_rng(seed)
-            request["position"] = random_free_position(sc.region, others, rng).tolist()
+            request["position"] = join_position(sc.region, others, sim.config.seed, valid).tolist()
     event, entry = stamp(
         request,
         t_start,
@@ -94,11 +93,9 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
         rid = int(event.params["id"])
         members.expect_robot(rid, np.asarray(event.params["position"], dtype=float))
     else:  # kill, terminate, pause, resume: the caller signals the processes
+        if kind in ("pause", "resume"):
+            check_pause_resume(kind, event.robots, members.paused, "robots")
         for rid in event.robots:
-            if kind == "resume" and rid not in members.paused:
-                raise FaultPlanError(f"robots: robot {rid} is not paused (pause it first)")
-            if kind == "pause" and rid in members.paused:
-                raise FaultPlanError(f"robots: robot {rid} is already paused")
             if not members.is_here(rid):
                 raise FaultPlanError(
                     f"robots: robot {rid} is not in swarm {sim.swarm!r} "

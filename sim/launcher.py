@@ -31,7 +31,7 @@ from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from agents.node.tls import SIM, SecureDir, SecureDirError
 from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
-from faults.process import ProcessInjector, random_free_position
+from faults.process import ProcessInjector, join_position
 from sim.access import access_control
 from sim.injection import handle_request
 from sim.membership import Membership
@@ -320,9 +320,9 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
             rid = int(event.params["id"])
             pos = event.params.get("position")
             if pos is None:
-                rng = np.random.default_rng([seed, rid])
-                others = list(sim.members.world.values())
-                pos = random_free_position(sim.scenario.region, others, rng)
+                pos = join_position(
+                    sim.scenario.region, list(sim.members.world.values()), seed, rid
+                )
             sim.members.expect_robot(rid, np.asarray(pos, dtype=float))
         if event.kind in SIGNAL_KINDS:
             sim.members.note_signal(event.kind, event.robots)

@@ -502,6 +502,16 @@ def test_partition_naming_unknown_ids(tmp_path: Path) -> None:
     )
 
 
+def test_partition_groups_that_overlap(tmp_path: Path) -> None:
+    """A robot in two groups of one partition is refused, naming both groups."""
+    _refused(
+        tmp_path,
+        '[[events]]\nt = 0.3\nkind = "partition"\ngroups = [[0, 1], [2, 1]]\n',
+        "events[0].groups",
+        "robot 1 is in groups [0] and [1] (groups must not overlap)",
+    )
+
+
 def test_heal_without_partition(tmp_path: Path) -> None:
     """heal with no partition before it is refused."""
     _refused(tmp_path, '[[events]]\nt = 0.3\nkind = "heal"\n', "events[0]", "without an earlier")
