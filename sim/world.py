@@ -50,6 +50,17 @@ from sim.truth import Truth
 #: the step arriving) before the simulator closes it, and then before it gives up the
 #: plans still missing (docs/reliability.md, "Lockstep waits for liveness")
 DEFAULT_STEP_TIMEOUT = 2.0
+LINK_FAULT_STEP_TIMEOUT = 0.3  # [s] where waiting out losses is normal
+
+
+def step_timeout_for(given: float | None, link_faults: bool, hold: bool) -> float:
+    """The step timeout [s] of a run: the one given, else LINK_FAULT_STEP_TIMEOUT when
+    link faults are planned or may be injected (a held run), else DEFAULT_STEP_TIMEOUT."""
+    if given is not None:
+        return float(given)
+    return LINK_FAULT_STEP_TIMEOUT if link_faults or hold else DEFAULT_STEP_TIMEOUT
+
+
 STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
 
 

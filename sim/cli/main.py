@@ -47,9 +47,6 @@ class UsageError(DrhccError):
     exit_code = EXIT_USAGE
 
 
-LINK_FAULT_STEP_TIMEOUT = 0.3  # [s]
-
-
 def _secure(args: argparse.Namespace) -> SecureDir | None:
     """The --secure directory, read and checked (a SecureDirError exits 2)."""
     from agents.node.tls import SecureDir
@@ -219,14 +216,11 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
     """The plan entry (no time) that ``drhcc faults ACTION ...`` asks for; ValueError
     names a missing or misplaced option."""
     from agents.node.agent import parse_ids
-    from faults.plan import MESSAGE_KINDS, SIGNAL_KINDS
+    from faults.plan import MESSAGE_KINDS, SIGNAL_KINDS, WINDOW_KINDS, required_keys
 
     kind = args.action
     entry: dict[str, Any] = {"kind": kind}
-    needs = {
-        "drop": "rate", "duplicate": "rate", "reorder": "rate", "corrupt": "rate",
-        "delay": "mean", "slow": "extra",
-    }  # fmt: skip
+    needs = {k: required_keys(k)[0] for k in WINDOW_KINDS}  # the option each must have
     if kind in SIGNAL_KINDS:
         if not args.robots:
             raise ValueError(f"name the robots, e.g. drhcc faults {kind} 3 7 --swarm NAME")
@@ -267,13 +261,9 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
-    from sim.world import DEFAULT_STEP_TIMEOUT
+    from sim.world import step_timeout_for
 
-    if args.step_timeout is not None:
-        return float(args.step_timeout)
-    # link faults (planned, or injected into a held run) make waiting out losses normal
-    faulty = bool(plan and plan.link_events()) or args.hold
-    return LINK_FAULT_STEP_TIMEOUT if faulty else DEFAULT_STEP_TIMEOUT
+    return step_timeout_for(args.step_timeout, bool(plan and plan.link_events()), args.hold)
 
 
 def _sim_grace(args: argparse.Namespace) -> float:
@@ -517,22 +507,23 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from sim.cli.bench import bench_core, bench_net
+    from sim.bench.core import bench_core
+    from sim.bench.net import bench_net
 
     if args.suite == "core":
         bench_core(quick=args.quick)
     elif args.suite == "soak":
-        from sim.cli.bench import bench_soak
+        from sim.bench.faults import bench_soak
 
         print("## Fault-free soak, paper-uniform-20 over Zenoh (20 agent processes)\n")
         print(bench_soak(args.minutes), flush=True)
     elif args.suite == "live":
-        from sim.cli.bench import bench_live
+        from sim.bench.live import bench_live
 
         print("## The live view's cost over Zenoh (loopback, this machine)\n")
         print(bench_live(quick=args.quick), flush=True)
     elif args.suite == "faults":
-        from sim.cli.bench import bench_faults
+        from sim.bench.faults import bench_faults
 
         print("## Faults on paper-uniform-20 over Zenoh (20 agent processes)\n")
         print(bench_faults(quick=args.quick), flush=True)
