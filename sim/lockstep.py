@@ -53,6 +53,17 @@ def residual_of(positions: FloatArray, centroids: FloatArray) -> float:
     return float(np.max(np.linalg.norm(positions - centroids, axis=1)))
 
 
+def max_updates(scenario: Scenario) -> int:
+    """The last update index of a run: ceil(duration / h_c)."""
+    return math.ceil(scenario.duration / scenario.params.h_c - 1e-9)
+
+
+def covered(scenario: Scenario, ids: Sequence[int], residual: float) -> bool:
+    """The stop rule's test: robots in the world, and residual [m] under
+    residual_tol * diam(S) (an empty world has nothing covered)."""
+    return bool(ids) and residual < scenario.residual_tol * scenario.region.diameter
+
+
 @dataclass
 class Lockstep:
     """One run's clock and running sums. ``updates()`` yields (k, t_k = k h_c [s]) up to
@@ -66,20 +77,10 @@ class Lockstep:
     converged: bool = False
     start: float = field(default_factory=time.perf_counter)  # [s] perf_counter
 
-    @property
-    def max_updates(self) -> int:
-        """The last update index: ceil(duration / h_c)."""
-        return math.ceil(self.scenario.duration / self.scenario.params.h_c - 1e-9)
-
-    @property
-    def tol(self) -> float:
-        """The stop rule's residual bound residual_tol * diam(S) [m]."""
-        return self.scenario.residual_tol * self.scenario.region.diameter
-
     def updates(self) -> Iterator[tuple[int, float]]:
         """(k, t_k [s]) for k = 0 .. max_updates."""
         h_c = self.scenario.params.h_c
-        for k in range(self.max_updates + 1):
+        for k in range(max_updates(self.scenario) + 1):
             yield k, k * h_c
 
     def measure(
@@ -112,9 +113,9 @@ class Lockstep:
         """The stop rule: converged (and settled: no fault still to come), the duration
         reached, or ``forced`` (Ctrl-C, a wall-time limit). Sets ``converged``; a run whose
         world is empty has nothing covered and is never converged."""
-        covered = bool(rec.ids) and rec.residual < self.tol
-        if (covered and settled) or rec.k >= self.max_updates or forced:
-            self.converged = covered
+        done = covered(self.scenario, rec.ids, rec.residual)
+        if (done and settled) or rec.k >= max_updates(self.scenario) or forced:
+            self.converged = done
             return True
         return False
 

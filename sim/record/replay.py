@@ -59,7 +59,7 @@ import numpy as np
 from agents.node import protocol
 from agents.node.agent import format_ids
 from agents.node.tls import SIM, SecureDir
-from sim.lockstep import integrate
+from sim.lockstep import covered, integrate, max_updates
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
 from sim.records import RunResult, RxMeter, StepRecord
@@ -236,11 +236,9 @@ def _is_final(parts: dict[str, dict[str, Any]], scenario: Scenario) -> bool:
     before that mark, converged or out of time."""
     if parts["metrics"].get("final") is True:
         return True
-    params = scenario.params
-    max_updates = math.ceil(scenario.duration / params.h_c - 1e-9)
-    tol = scenario.residual_tol * scenario.region.diameter
-    k = int(parts["metrics"]["k"])
-    return k >= max_updates or float(parts["metrics"]["residual"]) < tol
+    ids = parts["positions"].get("ids") or ()
+    residual = float(parts["metrics"]["residual"])
+    return int(parts["metrics"]["k"]) >= max_updates(scenario) or covered(scenario, ids, residual)
 
 
 def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
@@ -318,8 +316,6 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
                 ids.append(int(rid))
     steps = [_step(k, parts) for k, parts in kept]
 
-    region = scenario.region
-    tol = scenario.residual_tol * region.diameter
     controller = run_meta.get("controller") or scenario.params.kind
     events, removed, added = _world_events(messages, swarm)
     # the simulator records running totals: the last update's are the run's
@@ -330,7 +326,7 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         controller=controller,
         ids=[int(i) for i in steps[-1].ids] or ids,
         steps=steps,
-        converged=bool(steps[-1].ids) and steps[-1].residual < tol,
+        converged=covered(scenario, steps[-1].ids, steps[-1].residual),
         wall_time=float(sum(s.wall for s in steps)),
         left_region=_left_region(scenario, steps),
         fallbacks=sum(s.fallbacks for s in steps),
