@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.arrays import FloatArray
-from agents.node.agent import SIM_GRACE, STALE_LIMIT
+from agents.node.agent import SIM_GRACE
 from agents.node.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from agents.node.tls import SIM, SecureDir, SecureDirError
 from faults.link import plan_to_table
@@ -35,13 +36,10 @@ from faults.process import ProcessInjector, join_position
 from sim.access import access_control
 from sim.injection import handle_request
 from sim.membership import Membership
-from sim.record.outputs import SCENE_HZ
 from sim.record.recording import LiveSink, Recorder
 from sim.records import RunResult, StepRecord
-from sim.scenario import Scenario
 from sim.startup import agent_failures
 from sim.world import (
-    DEFAULT_STEP_TIMEOUT,
     STARTUP_TIMEOUT,
     SimConfig,
     Simulator,
@@ -197,29 +195,25 @@ def make_simulator(
     return Simulator(bus, config, recorder, members, on_step=on_step, on_request=handle_request)
 
 
-def run_zenoh(
-    scenario: Scenario,
-    out_dir: Path,
-    *,
-    swarm: str = "default",
-    port: int | None = None,
-    max_processes: int = MAX_PROCESSES,
-    step_timeout: float = DEFAULT_STEP_TIMEOUT,
-    on_step: Callable[[StepRecord], None] | None = None,
-    on_started: Callable[[list[int]], None] | None = None,
-    faults: FaultPlan | None = None,
-    wall_limit: float | None = None,
-    hold: bool = False,
-    on_router: Callable[[str], None] | None = None,
-    lease_ms: int = LEASE_MS,
-    stale_limit: int = STALE_LIMIT,
-    sim_grace: float = SIM_GRACE,
-    finish: threading.Event | None = None,
-    scene_hz: float = SCENE_HZ,
-    startup_timeout: float = STARTUP_TIMEOUT,
-    secure: SecureDir | None = None,
-    live: LiveSink | None = None,
-) -> RunResult:
+@dataclass(frozen=True)
+class Launch:
+    """How ``run_zenoh`` starts one swarm on this machine, and what it tells its caller
+    (the world's own rules are its ``SimConfig``'s)."""
+
+    out_dir: Path  # the recording goes to out_dir/run.mcap, the agents' stderr to logs/
+    faults: FaultPlan | None = None  # with a plan, every robot has a process of its own
+    port: int | None = None  # the router's port on 127.0.0.1 (None: a free one)
+    max_processes: int = MAX_PROCESSES  # agent processes without a plan
+    startup_timeout: float = STARTUP_TIMEOUT  # [s] for every robot's agent to come up
+    secure: SecureDir | None = None  # mutual TLS and access control with these keys
+    live: LiveSink | None = None  # where the Foxglove channels also go (a live view)
+    on_step: Callable[[StepRecord], None] | None = None  # after every update
+    on_started: Callable[[list[int]], None] | None = None  # the agents' pids
+    on_router: Callable[[str], None] | None = None  # the router's endpoint
+    finish: threading.Event | None = None  # set from outside: end at the next step
+
+
+def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
     """The whole networked job on this machine; the recording goes to out_dir/run.mcap
     (the Foxglove scene and the cells at ``scene_hz`` [1/s of sim time]).
 
@@ -229,12 +223,17 @@ def run_zenoh(
     (``sim.access``), and there is one agent process per identity. ``live``: where the
     recording's Foxglove channels also go (``sim.record.live.LiveView``).
     """
+    scenario, swarm, faults, secure = config.scenario, config.swarm, launch.faults, launch.secure
+    if faults is not None:  # the plan's seed draws its random choices (an added robot's start)
+        config = replace(config, seed=faults.seed)
+    lease_ms = round(config.lease * 1000)
+    out_dir = launch.out_dir
     groups = agent_groups(
-        scenario.ids, scenario.positions, len(scenario.ids) if faults else max_processes
+        scenario.ids, scenario.positions, len(scenario.ids) if faults else launch.max_processes
     )
     if secure is not None and faults is None:
         groups = secure_groups(secure, scenario.ids)
-    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port or free_port()}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{launch.port or free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
     bus = Bus(
         make_config(
@@ -251,36 +250,28 @@ def run_zenoh(
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
     try:
-        recorder = open_recorder(out_dir / "run.mcap", scenario, swarm, live)
+        recorder = open_recorder(out_dir / "run.mcap", scenario, swarm, launch.live)
         added = (
             tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
         )
         link = plan_to_table(faults) if faults and faults.link_events() else None
-        config = SimConfig(
-            scenario,
-            swarm,
-            step_timeout=step_timeout,
-            stale_limit=stale_limit,
-            sim_grace=sim_grace,
-            lease=lease_ms / 1000,
-            hold=hold,
-            wall_limit=wall_limit,
-            seed=faults.seed if faults else 0,
-            scene_hz=scene_hz,
-        )
-        sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=on_step)
+        sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=launch.on_step)
         sim.link_faults = link
-        if finish is not None:  # set from outside (a signal handler): end at the next step
-            sim.finish = finish
+        if launch.finish is not None:  # set from outside (a signal handler)
+            sim.finish = launch.finish
         sim.start()
         spawn = partial(
-            spawn_agents, log_dir=log_dir, lease_ms=lease_ms, secure=secure, sim_grace=sim_grace
+            spawn_agents,
+            log_dir=log_dir,
+            lease_ms=lease_ms,
+            secure=secure,
+            sim_grace=config.sim_grace,
         )
         procs = spawn(groups, endpoint, swarm)
-        if on_started:
-            on_started([p.pid for p in procs])
-        if on_router:
-            on_router(endpoint)
+        if launch.on_started:
+            launch.on_started([p.pid for p in procs])
+        if launch.on_router:
+            launch.on_router(endpoint)
         if faults is not None:
 
             def spawn_one(rid: int) -> int:
@@ -296,7 +287,8 @@ def run_zenoh(
             sim.before_step = partial(_inject, injector, faults.seed)
             sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
         sim.wait_for_robots(
-            startup_timeout, failed=agent_failures(groups, procs, log_dir, lambda: sim.alive)
+            launch.startup_timeout,
+            failed=agent_failures(groups, procs, log_dir, lambda: sim.alive),
         )
         return sim.run()
     finally:

@@ -39,8 +39,7 @@ from sim.freeze import FreezeWatch, Outage
 from sim.lockstep import Lockstep
 from sim.membership import Membership
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
-from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due
-from sim.record.outputs import _step_messages as step_messages
+from sim.record.outputs import SCENE_HZ, SCHEMA_VERSION, scene_due, step_messages
 from sim.record.recording import LiveSink, Recorder
 from sim.records import RunResult, RxMeter, StepRecord
 from sim.scenario import Scenario
@@ -120,7 +119,7 @@ class SimConfig:
     """How the simulator runs one swarm: fixed for the whole run."""
 
     scenario: Scenario
-    swarm: str
+    swarm: str = "default"  # the key prefix drhcc/<swarm>/ of all its traffic
     step_timeout: float = DEFAULT_STEP_TIMEOUT  # [s] of silence before a step closes
     stale_limit: int = STALE_LIMIT  # [steps] the agents' staleness rule (served to them)
     #: [s] an outage the run outlives: an emptied world waits this long for its robots

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from faults.plan import load_plan
-from sim.launcher import run_zenoh
+from sim.launcher import Launch, run_zenoh
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario
+from sim.world import SimConfig
 from tests.processes import drhcc, reap, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _run(plan: str, out: Path, duration: float = 4.0) -> RunResult:
     sc = load_scenario("paper-uniform-20", duration=duration)
-    return run_zenoh(sc, out, faults=load_plan(plan))
+    return run_zenoh(SimConfig(sc), Launch(out, faults=load_plan(plan)))
 
 
 def _check_adapted(res: RunResult, sc: Scenario) -> None:

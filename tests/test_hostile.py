@@ -31,12 +31,13 @@ from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.node.tls import SecureDir
 from sim.keys import make_keys
-from sim.launcher import free_port, run_zenoh
+from sim.launcher import Launch, free_port, run_zenoh
 from sim.local import run_local
 from sim.record.outputs import write_report
 from sim.record.recording import read_messages
 from sim.records import RunResult, StepRecord
 from sim.scenario import load_scenario
+from sim.world import SimConfig
 from tests.hostile import Barrage, Hostile
 
 SWARM = "hostile"
@@ -94,13 +95,8 @@ def _under_barrage(tmp_path: Path, secure: SecureDir | None = None, identity: st
 
     try:
         out.net = run_zenoh(
-            SCENARIO,
-            tmp_path,
-            port=port,
-            swarm=SWARM,
-            on_step=send,
-            max_processes=PROCESSES,
-            secure=secure,
+            SimConfig(SCENARIO, swarm=SWARM),
+            Launch(tmp_path, port=port, on_step=send, max_processes=PROCESSES, secure=secure),
         )
     finally:
         for bus in stranger:

@@ -12,8 +12,9 @@ from agents.node.bus import Event
 from agents.node.protocol import key_matches
 from faults.link import LinkFaults
 from faults.plan import load_plan, plan_from_table
-from sim.launcher import run_zenoh
+from sim.launcher import Launch, run_zenoh
 from sim.scenario import load_scenario, scenario_from_table
+from sim.world import SimConfig
 
 H_C = 0.01  # [s]
 
@@ -125,7 +126,7 @@ def test_the_swarm_still_converges_under_link_faults(plan: str, tmp_path: Path) 
     """20 % loss, or a split and a heal: the swarm converges, nobody leaves S, nobody is
     removed (the tokens stay alive), and the agents report their link-fault decisions."""
     sc = load_scenario("paper-uniform-20", duration=4.0)
-    res = run_zenoh(sc, tmp_path, faults=load_plan(plan), step_timeout=0.3)
+    res = run_zenoh(SimConfig(sc, step_timeout=0.3), Launch(tmp_path, faults=load_plan(plan)))
     assert res.converged and res.left_region == 0
     assert res.steps[-1].residual < sc.residual_tol * sc.region.diameter
     kind = {"drop-20": "drop", "partition-halves": "partition"}[plan]
@@ -164,7 +165,9 @@ def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None
     from sim.groups import group_course
 
     sc = load_scenario("paper-uniform-20", duration=2.0)
-    res = run_zenoh(sc, tmp_path, faults=load_plan("corrupt-1"), step_timeout=0.3)
+    res = run_zenoh(
+        SimConfig(sc, step_timeout=0.3), Launch(tmp_path, faults=load_plan("corrupt-1"))
+    )
     assert len(res.steps) == 201 and res.missed == 0 and res.fallbacks == 0
     assert res.left_region == 0
     assert res.link.get("corrupt", 0) > 0 and res.dropped.get("agents", 0) > 0
@@ -199,7 +202,7 @@ def _lossy_run(out: Path, seed: int) -> tuple[set, int]:
         },
         "lossy-8",
     )
-    res = run_zenoh(sc, out, faults=plan, step_timeout=0.3)
+    res = run_zenoh(SimConfig(sc, step_timeout=0.3), Launch(out, faults=plan))
     return link_decisions(out / "run.mcap"), res.steps[-1].k
 
 

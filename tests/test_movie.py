@@ -12,9 +12,9 @@ import pytest
 from PIL import Image, ImageChops
 
 from sim.cli.main import main
-from sim.record.figures import _colors
+from sim.record.figures import robot_colors
 from sim.record.movie import Movie, frame_steps, step_cells, write_movie
-from sim.record.outputs import _step_messages, write_outputs
+from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder
 from sim.record.replay import WORLD_KINDS, load_recording
 from sim.records import RunResult, StepRecord
@@ -86,7 +86,7 @@ def test_movie_of_a_local_run_shows_the_robots_where_they_were(
     assert frames[0].shape == (movie.size[1], movie.size[0], 3)
     assert (frames[0] != frames[-1]).any()
     last = result.steps[-1]
-    colors = np.array([_rgb(c) for c in _colors(len(result.all_ids))])
+    colors = np.array([_rgb(c) for c in robot_colors(len(result.all_ids))])
     for j, (col, row) in enumerate(np.floor(movie.pixels(last.positions)).astype(int)):
         pixel = frames[-1][row, col].astype(float)
         distance = np.abs(colors - pixel).max(axis=1)
@@ -128,7 +128,7 @@ def _with_removal(path: Path, uniform_run: RunResult) -> RunResult:
     with Recorder(path, metadata=meta) as rec:
         for n, step in enumerate(steps):
             t_ns = round(step.t * 1e9)
-            msgs = _step_messages(step, step.ids or list(run.ids), cells=n in (0, len(steps) - 1))
+            msgs = step_messages(step, step.ids or list(run.ids), cells=n in (0, len(steps) - 1))
             for kind in WORLD_KINDS:
                 if kind in msgs:
                     rec.write(f"drhcc/s1/world/{kind}", msgs[kind], log_time_ns=t_ns,

@@ -16,12 +16,13 @@ import pytest
 
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
-from sim.launcher import free_port, run_zenoh
+from sim.launcher import Launch, free_port, run_zenoh
 from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import load_scenario
+from sim.world import SimConfig
 from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +45,7 @@ def test_gaussian_over_zenoh_converges_matches_local_and_replays(
 ) -> None:
     """Fig. 2 with 20 agent processes: converges, equals the in-process run to the bit,
     and the recording replays to the same final positions."""
-    net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path)
+    net = run_zenoh(SimConfig(load_scenario("paper-gaussian-20")), Launch(tmp_path))
     assert net.converged and net.missed == 0 and net.stale == 0 and net.exact
     _same_trajectory(net, gaussian_local)
     replayed, info = load_recording(tmp_path / "run.mcap")
@@ -102,7 +103,10 @@ def test_malformed_payloads_are_counted_and_change_nothing(
         injector[0].put(protocol.key("default", "robot/2/pose"), b"\xff\xfe")
 
     try:
-        net = run_zenoh(load_scenario("paper-gaussian-20"), tmp_path, port=port, on_step=inject)
+        net = run_zenoh(
+            SimConfig(load_scenario("paper-gaussian-20")),
+            Launch(tmp_path, port=port, on_step=inject),
+        )
     finally:
         for bus in injector:
             bus.close()

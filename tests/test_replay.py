@@ -13,7 +13,7 @@ import pytest
 
 from agents.node.agent import format_ids, parse_ids
 from sim.local import run_local
-from sim.record.outputs import _step_messages, write_outputs
+from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
     WORLD_KINDS,
@@ -208,7 +208,7 @@ def _zenoh_recording(
                     log_time_ns=t_ns + 7,
                     publish_time_ns=t_ns,
                 )
-            msgs = _step_messages(step, result.ids)
+            msgs = step_messages(step, result.ids)
             msgs["metrics"]["missed"] = [result.ids[n]] if n % 2 else []
             # running totals, as the simulator records them: 1 malformed and n stale
             # samples more at update n

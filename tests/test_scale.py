@@ -13,12 +13,12 @@ import pytest
 from agents.node import protocol
 from agents.node.bus import LEASE_MS
 from agents.voronoi import all_cells, cell_metrics
-from sim.launcher import run_zenoh
+from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario, scenario_from_table
-from sim.world import tile_grid
+from sim.world import SimConfig, tile_grid
 
 
 def _steps(sc: Scenario, updates: int) -> Scenario:
@@ -93,7 +93,7 @@ def test_every_agent_cuts_the_simulators_cell_on_every_step(case: str, tmp_path:
     # 1 s lease (the default) then lapses now and then: a robot's token vanishes for a
     # moment and the step does not wait for it (docs/reliability.md, "Lease lapses")
     lease = 4000 if len(sc.ids) >= 1000 else LEASE_MS
-    net = run_zenoh(sc, tmp_path, lease_ms=lease)
+    net = run_zenoh(SimConfig(sc, lease=lease / 1000), Launch(tmp_path))
     local = run_local(sc)
     assert net.exact and net.missed == 0 and net.stale == 0 and net.inexact == 0
     assert len(net.steps) == len(local.steps)

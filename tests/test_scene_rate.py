@@ -8,12 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from sim.launcher import run_zenoh
+from sim.launcher import Launch, run_zenoh
 from sim.record.outputs import SceneRateError, check_scene_hz, scene_due
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import load_scenario
+from sim.world import SimConfig
 from tests.processes import drhcc
 
 H_C = 0.01  # [s] the bundled scenarios' update period (100 Hz)
@@ -100,6 +101,8 @@ def test_local_run_records_the_scene_at_its_rate(tmp_path: Path) -> None:
 def test_networked_run_records_the_scene_at_its_rate(tmp_path: Path) -> None:
     """The simulator with scene_hz 10 (two agent processes, ten robots): the same."""
     scenario = load_scenario("triangle-uniform-10", duration=0.25)
-    net = run_zenoh(scenario, tmp_path, max_processes=2, hold=True, scene_hz=10.0)
+    net = run_zenoh(
+        SimConfig(scenario, hold=True, scene_hz=10.0), Launch(tmp_path, max_processes=2)
+    )
     assert net.missed == 0
     _check_every_tenth(tmp_path / "run.mcap", net)

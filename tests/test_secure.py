@@ -25,9 +25,10 @@ from agents.node.bus import Bus, make_config
 from agents.node.tls import SecureDir, SecureDirError, common_name
 from sim.access import access_control
 from sim.keys import make_keys, plan_identities
-from sim.launcher import free_port, run_zenoh
+from sim.launcher import Launch, free_port, run_zenoh
 from sim.record.replay import republish
 from sim.scenario import load_scenario
+from sim.world import SimConfig
 from tests.processes import drhcc, pid_gone, reap, start_run
 
 SWARM = "drhcc/s"
@@ -228,8 +229,8 @@ def test_a_secure_run_equals_the_plain_run(tmp_path: Path) -> None:
     make_keys(tmp_path / "keys", scenario.ids)
     keys = SecureDir.load(tmp_path / "keys")
     # the default step timeout: lockstep waits for liveness, so no wait runs out
-    secure = run_zenoh(scenario, tmp_path / "secure", secure=keys)
-    plain = run_zenoh(scenario, tmp_path / "plain")
+    secure = run_zenoh(SimConfig(scenario), Launch(tmp_path / "secure", secure=keys))
+    plain = run_zenoh(SimConfig(scenario), Launch(tmp_path / "plain"))
     assert secure.exact and plain.exact and secure.missed == 0 and secure.stale == 0
     assert len(secure.steps) == len(plain.steps) > 0
     for a, b in zip(secure.steps, plain.steps, strict=True):

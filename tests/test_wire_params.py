@@ -17,9 +17,9 @@ import pytest
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.params import ControllerParams, ParamsError
-from sim.launcher import free_port, run_zenoh
+from sim.launcher import Launch, free_port, run_zenoh
 from sim.scenario import Scenario, load_scenario
-from sim.world import StartupError, scenario_message
+from sim.world import SimConfig, StartupError, scenario_message
 from tests.processes import pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,7 +146,10 @@ def test_a_run_whose_agents_refuse_the_scenario_fails_to_start_at_once(tmp_path:
     pids: list[int] = []
     t0 = time.monotonic()
     with pytest.raises(StartupError) as err:
-        run_zenoh(_bad("horizon", 1), tmp_path, swarm="wire-run", on_started=pids.extend)
+        run_zenoh(
+            SimConfig(_bad("horizon", 1), swarm="wire-run"),
+            Launch(tmp_path, on_started=pids.extend),
+        )
     elapsed = time.monotonic() - t0
     message = str(err.value)
     assert elapsed < 60.0, elapsed

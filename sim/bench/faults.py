@@ -18,7 +18,8 @@ def _fault_run(
     plan_table: dict[str, Any] | None, plan_name: str | None, duration: float, step_timeout: float
 ) -> RunResult:
     from faults.plan import load_plan, plan_from_table
-    from sim.launcher import run_zenoh
+    from sim.launcher import Launch, run_zenoh
+    from sim.world import SimConfig
 
     sc = load_scenario("paper-uniform-20", duration=duration)
     plan = None
@@ -27,7 +28,7 @@ def _fault_run(
     elif plan_table:
         plan = plan_from_table(plan_table, "bench")
     with scratch("bench-faults-") as out:
-        return run_zenoh(sc, out, faults=plan, step_timeout=step_timeout)
+        return run_zenoh(SimConfig(sc, step_timeout=step_timeout), Launch(out, faults=plan))
 
 
 def _names_robot(text: str, rid: int) -> bool:
@@ -166,12 +167,13 @@ def _halves_table(res: RunResult, plan_name: str) -> str:
 def bench_soak(minutes: float = 10.0) -> str:
     """A fault-free 20-robot swarm over Zenoh for ``minutes`` of wall time: any removal
     is a false one (the lease or the staleness rule fired on a healthy robot)."""
-    from sim.launcher import run_zenoh
+    from sim.launcher import Launch, run_zenoh
+    from sim.world import SimConfig
 
     sc = load_scenario("paper-uniform-20")
     sc = replace(sc, duration=1e6 * sc.params.h_c, residual_tol=1e-12)
     with scratch("bench-soak-") as out:
-        res = run_zenoh(sc, out, wall_limit=minutes * 60.0)
+        res = run_zenoh(SimConfig(sc, wall_limit=minutes * 60.0), Launch(out))
     walls = np.array([s.wall for s in res.steps[1:-1]])
     return table(
         [

@@ -49,15 +49,16 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     import subprocess
     import sys
 
-    from sim.launcher import run_zenoh
+    from sim.launcher import Launch, run_zenoh
     from sim.record.live import LiveView
+    from sim.world import SimConfig
 
     has_client = importlib.util.find_spec("websockets") is not None
     sc = fixed_steps(load_scenario("paper-uniform-20"), 30 if quick else 150)
     rows = []
     for rep in range(1 if quick else 2):
         with scratch("bench-live-", out_root) as out:
-            plain = run_zenoh(sc, out / "plain")
+            plain = run_zenoh(SimConfig(sc), Launch(out / "plain"))
             frames = 0
             with LiveView("127.0.0.1", 0) as view:
                 watcher = None
@@ -67,7 +68,7 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
                         [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True
                     )
                 try:
-                    live = run_zenoh(sc, out / "live", live=view)
+                    live = run_zenoh(SimConfig(sc), Launch(out / "live", live=view))
                 finally:
                     if watcher is not None:
                         watcher.terminate()

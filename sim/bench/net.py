@@ -66,7 +66,8 @@ def bench_net(
     sizes: (robots, agent processes, updates, step deadline [s]). A step's period is its
     wall time plus the recording after it. Returns the tables as text.
     """
-    from sim.launcher import run_zenoh
+    from sim.launcher import Launch, run_zenoh
+    from sim.world import SimConfig
 
     rate_rows, phase_rows, secure_rows = [], [], []
     for n, procs, updates, deadline in sizes:
@@ -78,15 +79,15 @@ def bench_net(
         net_cpu = CpuMeter()
         with scratch(f"bench-net-{n}-", out_root) as out:
             net = run_zenoh(
-                sc,
-                out,
-                max_processes=procs,
-                step_timeout=deadline,
-                on_started=net_cpu.on_started,
-                on_step=net_cpu.on_step,
+                SimConfig(sc, step_timeout=deadline),
+                Launch(
+                    out, max_processes=procs, on_started=net_cpu.on_started, on_step=net_cpu.on_step
+                ),
             )
             secure_dir = _keys_for(sc, procs, out / "keys")
-            secure = run_zenoh(sc, out / "secure", secure=secure_dir, step_timeout=deadline)
+            secure = run_zenoh(
+                SimConfig(sc, step_timeout=deadline), Launch(out / "secure", secure=secure_dir)
+            )
         mid = net.steps[1:-1]
         own = np.array([_own_wall(s) for s in mid])
         record = np.array([_record_wall(s) for s in mid])

@@ -324,30 +324,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "controller.kind: crhcc is centralised and has no agents; "
                     "use --transport local or another controller"
                 )
-            from sim.launcher import run_zenoh
-            from sim.world import STARTUP_TIMEOUT
+            from sim.launcher import Launch, run_zenoh
+            from sim.world import STARTUP_TIMEOUT, SimConfig
 
             finish = _finish_on_ctrl_c() if args.hold else None
             result = run_zenoh(
-                scenario,
-                out_dir,
-                port=args.port,
-                max_processes=args.max_processes,
-                step_timeout=_step_timeout(args, plan),
-                on_step=lambda r: progress.update(r.t, r.residual),
-                on_started=_announce_agents,
-                faults=plan,
-                swarm=args.swarm,
-                hold=args.hold,
-                lease_ms=args.lease,
-                stale_limit=args.stale_limit,
-                sim_grace=_sim_grace(args),
-                finish=finish,
-                on_router=partial(_announce_router, args.swarm),
-                scene_hz=scene_hz,
-                startup_timeout=args.startup_timeout or STARTUP_TIMEOUT,
-                secure=secure,
-                live=live,
+                SimConfig(
+                    scenario,
+                    step_timeout=_step_timeout(args, plan),
+                    swarm=args.swarm,
+                    hold=args.hold,
+                    lease=args.lease / 1000,
+                    stale_limit=args.stale_limit,
+                    sim_grace=_sim_grace(args),
+                    scene_hz=scene_hz,
+                ),
+                Launch(
+                    out_dir,
+                    port=args.port,
+                    max_processes=args.max_processes,
+                    on_step=lambda r: progress.update(r.t, r.residual),
+                    on_started=_announce_agents,
+                    faults=plan,
+                    finish=finish,
+                    on_router=partial(_announce_router, args.swarm),
+                    startup_timeout=args.startup_timeout or STARTUP_TIMEOUT,
+                    secure=secure,
+                    live=live,
+                ),
             )
     finally:
         progress.close()

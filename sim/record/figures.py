@@ -100,25 +100,25 @@ def write_figures(
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    colors = _colors(n)
-    bounds = _bounds(region, traj)
+    colors = robot_colors(n)
+    bounds = map_bounds(region, traj)
     paths = [out_dir / name for name in ("start.png", "final.png", "trajectories.png")]
 
-    fig, ax = _map_figure(f"{title}: start", region, density, bounds)
-    _draw_cells(ax, cells_start, colors)
-    _draw_robots(ax, _first_finite(traj), ids, colors)
+    fig, ax = map_figure(f"{title}: start", region, density, bounds)
+    draw_cells(ax, cells_start, colors)
+    draw_robots(ax, _first_finite(traj), ids, colors)
     _save(fig, paths[0])
 
-    fig, ax = _map_figure(f"{title}: final", region, density, bounds)
-    _draw_cells(ax, cells_end, colors)
+    fig, ax = map_figure(f"{title}: final", region, density, bounds)
+    draw_cells(ax, cells_end, colors)
     ax.scatter(
         centroids[:, 0], centroids[:, 1], marker="x", s=30, c=colors, zorder=4, label="centroids"
     )
-    _draw_robots(ax, _last_finite(traj), ids, colors)
+    draw_robots(ax, _last_finite(traj), ids, colors)
     fig.legend(loc="outside lower center", ncols=3, fontsize=8, frameon=False)
     _save(fig, paths[1])
 
-    fig, ax = _map_figure(f"{title}: trajectories", region, density, bounds)
+    fig, ax = map_figure(f"{title}: trajectories", region, density, bounds)
     start, end = _first_finite(traj), _last_finite(traj)
     for j in range(n):
         ax.plot(traj[:, j, 0], traj[:, j, 1], color=colors[j], lw=1.2, zorder=3)
@@ -148,7 +148,7 @@ def _points(array: np.ndarray, name: str) -> FloatArray:
     return pts
 
 
-def _colors(n: int) -> list[Rgba]:
+def robot_colors(n: int) -> list[Rgba]:
     """One RGBA colour per robot (cycling past 20 robots)."""
     cmap: Colormap = matplotlib.colormaps["tab20" if n > 10 else "tab10"]
     out: list[Rgba] = []
@@ -158,7 +158,7 @@ def _colors(n: int) -> list[Rgba]:
     return out
 
 
-def _bounds(region: FloatArray, traj: np.ndarray) -> tuple[float, float, float, float]:
+def map_bounds(region: FloatArray, traj: np.ndarray) -> tuple[float, float, float, float]:
     """(xmin, xmax, ymin, ymax) [m] holding the region and every known position."""
     pts = np.concatenate([region, traj.reshape(-1, 2)])
     pts = pts[np.isfinite(pts).all(axis=1)]
@@ -181,7 +181,7 @@ def _last_finite(traj: np.ndarray) -> FloatArray:
     return _first_finite(traj[::-1])
 
 
-def _map_figure(
+def map_figure(
     title: str,
     region: FloatArray,
     density: DensityFn | None,
@@ -228,7 +228,7 @@ def _draw_density(ax: Axes, region: FloatArray, density: DensityFn) -> None:
     )
 
 
-def _draw_cells(ax: Axes, cells: Sequence[np.ndarray], colors: Sequence[Rgba]) -> None:
+def draw_cells(ax: Axes, cells: Sequence[np.ndarray], colors: Sequence[Rgba]) -> None:
     for j, cell in enumerate(cells):
         if cell is None:
             continue
@@ -247,7 +247,7 @@ def _draw_cells(ax: Axes, cells: Sequence[np.ndarray], colors: Sequence[Rgba]) -
         )
 
 
-def _draw_robots(ax: Axes, pos: FloatArray, ids: Sequence[int], colors: Sequence[Rgba]) -> None:
+def draw_robots(ax: Axes, pos: FloatArray, ids: Sequence[int], colors: Sequence[Rgba]) -> None:
     ax.scatter(
         pos[:, 0],
         pos[:, 1],

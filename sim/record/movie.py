@@ -39,7 +39,7 @@ from PIL import Image
 from agents.arrays import FloatArray
 from agents.errors import DrhccError
 from agents.voronoi import all_cells
-from sim.record.figures import _bounds, _colors, _draw_cells, _draw_robots, _map_figure
+from sim.record.figures import draw_cells, draw_robots, map_bounds, map_figure, robot_colors
 from sim.records import RunResult, StepRecord
 
 __all__ = [
@@ -254,10 +254,10 @@ def write_movie(
     ids = result.all_ids
     col = {rid: j for j, rid in enumerate(ids)}
     traj = result.trajectory
-    colors = _colors(len(ids))
+    colors = robot_colors(len(ids))
     region = np.asarray(sc.region.vertices, dtype=float)
     title = f"{sc.name} ({result.controller})"
-    fig, ax = _map_figure(title, region, sc.density, _bounds(region, traj))
+    fig, ax = map_figure(title, region, sc.density, map_bounds(region, traj))
     fig.set_size_inches(*MOVIE_SIZE)
     fig.set_dpi(MOVIE_DPI)
     ax.set_title(title, fontsize=9)
@@ -331,11 +331,11 @@ def _draw_frame(
     for rid, cell, c in zip(result.step_ids(step), step_cells(result, step), step.centroids,
                             strict=True):  # fmt: skip
         cells[col[rid]], centroids[col[rid]] = cell, c
-    _draw_cells(ax, cells, colors)
+    draw_cells(ax, cells, colors)
     for j in range(n):
         ax.plot(traj[: i + 1, j, 0], traj[: i + 1, j, 1], color=colors[j], lw=0.8, zorder=3)
     ax.scatter(centroids[:, 0], centroids[:, 1], marker="x", s=16, c=colors, lw=0.8, zorder=4)
-    _draw_robots(ax, traj[i], list(col), colors)
+    draw_robots(ax, traj[i], list(col), colors)
     for m in marks:
         if m.t <= step.t:
             if m.kind == "removed":

@@ -123,9 +123,7 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
     }
 
 
-def _step_messages(
-    rec: StepRecord, ids: list[int], cells: bool = True
-) -> dict[str, dict[str, Any]]:
+def step_messages(rec: StepRecord, ids: list[int], cells: bool = True) -> dict[str, dict[str, Any]]:
     """One msgpack message per kind for this update (``cells`` only if asked)."""
     base = {"v": SCHEMA_VERSION, "k": rec.k, "t": rec.t, "ids": ids}
     msgs: dict[str, dict[str, Any]] = {
@@ -188,7 +186,7 @@ def write_mcap(
                 t, text = events.pop(0)
                 write_log(rec, swarm, t, text, log_time_ns=int(round(t * 1e9)))
             scene = scene_due(step.k, h_c, scene_hz, final=step.plans is None)
-            for kind, payload in _step_messages(step, result.ids, cells=scene).items():
+            for kind, payload in step_messages(step, result.ids, cells=scene).items():
                 rec.write(
                     f"drhcc/{swarm}/world/{kind}", payload, log_time_ns=t_ns, publish_time_ns=t_ns
                 )
