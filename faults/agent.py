@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from agents.node.agent import main as agent_main
+from agents.node.cli import main as agent_main
 from faults.link import LinkFaults
 
 

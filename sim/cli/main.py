@@ -25,7 +25,8 @@ import numpy as np
 
 from agents.errors import DrhccError
 from agents.node.agent import STALE_LIMIT
-from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MAX_LEASE_MS, MIN_LEASE_MS
+from agents.node.args import lease_ms, positive_seconds, stale_limit
+from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MIN_LEASE_MS
 from agents.params import CONTROLLERS
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
@@ -540,27 +541,27 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lease",
-        type=_lease,
+        type=lease_ms,
         default=LEASE_MS,
         help=f"Zenoh lease [ms] of every session: a freeze or cut link is noticed after it "
         f"(default {LEASE_MS}, at least {MIN_LEASE_MS})",
     )
     p.add_argument(
         "--stale-limit",
-        type=_stale_limit,
+        type=stale_limit,
         default=STALE_LIMIT,
         help="staleness rule [steps]: a neighbour whose data is older is dropped from a "
         f"robot's step and no longer waited for (default {STALE_LIMIT})",
     )
     p.add_argument(
         "--startup-timeout",
-        type=_positive_seconds,
+        type=positive_seconds,
         default=None,
         help="how long to wait for every robot's agent [s] (default 120)",
     )
     p.add_argument(
         "--step-timeout",
-        type=_positive_seconds,
+        type=positive_seconds,
         default=None,
         help="[s] a step that goes this long without news from any robot is closed: the "
         "agents go on with what they have, and a robot whose plan is still missing "
@@ -569,33 +570,12 @@ def _net_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--sim-grace",
-        type=_positive_seconds,
+        type=positive_seconds,
         default=None,
         help="[s] an outage of the simulator, router or a link that the swarm outlives: "
         "agents keep their robots that long, an emptied world waits that long for its "
         "robots to come back, and so does a simulator that was frozen (default 30)",
     )
-
-
-def _positive_seconds(text: str) -> float:
-    value = float(text)
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError("must be a positive number of seconds")
-    return value
-
-
-def _lease(text: str) -> int:
-    value = int(text)
-    if not MIN_LEASE_MS <= value <= MAX_LEASE_MS:
-        raise argparse.ArgumentTypeError(f"must be in [{MIN_LEASE_MS}, {MAX_LEASE_MS}] ms")
-    return value
-
-
-def _stale_limit(text: str) -> int:
-    value = int(text)
-    if not 0 <= value <= 1000:
-        raise argparse.ArgumentTypeError("must be in [0, 1000] steps")
-    return value
 
 
 def _scene_option(p: argparse.ArgumentParser) -> None:
@@ -841,7 +821,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["agent"]:  # its own parser: argparse's REMAINDER drops a leading --id
-        from agents.node.agent import main as agent_main
+        from agents.node.cli import main as agent_main
         from faults.agent import link_factory
 
         return agent_main(argv[1:], link_factory=link_factory)

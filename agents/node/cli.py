@@ -1,0 +1,170 @@
+"""``drhcc agent`` (also ``python -m agents.node.agent``): the command line of an agent
+process. Parsing, checking and the process's life (its session, signals, the exit
+codes: 0 a normal end, 1 the simulator lost or malformed, 2 bad options); what the process
+does is ``agents.node.agent.AgentProcess``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Sequence
+
+from agents.node import protocol
+from agents.node.agent import (
+    SIM_GRACE,
+    STARTUP_TIMEOUT,
+    AgentProcess,
+    LinkFactory,
+    Stop,
+    format_ids,
+    parse_ids,
+    setup_from_message,
+)
+from agents.node.agent import __doc__ as agent_doc
+from agents.node.args import lease_ms, positive_seconds
+from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, make_config, open_when_reachable
+from agents.node.tls import SecureDir, SecureDirError
+
+
+def _raise_stop(signum: int, _frame: object) -> None:
+    raise Stop(signal.Signals(signum).name)
+
+
+def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = None) -> int:
+    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``.
+
+    ``link_factory`` builds the link faults from the plan the simulator serves
+    (``python -m faults.agent`` passes one; a plain agent has none).
+    """
+    parser = argparse.ArgumentParser(prog="drhcc agent", description=agent_doc.splitlines()[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--id", type=int, help="the robot's id")
+    group.add_argument("--ids", help="several robots in this process: 0-9 or 0-4,7")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        help=f"Zenoh endpoint of the router (default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--swarm", default="default", help="swarm name (key prefix)")
+    parser.add_argument(
+        "--lease",
+        type=lease_ms,
+        default=LEASE_MS,
+        help=f"Zenoh lease [ms]: a freeze or cut link is noticed after it (default {LEASE_MS})",
+    )
+    parser.add_argument(
+        "--sim-grace",
+        type=positive_seconds,
+        default=SIM_GRACE,
+        help="[s] keep the robots through an outage of the simulator, the router or the "
+        f"link to them this long, then exit (default {SIM_GRACE:g})",
+    )
+    parser.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="mutual TLS with a certificate of DIR (made by drhcc keys)",
+    )
+    parser.add_argument(
+        "--identity",
+        help="which identity of --secure DIR (default: the one that speaks for these robots)",
+    )
+    args = parser.parse_args(argv)
+    try:
+        ids = [args.id] if args.id is not None else parse_ids(args.ids)
+    except ValueError as err:
+        print(f"drhcc agent: {err}", file=sys.stderr)
+        return 2
+    secure, identity = None, ""
+    if args.secure:
+        try:
+            secure = SecureDir.load(args.secure)
+            identity = args.identity or secure.for_robots(ids).name
+            secure.files(identity)
+        except SecureDirError as err:
+            print(f"drhcc agent: {err}", file=sys.stderr)
+            return 2
+    if args.id is not None and args.id < 0:
+        print("drhcc agent: --id must be non-negative", file=sys.stderr)
+        return 2
+    connect = args.connect or [DEFAULT_ENDPOINT]
+    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGINT, _raise_stop)
+    bus: Bus | None = None
+    try:
+        bus = open_when_reachable(
+            lambda timeout_ms: make_config(
+                "client",
+                connect=connect,
+                lease_ms=args.lease,
+                connect_timeout_ms=timeout_ms,
+                secure=secure,
+                identity=identity,
+            ),
+            inline_callbacks=True,
+        )
+        prefix = protocol.key(args.swarm)
+        # positions and centroids come by tile (agents.node.view); neighbours' plans ride
+        # on their positions: agents never subscribe to plans
+        bus.subscribe(f"{prefix}/sim/world")
+        bus.subscribe(f"{prefix}/sim/control")
+        bus.subscribe(f"{prefix}/sim/faults")
+        for rid in ids:
+            bus.subscribe(f"{prefix}/robot/{rid}/pose")
+        bus.watch_liveliness(f"{prefix}/alive/**")
+        raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
+        if raw is None:
+            print(
+                f"drhcc agent: no simulator answered on {prefix}/sim/scenario via "
+                f"{', '.join(connect)} within {STARTUP_TIMEOUT:.0f} s",
+                file=sys.stderr,
+            )
+            return 1
+        try:
+            message = protocol.decode("scenario", raw)
+            setup = setup_from_message(message)
+        except protocol.ProtocolError as err:
+            print(f"drhcc agent: the simulator's scenario is malformed ({err})", file=sys.stderr)
+            return 1
+        unknown = [rid for rid in ids if rid not in setup.ids]
+        if unknown:
+            print(
+                f"drhcc agent: ids {unknown} are not in the scenario (its ids: {setup.ids})",
+                file=sys.stderr,
+            )
+            return 2
+        link = None
+        if "faults" in message:
+            if link_factory is None:
+                print(
+                    "drhcc agent: this swarm's plan has link faults; start agents with "
+                    "python -m faults.agent to feel them",
+                    file=sys.stderr,
+                )
+            else:
+                link = link_factory(message["faults"], ids, setup.params.h_c)
+        agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory, args.sim_grace)
+        for rid in ids:
+            bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
+        agent.run()
+        if not agent.world.stop:  # the simulator's token has been gone for the grace
+            print(
+                f"drhcc agent: robots {format_ids(ids)}: the simulator {setup.sim or ''} "
+                f"has been gone for {args.sim_grace:g} s (--sim-grace); leaving",
+                file=sys.stderr,
+            )
+            return 1
+        return 0
+    except Stop:
+        if bus is not None:  # a graceful departure: say so before the tokens go
+            for rid in ids:
+                bus.put(
+                    protocol.key(args.swarm, "agent", rid, "bye"),
+                    protocol.encode("bye", 0, 0.0, id=rid, holder=bus.nonce),
+                )
+        return 0
+    finally:
+        if bus is not None:
+            bus.close()
