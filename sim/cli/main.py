@@ -630,7 +630,20 @@ def build_parser() -> argparse.ArgumentParser:
         description="Distributed receding-horizon coverage control for robot swarms.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    _add_sim(sub)
+    _add_agent(sub)
+    _add_keys(sub)
+    _add_scenarios(sub)
+    _add_faults(sub)
+    _add_replay(sub)
+    _add_inspect(sub)
+    _add_bench(sub)
+    return parser
 
+
+def _add_run(sub: Any) -> None:
+    """``drhcc run``'s options."""
     run = sub.add_parser("run", help="run a scenario and write summary, recording, figures")
     run.add_argument(
         "scenario", help="a bundled scenario name (see `drhcc scenarios`) or a TOML path"
@@ -661,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.set_defaults(func=_cmd_run)
 
+
+def _add_sim(sub: Any) -> None:
+    """``drhcc sim``'s options."""
     sim = sub.add_parser("sim", help="the simulator process (and router) for agents elsewhere")
     sim.add_argument("scenario", help="a bundled scenario name or a TOML path")
     sim.add_argument("--listen", action="append", help="router endpoint, e.g. tcp/0.0.0.0:7447")
@@ -676,6 +692,9 @@ def build_parser() -> argparse.ArgumentParser:
     _scene_option(sim)
     sim.set_defaults(func=_cmd_sim)
 
+
+def _add_agent(sub: Any) -> None:
+    """``drhcc agent``'s options."""
     agent = sub.add_parser("agent", help="one or more robots as an agent process", add_help=False)
     agent.add_argument(
         "agent_args",
@@ -684,6 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     # main() hands `drhcc agent ...` to the agent's own parser before this one runs
 
+
+def _add_keys(sub: Any) -> None:
+    """``drhcc keys``'s options."""
     keys = sub.add_parser(
         "keys",
         help="a certificate authority and certificates for a secure swarm (--secure DIR)",
@@ -708,9 +730,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     keys.set_defaults(func=_cmd_keys)
 
+
+def _add_scenarios(sub: Any) -> None:
+    """``drhcc scenarios``'s options."""
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=_cmd_scenarios)
 
+
+def _add_faults(sub: Any) -> None:
+    """``drhcc faults``'s options."""
     flt = sub.add_parser(
         "faults",
         help="fault plans; faults against a running swarm",
@@ -749,6 +777,9 @@ def build_parser() -> argparse.ArgumentParser:
     flt.add_argument("--log", help="add: append the new agent's stderr to this file")
     flt.set_defaults(func=_cmd_faults)
 
+
+def _add_replay(sub: Any) -> None:
+    """``drhcc replay``'s options."""
     rep = sub.add_parser("replay", help="rebuild a run (summary, figures) from its recording")
     rep.add_argument("file", help="a run.mcap (a truncated one works too)")
     rep.add_argument("--out", help="output folder (default: replay/ next to the file)")
@@ -777,10 +808,16 @@ def build_parser() -> argparse.ArgumentParser:
     _live_option(rep)
     rep.set_defaults(func=_cmd_replay)
 
+
+def _add_inspect(sub: Any) -> None:
+    """``drhcc inspect``'s options."""
     ins = sub.add_parser("inspect", help="channels, counts, robots, time span of a recording")
     ins.add_argument("file", help="a run.mcap")
     ins.set_defaults(func=_cmd_inspect)
 
+
+def _add_bench(sub: Any) -> None:
+    """``drhcc bench``'s options."""
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
@@ -790,7 +827,6 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
     bench.set_defaults(func=_cmd_bench)
-    return parser
 
 
 def _finish_on_ctrl_c(name: str = "drhcc run") -> threading.Event:
