@@ -127,17 +127,30 @@ def make_config(
     return cfg
 
 
-def open_when_reachable(
-    config: Callable[[int], zenoh.Config], inline_callbacks: bool = False
+def open_client(
+    connect: Sequence[str],
+    *,
+    lease_ms: int = LEASE_MS,
+    secure: SecureDir | None = None,
+    identity: str = "",
+    inline_callbacks: bool = False,
 ) -> Bus:
-    """A client's Bus, however long its router takes to come up: ``config(timeout_ms)``
-    makes the config of one try of ``CONNECT_TRY_MS``. Between tries this thread runs
-    Python again, so a SIGTERM or Ctrl-C stops a process whose router is not up yet; a
-    single unbounded ``zenoh.open`` waits in Rust, and the signal's handler with it,
-    until a router answers. Errors other than an unreachable router are raised."""
+    """A client's Bus on ``connect`` (``make_config("client", ...)``), however long its
+    router takes to come up: it tries ``CONNECT_TRY_MS`` at a time, and between tries this
+    thread runs Python again, so a SIGTERM or Ctrl-C stops a process whose router is not
+    up yet (a single unbounded ``zenoh.open`` waits in Rust, and the signal's handler with
+    it, until a router answers). Errors other than an unreachable router are raised."""
     while True:
+        config = make_config(
+            "client",
+            connect=connect,
+            lease_ms=lease_ms,
+            connect_timeout_ms=CONNECT_TRY_MS,
+            secure=secure,
+            identity=identity,
+        )
         try:
-            return Bus(config(CONNECT_TRY_MS), inline_callbacks)
+            return Bus(config, inline_callbacks)
         except zenoh.ZError as err:
             if "Unable to connect" not in str(err):
                 raise

@@ -24,7 +24,7 @@ from agents.node.agent import (
 )
 from agents.node.agent import __doc__ as agent_doc
 from agents.node.args import lease_ms, positive_seconds
-from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, make_config, open_when_reachable
+from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
 from agents.node.tls import SecureDir, SecureDirError
 
 
@@ -94,15 +94,11 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
     try:
-        bus = open_when_reachable(
-            lambda timeout_ms: make_config(
-                "client",
-                connect=connect,
-                lease_ms=args.lease,
-                connect_timeout_ms=timeout_ms,
-                secure=secure,
-                identity=identity,
-            ),
+        bus = open_client(
+            connect,
+            lease_ms=args.lease,
+            secure=secure,
+            identity=identity,
             inline_callbacks=True,
         )
         prefix = protocol.key(args.swarm)

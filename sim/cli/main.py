@@ -366,21 +366,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _sim_bus(args: argparse.Namespace, secure: SecureDir | None) -> Bus:
     """``drhcc sim``'s session: a client of ``--connect`` (it waits for that router,
     still obeying signals), else a router listening on ``--listen``."""
-    from agents.node.bus import Bus, make_config, open_when_reachable
+    from agents.node.bus import Bus, make_config, open_client
     from agents.node.tls import SIM
     from sim.access import access_control
 
     if args.connect:
-        return open_when_reachable(
-            lambda timeout_ms: make_config(
-                "client",
-                connect=args.connect,
-                lease_ms=args.lease,
-                connect_timeout_ms=timeout_ms,
-                secure=secure,
-                identity=SIM,
-            )
-        )
+        return open_client(args.connect, lease_ms=args.lease, secure=secure, identity=SIM)
     listen = args.listen or [DEFAULT_ENDPOINT]
     if secure is None:
         _warn_if_open(listen)

@@ -462,17 +462,9 @@ def republish(
     if not samples:
         _log.info("%s: no network samples to re-publish", path)
         return 0
-    from agents.node.bus import make_config, open_when_reachable  # the only module importing zenoh
+    from agents.node.bus import open_client  # the only module importing zenoh
 
-    bus = open_when_reachable(
-        lambda timeout_ms: make_config(
-            "client",
-            connect=list(swarm_connect),
-            connect_timeout_ms=timeout_ms,
-            secure=secure,
-            identity=SIM,
-        )
-    )
+    bus = open_client(list(swarm_connect), secure=secure, identity=SIM)
     try:
         start = time.monotonic()
         t0 = samples[0].log_time_ns
