@@ -180,8 +180,8 @@ class LocalProblem:
     def unconstrained(self) -> FloatArray:
         """Closed-form minimiser of H_i with no constraint: u = -P^-1 c (N,2) [m/s]."""
         data = self.condensed()
-        u: FloatArray = np.linalg.solve(np.asarray(data.P), -data.c).reshape(-1, 2)
-        return u
+        u = np.linalg.solve(np.asarray(data.P), -data.c).reshape(-1, 2)
+        return np.asarray(u, dtype=np.float64)
 
 
 @lru_cache(maxsize=4)

@@ -43,7 +43,7 @@ def plan_identities(robots: Sequence[int], hosts: Sequence[str] = ()) -> list[Id
     host: ``NAME=IDS`` speaks for IDS (``0-9`` or ``0-4,7``); the robots no host names
     are split in contiguous blocks, in order, among the hosts given as a bare NAME.
     """
-    from agents.node.agent import parse_ids  # the one parser of id lists
+    from agents.node.args import parse_ids  # the one parser of id lists
 
     out = [Identity(SIM, "sim"), Identity(OPERATOR, "operator")]
     if not robots:

@@ -28,8 +28,10 @@ from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.errors import DrhccError
 from agents.node import protocol, trust
-from agents.node.agent import SIM_GRACE, STALE_LIMIT, format_ids
+from agents.node.agent import SIM_GRACE
+from agents.node.args import format_ids
 from agents.node.bus import LEASE_MS, Bus, Event
+from agents.node.heard import STALE_LIMIT
 from agents.tessellation import Tessellation, tessellate
 from agents.tiles import TileGrid
 from agents.voronoi import Cell, all_cell_metrics

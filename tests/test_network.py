@@ -224,7 +224,7 @@ def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str)
 
 def test_parse_ids_ranges() -> None:
     """0-2,5 means robots 0, 1, 2 and 5."""
-    from agents.node.agent import parse_ids
+    from agents.node.args import parse_ids
 
     assert parse_ids("0-2,5") == [0, 1, 2, 5]
     with pytest.raises(ValueError, match="--ids"):
@@ -235,7 +235,8 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     """--stale-limit reaches every agent in the scenario message; with a limit of L a
     neighbour's data is used for L steps after its last message and then dropped (and
     not waited for); a scenario message with a negative limit is refused."""
-    from agents.node.agent import World, setup_from_message
+    from agents.node.heard import Heard
+    from agents.node.setup import setup_from_message
     from sim.world import scenario_message
 
     sc = load_scenario("paper-uniform-20")
@@ -243,7 +244,7 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     setup = setup_from_message(protocol.decode("scenario", raw))
     assert setup.stale_limit == 5
     for limit in (0, 1, 5):
-        w = World(stale_limit=limit)
+        w = Heard(stale_limit=limit)
         w.remember(w.latest_pos, 7, 10, np.array([0.5, 0.5]))
         used = [k for k in range(10, 20) if w.recent(w.latest_pos, 7, k) is not None]
         assert used == list(range(10, 11 + limit))

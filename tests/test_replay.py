@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.node.agent import format_ids, parse_ids
+from agents.node.args import format_ids, parse_ids
 from sim.local import run_local
 from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages

@@ -14,8 +14,11 @@ import pytest
 
 from agents.density import density_from_table
 from agents.node import protocol, trust
-from agents.node.agent import AgentProcess, setup_from_message
 from agents.node.bus import Bus, Event, make_config
+from agents.node.heard import Heard
+from agents.node.receive import Receiver, decode_pending
+from agents.node.robot import Robots
+from agents.node.setup import setup_from_message
 from agents.params import ControllerParams
 from agents.tessellation import tessellate
 from agents.tiles import TileGrid
@@ -302,38 +305,28 @@ def test_a_control_counts_only_from_the_simulator_joined() -> None:
         assert _reason(check, msg, named, seen, newest, 3) == "forged_control", msg
 
 
-class _Bus:
-    """What AgentProcess needs of a Bus, offline: every put is kept."""
+class _Agent:
+    """The receiving half of an agent process, offline (no bus: it needs none): its
+    receiver, the tables it writes and the robots' phases it tells."""
 
-    def __init__(self) -> None:
-        self.nonce = "5-6-agent"
-        self.sent: list[tuple[str, bytes]] = []
+    def __init__(self, sim: str | None) -> None:
+        sc = load_scenario("paper-uniform-20")
+        raw = scenario_message(sc, SWARM, 2.0, sim=sim)
+        self.setup = setup_from_message(protocol.decode("scenario", raw))
+        self.heard = Heard(stale_limit=self.setup.stale_limit)
+        robots = Robots(self.setup, self.heard, [0], SWARM)
+        self.receiver = Receiver(SWARM, self.setup, self.heard, [0], robots, lambda _: None)
 
-    def subscribe(self, *_: Any, **__: Any) -> object:
-        return object()
-
-    def answer(self, *_: Any) -> object:
-        return object()
-
-    def query(self, *_: Any) -> list[Event]:
-        return []
-
-    def undeclare(self, *_: Any) -> None:
-        pass
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.sent.append((key, payload))
+    def handle(self, ev: Event) -> None:
+        self.receiver.handle(ev)
 
 
-def _agent(sim: str | None = None) -> AgentProcess:
+def _agent(sim: str | None = None) -> _Agent:
     """An agent of robot 0 of paper-uniform-20, offline, that joined simulator ``sim``."""
-    sc = load_scenario("paper-uniform-20")
-    raw = scenario_message(sc, SWARM, 2.0, sim=sim)
-    setup = setup_from_message(protocol.decode("scenario", raw))
-    return AgentProcess(_Bus(), SWARM, [0], setup)  # type: ignore[arg-type]
+    return _Agent(sim)
 
 
-def _sample(agent: AgentProcess, key: str, payload: bytes) -> None:
+def _sample(agent: _Agent, key: str, payload: bytes) -> None:
     agent.handle(Event("put", protocol.key(SWARM, *key.split("/")), payload, 0))
 
 
@@ -341,7 +334,7 @@ def test_an_agent_drops_what_contradicts_its_world() -> None:
     """Positions and centroids are checked against the step's sim/world: its step, its
     members and their tiles; a centroid must be a point of S."""
     agent = _agent()
-    grid, w = agent.setup.grid, agent.world
+    grid, w = agent.setup.grid, agent.heard
     starts = agent.setup.positions
 
     def position(rid: int, k: int, p: Any) -> None:
@@ -365,7 +358,7 @@ def test_an_agent_drops_what_contradicts_its_world() -> None:
     )
     tx, ty = grid.xy(starts[3])
     _sample(agent, f"agent/3/tile/{tx}/{ty}/centroid", far_c)
-    agent._decode_pending(3)
+    decode_pending(w, agent.setup, 3)
     assert w.dropped["wrong_centroid"] == 1 and 3 not in w.centroids.get(0, {})
 
 
@@ -374,7 +367,7 @@ def test_an_agent_obeys_only_its_simulator() -> None:
     its token's loss counts."""
     sim = "41-7-host"
     agent = _agent(sim)
-    w = agent.world
+    w = agent.heard
 
     def token(nonce: str, kind: str) -> None:
         agent.handle(Event(kind, protocol.key(SWARM, "alive", "sim", nonce), b"", 0))

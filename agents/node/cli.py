@@ -12,19 +12,12 @@ import sys
 from collections.abc import Sequence
 
 from agents.node import protocol
-from agents.node.agent import (
-    SIM_GRACE,
-    STARTUP_TIMEOUT,
-    AgentProcess,
-    LinkFactory,
-    Stop,
-    format_ids,
-    parse_ids,
-    setup_from_message,
-)
+from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
 from agents.node.agent import __doc__ as agent_doc
-from agents.node.args import lease_ms, positive_seconds
+from agents.node.args import format_ids, lease_ms, parse_ids, positive_seconds
 from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
+from agents.node.hooks import LinkFactory
+from agents.node.setup import setup_from_message
 from agents.node.tls import SecureDir, SecureDirError
 
 
@@ -145,7 +138,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         for rid in ids:
             bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
         agent.run()
-        if not agent.world.stop:  # the simulator's token has been gone for the grace
+        if not agent.heard.stop:  # the simulator's token has been gone for the grace
             print(
                 f"drhcc agent: robots {format_ids(ids)}: the simulator {setup.sim or ''} "
                 f"has been gone for {args.sim_grace:g} s (--sim-grace); leaving",

@@ -14,8 +14,7 @@ the robots a robot must hear are exactly the world's robots in its tiles.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 from typing import Any
 
 from agents.node import protocol
@@ -29,32 +28,6 @@ IDLE_STEPS = 20
 #: (it does not wait: the replies arrive as samples do, as soon as each process answers;
 #: a frozen process's robots are waited for only while their tokens are alive)
 QUERY_TIMEOUT = 10.0
-
-
-@dataclass(frozen=True)
-class Members:
-    """The ``sim/world`` message of one step: the robots in the world (world order) and
-    the tile of each one's position."""
-
-    k: int
-    ids: list[int]
-    tiles: list[int]
-    order: dict[int, int] = field(default_factory=dict)  # id -> world index
-    by_tile: dict[int, list[int]] = field(default_factory=dict)  # tile -> ids, world order
-
-    @classmethod
-    def of(cls, k: int, ids: Sequence[int], tiles: Sequence[int]) -> Members:
-        if len(ids) != len(tiles):
-            raise protocol.ProtocolError("schema", "world: ids and tiles differ in length")
-        by_tile: dict[int, list[int]] = {}
-        for rid, tile in zip(ids, tiles, strict=True):
-            by_tile.setdefault(tile, []).append(rid)
-        return cls(k, list(ids), list(tiles), {rid: n for n, rid in enumerate(ids)}, by_tile)
-
-    def in_tiles(self, tiles: Iterable[int]) -> list[int]:
-        """The world's robots in these tiles, in world order."""
-        found = [rid for t in tiles for rid in self.by_tile.get(t, ())]
-        return sorted(found, key=self.order.__getitem__)
 
 
 class TileView:

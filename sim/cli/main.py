@@ -24,9 +24,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents.errors import DrhccError
-from agents.node.agent import STALE_LIMIT
 from agents.node.args import lease_ms, positive_seconds, stale_limit
 from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MIN_LEASE_MS
+from agents.node.heard import STALE_LIMIT
 from agents.params import CONTROLLERS
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
@@ -91,7 +91,7 @@ def _live(args: argparse.Namespace, name: str) -> LiveView | None:
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
-    from agents.node.agent import parse_ids
+    from agents.node.args import parse_ids
     from sim.keys import DEFAULT_ROUTER_NAMES, make_keys
 
     try:
@@ -216,7 +216,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
 def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
     """The plan entry (no time) that ``drhcc faults ACTION ...`` asks for; ValueError
     names a missing or misplaced option."""
-    from agents.node.agent import parse_ids
+    from agents.node.args import parse_ids
     from faults.plan import MESSAGE_KINDS, SIGNAL_KINDS, WINDOW_KINDS, required_keys
 
     kind = args.action

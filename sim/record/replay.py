@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from agents.node import protocol
-from agents.node.agent import format_ids
+from agents.node.args import format_ids
 from agents.node.tls import SIM, SecureDir
 from sim.lockstep import covered, integrate, max_updates
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report

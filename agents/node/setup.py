@@ -1,0 +1,87 @@
+"""What an agent learns from the simulator's ``sim/scenario`` message: its swarm's setup."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents.arrays import FloatArray
+from agents.density import Density, DensityError, density_from_table
+from agents.node import protocol, trust
+from agents.node.heard import STALE_LIMIT
+from agents.params import ControllerParams, ParamsError
+from agents.region import ConvexRegion, RegionError
+from agents.tiles import TileGrid
+from agents.values import integer, positive
+
+#: a robot hears the tiles within its cell's reach plus this many times the farthest any
+#: robot moves in one update, sqrt(2) u_max m dt [m] (it and its neighbours move, and the
+#: reach with them); a cell that still reaches farther widens the view mid-step
+VIEW_MARGIN_MOVES = 5.0
+
+
+@dataclass(frozen=True)
+class SwarmSetup:
+    """What an agent needs from the simulator's scenario message."""
+
+    region: ConvexRegion
+    density: Density
+    params: ControllerParams
+    ids: list[int]
+    step_timeout: float  # [s]
+    stale_limit: int = STALE_LIMIT  # [steps]
+    grid: TileGrid = TileGrid(0.0, 0.0, 1.0, 1, 1)
+    positions: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  # starts [m]
+    #: the simulator, as the nonce of its token alive/sim/<sim> (None: the scenario named
+    #: none; then any simulator's token counts and no control does)
+    sim: str | None = None
+
+    @property
+    def input_bound(self) -> float:
+        """[m/s] the largest input a neighbour's plan may hold (agents.node.trust)."""
+        return trust.input_bound(self.params, self.region)
+
+    @property
+    def step_move(self) -> float:
+        """[m] the farthest a robot moves in one update: sqrt(2) u_max m dt (input box)."""
+        p = self.params
+        return math.sqrt(2.0) * p.u_max * p.update_every * p.dt
+
+    @property
+    def view_margin(self) -> float:
+        """[m] added to a cell's reach: VIEW_MARGIN_MOVES step moves."""
+        return VIEW_MARGIN_MOVES * self.step_move
+
+
+def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
+    """Build region, density and params from a decoded ``sim/scenario`` message; every
+    value is checked by the rules of its own kind (ControllerParams.from_mapping for the
+    params), a broken one raises ProtocolError("schema") naming the key."""
+    try:
+        region = ConvexRegion.from_vertices(msg["region"])
+        density = density_from_table(msg["density"])
+        params = ControllerParams.from_mapping(msg["params"], "params.")
+        step_timeout = positive(msg["step_timeout"], "step_timeout", ParamsError)
+        stale_limit = integer(msg.get("stale_limit", STALE_LIMIT), "stale_limit", ParamsError)
+        if stale_limit < 0:
+            raise ParamsError(f"stale_limit: must be >= 0 steps, got {stale_limit}")
+        grid = TileGrid.from_dict(msg["tiles"])
+    except (RegionError, DensityError, ParamsError, ValueError) as err:
+        raise protocol.ProtocolError("schema", str(err)) from err
+    positions = np.array(msg["positions"], dtype=float).reshape(-1, 2)
+    if len(positions) > len(msg["ids"]):
+        raise protocol.ProtocolError("schema", "more start positions than robot ids")
+    return SwarmSetup(
+        region,
+        density,
+        params,
+        list(msg["ids"]),
+        step_timeout,
+        stale_limit,
+        grid,
+        positions,
+        msg.get("sim"),
+    )
