@@ -20,7 +20,7 @@ from faults.process import join_position
 from faults.runtime import describe, stamp, with_event
 
 if TYPE_CHECKING:
-    from sim.world import Simulator
+    from sim.simulator import Simulator
 
 _NONCE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -83,12 +83,12 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
         msg.get("span"),
         known=ever,
         duration=sc.duration,
-        partition_in_force=sim.partition_in_force(t_start),
+        partition_in_force=sim.links.partition_in_force(t_start),
         region_contains=lambda p: bool(sc.region.contains(np.array([p]), tol=1e-12)[0]),
     )
     pids: dict[str, Any] = {}
     if kind in LINK_KINDS:
-        sim.set_link_faults(with_event(sim.link_faults, entry))
+        sim.set_link_faults(with_event(sim.links.table, entry))
     elif kind == "add":
         rid = int(event.params["id"])
         members.expect_robot(rid, np.asarray(event.params["position"], dtype=float))

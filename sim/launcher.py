@@ -34,17 +34,13 @@ from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
 from faults.process import ProcessInjector, join_position
 from sim.access import access_control
+from sim.config import STARTUP_TIMEOUT, SimConfig
 from sim.injection import handle_request
 from sim.membership import Membership
 from sim.record.recording import LiveSink, Recorder
 from sim.records import RunResult, StepRecord
+from sim.simulator import Simulator, open_recorder
 from sim.startup import agent_failures
-from sim.world import (
-    STARTUP_TIMEOUT,
-    SimConfig,
-    Simulator,
-    open_recorder,
-)
 
 MAX_PROCESSES = 20
 STOP_GRACE = 5.0  # [s] for agents to leave on their own after "stop"
@@ -256,7 +252,7 @@ def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
         )
         link = plan_to_table(faults) if faults and faults.link_events() else None
         sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=launch.on_step)
-        sim.link_faults = link
+        sim.links.table = link
         if launch.finish is not None:  # set from outside (a signal handler)
             sim.finish = launch.finish
         sim.start()

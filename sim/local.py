@@ -19,8 +19,8 @@ from agents.controllers import Controller, RobotView, StepResult, make_controlle
 from agents.problem import shift_and_pad
 from agents.qp import QPSolver
 from agents.voronoi import Cell, CellMetrics, all_cell_metrics, all_cells
-from sim.lockstep import Lockstep
-from sim.records import RunResult, StepRecord
+from sim.lockstep import Lockstep, Sensed
+from sim.records import RunnerTimings, RunResult, StepRecord
 from sim.scenario import Scenario
 
 
@@ -37,54 +37,75 @@ def run_local(
     on_step: Callable[[StepRecord], None] | None = None,
 ) -> RunResult:
     """Run the scenario to convergence (residual < tol * diam) or its duration."""
-    params = scenario.params
-    ids = list(scenario.ids)
-    positions = np.array(scenario.positions, dtype=float)
-    controllers: list[Controller] = (
-        [] if params.kind == "crhcc" else [make_controller(params, scenario.region) for _ in ids]
-    )
-    central_solver = QPSolver("sparse")
-    plans: list[FloatArray | None] = [None] * len(ids)
     lock = Lockstep(scenario)
-    for k, t in lock.updates():
-        t0 = time.perf_counter()
-        cells, metrics = measure(scenario, ids, positions)
-        centroids = np.array([mt.centroid for mt in metrics]).reshape(-1, 2)
-        rec = lock.measure(
-            k,
-            t,
-            ids,
-            positions,
-            cells,
-            centroids,
-            [mt.cost for mt in metrics],
-            {"cells_centroids": time.perf_counter() - t0},
+    lock.run(LocalSource(scenario, on_step))
+    return lock.result(scenario.ids)
+
+
+class LocalSource:
+    """The in-process world of ``sim.lockstep.StepSource``: the true positions, every
+    robot's controller (or crhcc's one QP), no network."""
+
+    def __init__(
+        self, scenario: Scenario, on_step: Callable[[StepRecord], None] | None = None
+    ) -> None:
+        self.scenario = scenario
+        self.on_step = on_step
+        params = scenario.params
+        self.ids = list(scenario.ids)
+        self.positions = np.array(scenario.positions, dtype=float)
+        self.controllers: list[Controller] = (
+            []
+            if params.kind == "crhcc"
+            else [make_controller(params, scenario.region) for _ in self.ids]
         )
-        last = lock.is_last(rec)
-        if not last:
-            if params.kind == "crhcc":
-                results = _central_step(scenario, rec, cells, plans, central_solver)
-            else:
-                index = {rid: n for n, rid in enumerate(ids)}
-                results = [
-                    controllers[i].step(
-                        _view(rec, i, plans),
-                        [_view(rec, index[j], plans) for j in cells[i].neighbours],
-                    )
-                    for i in range(len(ids))
-                ]
-            new_plans = lock.take_plans(rec, results)
-            if params.kind == "crhcc" and rec.fallbacks == 0:
-                edges = _edges(rec, cells)
-                rec.H_star = centralised_cost(params, positions, new_plans, centroids, edges)
-            plans = list(new_plans)
-            positions = lock.advance(positions, new_plans)
-        lock.finish(rec, t0)
-        if on_step:
-            on_step(rec)
-        if last:
-            break
-    return lock.result(ids)
+        self.central_solver = QPSolver("sparse")
+        self.previous: list[FloatArray | None] = [None] * len(self.ids)  # plans of k-1
+        self.cells: list[Cell] = []
+
+    def sense(self, k: int, t: float) -> Sensed:
+        """B1-B3 from the true positions, timed as ``RunnerTimings.cells``."""
+        t0 = time.perf_counter()
+        self.cells, metrics = measure(self.scenario, self.ids, self.positions)
+        centroids = np.array([mt.centroid for mt in metrics]).reshape(-1, 2)
+        runner = RunnerTimings(cells=time.perf_counter() - t0)
+        costs = [mt.cost for mt in metrics]
+        return Sensed(self.ids, self.positions, self.cells, centroids, costs, runner)
+
+    def own_centroids(self, sensed: Sensed) -> tuple[FloatArray, list[float]]:
+        return sensed.centroids, list(sensed.costs)  # they are all its own
+
+    def plans(self, rec: StepRecord) -> list[StepResult | None]:
+        """B4-B7: each robot's controller on its neighbours' positions, centroids and
+        previous plans (crhcc: one centralised QP)."""
+        if self.scenario.params.kind == "crhcc":
+            return _central_step(self.scenario, rec, self.cells, self.previous, self.central_solver)
+        index = {rid: n for n, rid in enumerate(self.ids)}
+        return [
+            self.controllers[i].step(
+                _view(rec, i, self.previous),
+                [_view(rec, index[j], self.previous) for j in self.cells[i].neighbours],
+            )
+            for i in range(len(self.ids))
+        ]
+
+    def move(self, rec: StepRecord, positions: FloatArray) -> None:
+        """C1; crhcc's H* is the centralised cost of its plans (the controller's own)."""
+        assert rec.plans is not None  # taken before the world moves
+        if self.scenario.params.kind == "crhcc" and rec.fallbacks == 0:
+            edges = _edges(rec, self.cells)
+            rec.H_star = centralised_cost(
+                self.scenario.params, rec.positions, rec.plans, rec.centroids, edges
+            )
+        self.previous = list(rec.plans)
+        self.positions = positions
+
+    def recorded(self, rec: StepRecord) -> None:
+        if self.on_step:
+            self.on_step(rec)
+
+    def failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
+        raise err
 
 
 def _view(rec: StepRecord, i: int, plans: list[FloatArray | None]) -> RobotView:

@@ -1,17 +1,20 @@
 """The lockstep core: the clock, the stop rule, the step record and its sums, the world's
-dynamics. Written once; the in-process runner (``sim.local``) and the simulator process
-(``sim.world``) both drive it.
+dynamics, and the one loop that drives them (``Lockstep.run``). A runner is a
+``StepSource``: the in-process one (``sim.local``) and the simulator process's
+(``sim.simulator``); a replay counts its recorded updates through the same sums
+(``Lockstep.replayed``).
 
-One update k (the paper's Table I) as both runners drive it::
+One update k (the paper's Table I), as ``run`` drives a source::
 
-    lock = Lockstep(scenario)
     for k, t in lock.updates():
-        rec = lock.measure(k, t, ids, positions, cells, centroids, costs)   # B1-B4
-        if lock.is_last(rec):                                                # stop rule
-            lock.finish(rec, t0); break
-        plans = lock.take_plans(rec, results)      # B5-B7: plans, H*, fallbacks, timings
-        positions = lock.advance(positions, plans)                           # C1
-        lock.finish(rec, t0)
+        sensed = source.sense(k, t)                  # B1-B4: who, where, cells, C_i, J_i
+        rec = lock.measure(k, t, ...sensed...)
+        if lock.is_last(rec, sensed.settled, sensed.forced):  # the stop rule
+            ...                                      # the final update: no plans
+        else:
+            plans = lock.take_plans(rec, source.plans(rec))   # B5-B7: missed, fallbacks, H*
+            source.move(rec, lock.advance(rec.positions, plans))  # C1
+        lock.finish(rec, t0); source.recorded(rec)
     result = lock.result(ids)
 """
 
@@ -21,7 +24,7 @@ import math
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -29,7 +32,7 @@ from agents.arrays import FloatArray
 from agents.controllers import StepResult
 from agents.region import ConvexRegion
 from agents.voronoi import Cell
-from sim.records import RunResult, StepRecord
+from sim.records import RunnerTimings, RunResult, StepRecord
 from sim.scenario import Scenario
 
 
@@ -65,6 +68,57 @@ def covered(scenario: Scenario, ids: Sequence[int], residual: float) -> bool:
 
 
 @dataclass
+class Sensed:
+    """What a runner knows at the start of update k: the robots in the world (``ids``,
+    its order), their true positions (n,2) [m], their cells, centroids C_i [m] and costs
+    J_i, and whether the stop rule may stop here (``settled``) or must (``forced``)."""
+
+    ids: list[int]
+    positions: FloatArray
+    cells: Sequence[Cell]
+    centroids: FloatArray
+    costs: Sequence[float]
+    runner: RunnerTimings = field(default_factory=RunnerTimings)  # [s] so far
+    settled: bool = True  # no fault is still to come (a run does not stop before it)
+    forced: bool = False  # Ctrl-C, a wall-time limit, an emptied world
+    #: how many centroids are the robots' word, not computed by the runner: a run stops
+    #: as converged only on its own (``StepSource.own_centroids``)
+    borrowed: int = 0
+    #: networked: the robots' waits that the step's close ended, and the robots whose
+    #: centroid was not taken from them as exact (``StepRecord.stale``, ``inexact``)
+    stale: int = 0
+    inexact: list[int] = field(default_factory=list)
+
+
+class StepSource(Protocol):
+    """One runner's side of the lockstep: where the world comes from and goes to."""
+
+    def sense(self, k: int, t: float) -> Sensed:
+        """Update k at t [s] begins: the world, its cells and centroids (B1-B4)."""
+        ...
+
+    def own_centroids(self, sensed: Sensed) -> tuple[FloatArray, list[float]]:
+        """The centroids [m] and costs the runner computes itself, for every robot."""
+        ...
+
+    def plans(self, rec: StepRecord) -> Sequence[StepResult | None]:
+        """Every robot's step result (B5-B7) in ``rec.ids`` order; None: no plan came."""
+        ...
+
+    def move(self, rec: StepRecord, positions: FloatArray) -> None:
+        """The world's positions [m] after update ``rec`` (C1), in ``rec.ids`` order."""
+        ...
+
+    def recorded(self, rec: StepRecord) -> None:
+        """Update ``rec`` is finished: record it, publish it, tell who watches."""
+        ...
+
+    def failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
+        """Update k raised ``err``: re-raise it, or end the run with what it has."""
+        ...
+
+
+@dataclass
 class Lockstep:
     """One run's clock and running sums. ``updates()`` yields (k, t_k = k h_c [s]) up to
     the duration; the run stops at the first update whose residual is under
@@ -92,7 +146,7 @@ class Lockstep:
         cells: Sequence[Cell],
         centroids: FloatArray,
         costs: Sequence[float],
-        timings: dict[str, float] | None = None,
+        runner: RunnerTimings | None = None,
     ) -> StepRecord:
         """The record of update k: the state at t_k [s], its cells, centroids C_i [m],
         residual max_i |p_i - C_i| [m] and cost J = sum_i J_i."""
@@ -105,7 +159,7 @@ class Lockstep:
             neighbours=[c.neighbours for c in cells],
             residual=residual_of(positions, centroids),
             J=float(sum(costs)),
-            timings=dict(timings or {}),
+            runner=runner if runner is not None else RunnerTimings(),
             ids=list(ids),
         )
 
@@ -119,13 +173,51 @@ class Lockstep:
             return True
         return False
 
+    def run(self, source: StepSource) -> None:
+        """Drive ``source`` update by update until the stop rule says the last."""
+        for k, t in self.updates():
+            try:
+                if self._update(source, k, t):
+                    return
+            except Exception as err:  # noqa: BLE001 - the source says what a failure does
+                source.failed(self, k, t, err)
+                return
+
+    def _update(self, source: StepSource, k: int, t: float) -> bool:
+        """One update k at t [s] of ``source``; True: it was the last (the stop rule)."""
+        t0 = time.perf_counter()
+        sensed = source.sense(k, t)
+        rec = self._measured(k, t, sensed, sensed.centroids, sensed.costs)
+        rec.stale, rec.inexact = sensed.stale, list(sensed.inexact)
+        last = self.is_last(rec, sensed.settled, sensed.forced)
+        if last and self.converged and sensed.borrowed:
+            # converged on the robots' word: a run stops as converged on its own centroids
+            # (the record then holds only the runner's: nothing of it is stale or inexact)
+            rec = self._measured(k, t, sensed, *source.own_centroids(sensed))
+            last = self.is_last(rec, sensed.settled, sensed.forced)
+        if not last:
+            plans = self.take_plans(rec, source.plans(rec))
+            source.move(rec, self.advance(rec.positions, plans))
+        self.finish(rec, t0)
+        source.recorded(rec)
+        return last
+
+    def _measured(
+        self, k: int, t: float, sensed: Sensed, centroids: FloatArray, costs: Sequence[float]
+    ) -> StepRecord:
+        return self.measure(
+            k, t, sensed.ids, sensed.positions, sensed.cells, centroids, costs, sensed.runner
+        )
+
     def take_plans(self, rec: StepRecord, results: Sequence[StepResult | None]) -> FloatArray:
         """B5-B7 summed over the robots of ``rec``: each robot's plan (N,2) [m/s] (None:
-        no plan, the robot holds still), fallbacks, H* = sum_i H_i* (when every robot
-        has a cost) and the timings [s] summed over robots. Returns the (n,N,2) plans."""
+        no plan came, the robot holds still and is ``missed``), fallbacks, H* = sum_i H_i*
+        (when every robot has a cost) and the timings [s] summed over robots. Returns the
+        (n,N,2) plans."""
         horizon = self.scenario.params.horizon
         plans = np.zeros((len(results), horizon, 2))
         costs: list[float | None] = []
+        rec.missed = [rid for rid, res in zip(rec.ids, results, strict=True) if res is None]
         for i, res in enumerate(results):
             if res is None:
                 costs.append(None)
@@ -155,8 +247,19 @@ class Lockstep:
         rec.wall = time.perf_counter() - t0
         self.steps.append(rec)
 
-    def result(self, ids: Sequence[int], **extra: Any) -> RunResult:
-        """The run so far; ``extra`` are the networked run's fields (missed, dropped...)."""
+    def replayed(self, rec: StepRecord) -> None:
+        """A recorded update, summed as the run summed it: its fallbacks, its robot-steps
+        outside S (its recorded positions moved again by its recorded plans: the same
+        function on the same numbers) and, for the last one, the stop rule's verdict."""
+        self.fallbacks += rec.fallbacks
+        if rec.plans is not None and len(rec.positions):
+            self.advance(rec.positions, rec.plans)
+        self.converged = covered(self.scenario, rec.ids, rec.residual)
+        self.steps.append(rec)
+
+    def result(self, ids: Sequence[int], wall_time: float | None = None, **extra: Any) -> RunResult:
+        """The run so far (``wall_time`` [s]: since the core began, unless given);
+        ``extra`` are the networked run's fields (dropped, stale, ...)."""
         sc = self.scenario
         return RunResult(
             sc,
@@ -164,8 +267,9 @@ class Lockstep:
             list(ids),
             self.steps,
             self.converged,
-            time.perf_counter() - self.start,
+            time.perf_counter() - self.start if wall_time is None else wall_time,
             self.left_region,
             self.fallbacks,
+            missed=sum(len(s.missed) for s in self.steps),
             **extra,
         )

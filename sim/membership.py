@@ -177,3 +177,19 @@ class Membership:
             and rid not in self.departed
             and (rid in self.paused or rid in self.alive)
         )
+
+    def by_process(self, ids: list[int]) -> list[list[tuple[int, int]]]:
+        """The world's robots as (row, id) grouped by the process holding their tokens,
+        in world order; a robot whose token is not alive is a group of its own. Its
+        group's poses go in one sample to ``robot/<first id>/pose`` (the process hears
+        the pose keys of all its robots)."""
+        groups: dict[str, list[tuple[int, int]]] = {}
+        alone = []
+        holder = self.holders.holder
+        for row, rid in enumerate(ids):
+            h = holder.get(rid)
+            if h is None:
+                alone.append([(row, rid)])
+            else:
+                groups.setdefault(h, []).append((row, rid))
+        return [*groups.values(), *alone]

@@ -1,18 +1,54 @@
 """What a run leaves: one record per update and the result of the whole run.
 
-Both runners (``sim.local`` in one process, ``sim.world`` over the network) build the
+Both runners (``sim.local`` in one process, ``sim.simulator`` over the network) build the
 same records through ``sim.lockstep``; the recording, replay, figures and bench read them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from agents.arrays import FloatArray
 from sim.scenario import Scenario
+
+
+@dataclass
+class RunnerTimings:
+    """[s] where the runner's own time went in one update; the robots' phases are
+    ``StepRecord.timings``, summed over robots. In one process only ``cells``; in the
+    simulator process every field."""
+
+    #: in one process, every robot's cell and centroid (B1-B3); in the simulator, its
+    #: own cut of the true cells for the record, while the agents work
+    cells: float = 0.0
+    #: from the step's start to its poses out: planned faults, the tokens, the world
+    publish: float = 0.0
+    wait_plans: float = 0.0  # waiting for the agents' centroids and plans
+    handle: float = 0.0  # handling samples (the agents' and the tokens), within the wait
+    finish: float = 0.0  # the centroids trusted or computed, the dynamics
+    #: thread CPU time of the simulator's own phases, recording excluded (its waits
+    #: take none; the other processes on its cores take none of it)
+    cpu: float = 0.0
+    record_raw: float = 0.0  # wall time of the raw samples recorded during the step
+    record: float = 0.0  # wall time of recording the update after it
+    record_cpu: float = 0.0  # thread CPU time of both recordings
+
+    @property
+    def own_wall(self) -> float:
+        """[s] the simulator's own phases, wall time, recording excluded."""
+        return self.publish + self.cells + self.handle + self.finish - self.record_raw
+
+    @property
+    def record_wall(self) -> float:
+        """[s] recording the step: its update (after it) and the raw samples (during it)."""
+        return self.record + self.record_raw
+
+    def named(self) -> dict[str, float]:
+        """Every field as ``sim_<name>``, for a table of phases beside the robots'."""
+        return {f"sim_{f.name}": getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass
@@ -31,7 +67,8 @@ class StepRecord:
     plans: FloatArray | None = None  # (n,N,2) [m/s]
     fallbacks: int = 0
     wall: float = 0.0  # [s] compute time of this update
-    timings: dict[str, float] = field(default_factory=dict)  # [s] summed over robots
+    timings: dict[str, float] = field(default_factory=dict)  # [s] robots' phases, summed
+    runner: RunnerTimings = field(default_factory=RunnerTimings)  # [s] the runner's own
     missed: list[int] = field(default_factory=list)  # robots whose plan missed the deadline
     ids: list[int] = field(default_factory=list)  # robots in the world (rows); [] = the run's
     #: networked runs: the agents' waits that the step's close ended (they went on with

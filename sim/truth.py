@@ -25,12 +25,13 @@ from typing import Any
 import numpy as np
 
 from agents.arrays import FloatArray, Point
+from agents.density import Density
 from agents.integrate import polygon_moments
 from agents.node import protocol, trust
 from agents.node.trust import NOT_MEMBER, WRONG_CENTROID, WRONG_POSITION, WRONG_STEP, refuse
 from agents.region import ConvexRegion
 from agents.tessellation import Tessellation
-from agents.voronoi import Cell
+from agents.voronoi import Cell, all_cell_metrics
 from sim.scenario import Scenario
 
 #: [1/m * diam(S)] a reported position differs from the true one by at most this (the
@@ -150,3 +151,33 @@ def in_cell(point: Point, cell: Cell, tol: float) -> bool:
         if ex * (py - y0) - ey * (px - x0) < -tol * math.hypot(ex, ey):
             return False
     return True
+
+
+def record_centroids(
+    cells: Tessellation, reported: dict[int, dict[str, Any]], density: Density
+) -> tuple[FloatArray, list[float], int]:
+    """The true C_i [m] and J_i per robot for the record, and how many were the agents':
+    a centroid as an agent ``reported`` it when it cut its cell from exact data (the same
+    function on the same cell, so the same numbers); computed here where missing, made
+    from partial data, or not consistent with the truth.
+
+    ``cells`` are the vectorised cut's. A report stands for the true centroid only as
+    vetted on arrival (``Truth.vet_centroid``: exact, with the neighbours of the cell,
+    inside it), which also replaced the cell by the reference's where the vectorised one
+    had other neighbours; every other robot's cell is cut again by the reference
+    (voronoi_cell, what the agents run) for the record, and its centroid computed."""
+    centroids = np.zeros((len(cells), 2))
+    costs = [0.0] * len(cells)
+    own = []  # rows whose centroid the simulator computes: in one batch, to the bit
+    for row, cell in enumerate(cells):
+        msg = reported.get(cell.owner)
+        if msg is not None and msg["exact"]:
+            centroids[row] = msg["c"]
+            costs[row] = float(msg["cost"])
+        else:
+            own.append(row)
+    exact = [cells.exact(row) for row in own]
+    for row, met in zip(own, all_cell_metrics(exact, density), strict=True):
+        centroids[row] = met.centroid
+        costs[row] = met.cost
+    return centroids, costs, len(cells) - len(own)

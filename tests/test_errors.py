@@ -13,7 +13,7 @@ from agents.region import RegionError
 from faults.plan import FaultPlanError
 from faults.remote import RemoteError
 from sim.scenario import ScenarioError
-from sim.world import StartupError
+from sim.waits import StartupError
 
 
 @pytest.mark.parametrize(

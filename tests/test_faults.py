@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from faults.plan import load_plan
+from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario
-from sim.world import SimConfig
 from tests.processes import drhcc, reap, start_run
 
 ROOT = Path(__file__).resolve().parents[1]

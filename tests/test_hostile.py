@@ -30,6 +30,7 @@ import zenoh
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.node.tls import SecureDir
+from sim.config import SimConfig
 from sim.keys import make_keys
 from sim.launcher import Launch, free_port, run_zenoh
 from sim.local import run_local
@@ -37,7 +38,6 @@ from sim.record.outputs import write_report
 from sim.record.recording import read_messages
 from sim.records import RunResult, StepRecord
 from sim.scenario import load_scenario
-from sim.world import SimConfig
 from tests.hostile import Barrage, Hostile
 
 SWARM = "hostile"

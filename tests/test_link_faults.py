@@ -12,9 +12,9 @@ from agents.node.bus import Event
 from agents.node.protocol import key_matches
 from faults.link import LinkFaults
 from faults.plan import load_plan, plan_from_table
+from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.scenario import load_scenario, scenario_from_table
-from sim.world import SimConfig
 
 H_C = 0.01  # [s]
 

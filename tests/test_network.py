@@ -16,13 +16,13 @@ import pytest
 
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
+from sim.config import SimConfig
 from sim.launcher import Launch, free_port, run_zenoh
 from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import load_scenario
-from sim.world import SimConfig
 from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -237,7 +237,7 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     not waited for); a scenario message with a negative limit is refused."""
     from agents.node.heard import Heard
     from agents.node.setup import setup_from_message
-    from sim.world import scenario_message
+    from sim.simulator import scenario_message
 
     sc = load_scenario("paper-uniform-20")
     raw = scenario_message(sc, "default", 0.3, stale_limit=5)

@@ -13,12 +13,12 @@ import pytest
 from agents.node import protocol
 from agents.node.bus import LEASE_MS
 from agents.voronoi import all_cells, cell_metrics
+from sim.config import SimConfig, tile_grid
 from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.records import RunResult
 from sim.scenario import Scenario, load_scenario, scenario_from_table
-from sim.world import SimConfig, tile_grid
 
 
 def _steps(sc: Scenario, updates: int) -> Scenario:

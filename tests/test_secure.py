@@ -24,11 +24,11 @@ from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.node.tls import SecureDir, SecureDirError, common_name
 from sim.access import access_control
+from sim.config import SimConfig
 from sim.keys import make_keys, plan_identities
 from sim.launcher import Launch, free_port, run_zenoh
 from sim.record.replay import republish
 from sim.scenario import load_scenario
-from sim.world import SimConfig
 from tests.processes import drhcc, pid_gone, reap, start_run
 
 SWARM = "drhcc/s"

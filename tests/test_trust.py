@@ -23,6 +23,7 @@ from agents.params import ControllerParams
 from agents.tessellation import tessellate
 from agents.tiles import TileGrid
 from agents.voronoi import all_cell_metrics, all_cells, cell_metrics, voronoi_cell
+from sim.config import SimConfig
 from sim.launcher import STOP_GRACE, free_port, make_simulator
 from sim.local import run_local
 from sim.lockstep import Lockstep
@@ -30,8 +31,8 @@ from sim.record.outputs import write_report
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.scenario import load_scenario
+from sim.simulator import open_recorder, scenario_message, stop_message
 from sim.truth import Truth
-from sim.world import SimConfig, open_recorder, scenario_message, stop_message
 from tests.problems import unit_square
 from tests.processes import pid_gone, start_run
 

@@ -17,9 +17,11 @@ import pytest
 from agents.node import protocol
 from agents.node.bus import Bus, make_config
 from agents.params import ControllerParams, ParamsError
+from sim.config import SimConfig
 from sim.launcher import Launch, free_port, run_zenoh
 from sim.scenario import Scenario, load_scenario
-from sim.world import SimConfig, StartupError, scenario_message
+from sim.simulator import scenario_message
+from sim.waits import StartupError
 from tests.processes import pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]

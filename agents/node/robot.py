@@ -281,108 +281,124 @@ class Robots:
         timeout, or moved on), or, while a link fault may lose it, its deadline passed
         (``_deadline``). A robot still in a step the simulator has moved on from gives
         that step up (the simulator held it still) and takes the new one."""
-        moved = False
-        w = self.heard
-        if robot.phase != "pose" and w.newest > robot.k:  # its plan is missed already
+        if robot.phase != "pose" and self.heard.newest > robot.k:  # its plan is missed
             robot.to_pose()
-        if robot.phase == "pose":
-            pose = w.poses.get(robot.id)
-            if pose is None or pose[0] <= robot.k:
-                return False
-            k = pose[0]
-            roster = w.rosters.get(k)
-            if roster is None:  # the roster of step k is published just before its poses
-                if robot.pose_seen != k:
-                    robot.pose_seen, robot.deadline = k, self._deadline(k, now)
-                if not w.over(k, positions=True) and now < robot.deadline:
-                    return False
-                robot.deadline = math.inf
-                roster = w.roster_at(k)  # lost: the newest roster before it
-            robot.exact_view = roster is not None and roster.k == k
-            robot.k, robot.position = k, pose[1]
-            robot.t = robot.k * self.setup.params.h_c
-            robot.prev_expected = robot.expected
-            self._look(robot, roster or Roster.of(k, [], []))
-            w.positions.setdefault(robot.k, {})[robot.id] = robot.position
-            w.remember(w.latest_pos, robot.id, robot.k, robot.position)
-            self.heard_of(robot.id)  # for the robots hosted here too
-            plan: dict[str, Any] = {}
-            if robot.own_plan is not None:
-                plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
-            self._publish_in_tile("position", robot, p=robot.position.tolist(), **plan)
-            self._enter(robot, "positions", now)
-            moved = True
+        moved = robot.phase == "pose" and self._take_pose(robot, now)
         if robot.phase == "positions":
-            missing = robot.awaiting  # emptied as their positions come (handle)
-            over = w.over(robot.k, positions=True) or now >= robot.deadline
-            if missing and not over:
-                self._wait_on(robot, missing)
-                return moved
-            t0 = time.perf_counter()
-            known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
-            others = [j for j, p in known.items() if p is not None]
-            pts = np.array([known[j] for j in others]).reshape(-1, 2)
-            cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
-            certified = cell.reach <= robot.view
-            if not certified and not over:
-                # the cell may depend on robots in tiles not heard: widen, ask, cut again
-                robot.view = cell.reach + self.setup.view_margin
-                roster = w.roster_at(robot.k)
-                self._look(robot, roster or Roster.of(robot.k, [], []))
-                return True
-            robot.stale += bool(missing)
-            robot.timings = {
-                "wait_positions": now - robot.t_phase,
-                "cell": time.perf_counter() - t0,
-            }
-            robot.cell = cell
-            complete = not missing and len(others) == len(robot.expected)
-            robot.cell_exact = robot.exact_view and certified and complete
-            robot.phase = "cut"  # its centroid comes in _measure, with the others' cut now
-            return True
+            return self._cut(robot, now) or moved
         if robot.phase == "centroids":
-            over = w.over(robot.k) or now >= robot.deadline
-            if (
-                robot.waiting
-                and not over
-                and robot.closes_seen == w.closes
-                and not self._heard_anew(robot.waiting)
-            ):
-                self._wait_on(robot, robot.waiting)
-                return moved
-            for j in robot.neighbours:
-                decode_pending(w, self.setup, j)
-            cens = w.centroids.get(robot.k, {})
-            waiting = [
-                j
-                for j in robot.neighbours
-                if j not in cens
-                and j not in w.gone
-                and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
-            ]
-            # a plan of step k-1 rides on the position of step k: once that came without
-            # one, the neighbour has none (it missed step k-1), and nobody waits for it
-            have = w.positions.get(robot.k, {})
-            waiting += [
-                j
-                for j in robot.neighbours
-                if j in robot.prev_expected
-                and j not in w.gone
-                and j not in have
-                and robot.k > 0
-                and (robot.k - 1) not in w.plans.get(j, {})
-            ]
-            waiting = [j for j in waiting if not w.released(robot.k, j)]
-            if waiting and not over:
-                robot.waiting = {j: w.arrivals[j] for j in waiting}
-                robot.closes_seen = w.closes
-                self._wait_on(robot, robot.waiting)
-                return moved
-            robot.stale += bool(waiting)
-            self._solve(robot, now)
-            robot.to_pose()
-            moved = True
+            return self._plan(robot, now) or moved
         return moved
+
+    def _take_pose(self, robot: Robot, now: float) -> bool:
+        """B1: a new pose and its step's roster (or, once the step is over without it,
+        the newest roster before it): the robot publishes its position with its last
+        plan riding on it, and waits for the positions in its view (True: it did)."""
+        w = self.heard
+        pose = w.poses.get(robot.id)
+        if pose is None or pose[0] <= robot.k:
+            return False
+        k = pose[0]
+        roster = w.rosters.get(k)
+        if roster is None:  # the roster of step k is published just before its poses
+            if robot.pose_seen != k:
+                robot.pose_seen, robot.deadline = k, self._deadline(k, now)
+            if not w.over(k, positions=True) and now < robot.deadline:
+                return False
+            robot.deadline = math.inf
+            roster = w.roster_at(k)  # lost: the newest roster before it
+        robot.exact_view = roster is not None and roster.k == k
+        robot.k, robot.position = k, pose[1]
+        robot.t = robot.k * self.setup.params.h_c
+        robot.prev_expected = robot.expected
+        self._look(robot, roster or Roster.of(k, [], []))
+        w.positions.setdefault(robot.k, {})[robot.id] = robot.position
+        w.remember(w.latest_pos, robot.id, robot.k, robot.position)
+        self.heard_of(robot.id)  # for the robots hosted here too
+        plan: dict[str, Any] = {}
+        if robot.own_plan is not None:
+            plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
+        self._publish_in_tile("position", robot, p=robot.position.tolist(), **plan)
+        self._enter(robot, "positions", now)
+        return True
+
+    def _cut(self, robot: Robot, now: float) -> bool:
+        """B2: once the positions in its view came (or the step is over), the robot's
+        cell; a cell that reaches past the view widens it first (True: it moved on)."""
+        w = self.heard
+        missing = robot.awaiting  # emptied as their positions come (handle)
+        over = w.over(robot.k, positions=True) or now >= robot.deadline
+        if missing and not over:
+            self._wait_on(robot, missing)
+            return False
+        t0 = time.perf_counter()
+        known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
+        others = [j for j, p in known.items() if p is not None]
+        pts = np.array([known[j] for j in others]).reshape(-1, 2)
+        cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
+        certified = cell.reach <= robot.view
+        if not certified and not over:
+            # the cell may depend on robots in tiles not heard: widen, ask, cut again
+            robot.view = cell.reach + self.setup.view_margin
+            roster = w.roster_at(robot.k)
+            self._look(robot, roster or Roster.of(robot.k, [], []))
+            return True
+        robot.stale += bool(missing)
+        robot.timings = {
+            "wait_positions": now - robot.t_phase,
+            "cell": time.perf_counter() - t0,
+        }
+        robot.cell = cell
+        complete = not missing and len(others) == len(robot.expected)
+        robot.cell_exact = robot.exact_view and certified and complete
+        robot.phase = "cut"  # its centroid comes in _measure, with the others' cut now
+        return True
+
+    def _plan(self, robot: Robot, now: float) -> bool:
+        """B4-B7: once its neighbours' centroids and their plans of step k-1 came (or the
+        step is over), the controller step and the plan (True: it moved on)."""
+        w = self.heard
+        over = w.over(robot.k) or now >= robot.deadline
+        if (
+            robot.waiting
+            and not over
+            and robot.closes_seen == w.closes
+            and not self._heard_anew(robot.waiting)
+        ):
+            self._wait_on(robot, robot.waiting)
+            return False
+        for j in robot.neighbours:
+            decode_pending(w, self.setup, j)
+        cens = w.centroids.get(robot.k, {})
+        waiting = [
+            j
+            for j in robot.neighbours
+            if j not in cens
+            and j not in w.gone
+            and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
+        ]
+        # a plan of step k-1 rides on the position of step k: once that came without
+        # one, the neighbour has none (it missed step k-1), and nobody waits for it
+        have = w.positions.get(robot.k, {})
+        waiting += [
+            j
+            for j in robot.neighbours
+            if j in robot.prev_expected
+            and j not in w.gone
+            and j not in have
+            and robot.k > 0
+            and (robot.k - 1) not in w.plans.get(j, {})
+        ]
+        waiting = [j for j in waiting if not w.released(robot.k, j)]
+        if waiting and not over:
+            robot.waiting = {j: w.arrivals[j] for j in waiting}
+            robot.closes_seen = w.closes
+            self._wait_on(robot, robot.waiting)
+            return False
+        robot.stale += bool(waiting)
+        self._solve(robot, now)
+        robot.to_pose()
+        return True
 
     def _measure(self, now: float) -> None:
         """The centroids of the robots whose cells were cut in this round, their moments

@@ -96,7 +96,7 @@ def fixed_steps(sc: Scenario, updates: int) -> Scenario:
 
 def step_period(step: StepRecord) -> float:
     """[s] a step's period: its wall time and the recording after it."""
-    return step.wall + step.timings.get("sim_record", 0.0)
+    return step.wall + step.runner.record
 
 
 def median_period(res: RunResult) -> float:

@@ -111,7 +111,7 @@ def bench_swarm_step(sizes: Sequence[int] = (20, 100, 1000), updates: int = 4) -
         result = run_local(sc, on_step=None)
         for rec in result.steps[1:-1]:  # skip the initialisation step and the last
             walls.append(rec.wall)
-            for k, v in rec.timings.items():
+            for k, v in {**rec.timings, "cells_centroids": rec.runner.cells}.items():
                 phases.setdefault(k, []).append(v)
         med = float(np.median(walls))
         rows.append(

@@ -18,8 +18,8 @@ def _fault_run(
     plan_table: dict[str, Any] | None, plan_name: str | None, duration: float, step_timeout: float
 ) -> RunResult:
     from faults.plan import load_plan, plan_from_table
+    from sim.config import SimConfig
     from sim.launcher import Launch, run_zenoh
-    from sim.world import SimConfig
 
     sc = load_scenario("paper-uniform-20", duration=duration)
     plan = None
@@ -167,8 +167,8 @@ def _halves_table(res: RunResult, plan_name: str) -> str:
 def bench_soak(minutes: float = 10.0) -> str:
     """A fault-free 20-robot swarm over Zenoh for ``minutes`` of wall time: any removal
     is a false one (the lease or the staleness rule fired on a healthy robot)."""
+    from sim.config import SimConfig
     from sim.launcher import Launch, run_zenoh
-    from sim.world import SimConfig
 
     sc = load_scenario("paper-uniform-20")
     sc = replace(sc, duration=1e6 * sc.params.h_c, residual_tol=1e-12)

@@ -49,9 +49,9 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     import subprocess
     import sys
 
+    from sim.config import SimConfig
     from sim.launcher import Launch, run_zenoh
     from sim.record.live import LiveView
-    from sim.world import SimConfig
 
     has_client = importlib.util.find_spec("websockets") is not None
     sc = fixed_steps(load_scenario("paper-uniform-20"), 30 if quick else 150)

@@ -13,10 +13,9 @@ import numpy as np
 from agents.node.tls import SecureDir
 from sim.bench.common import fixed_steps, median_period, scratch, step_period, swarm_at_scale, table
 from sim.bench.cpu import CpuMeter
+from sim.config import DEFAULT_STEP_TIMEOUT
 from sim.local import run_local
-from sim.records import StepRecord
 from sim.scenario import Scenario
-from sim.world import DEFAULT_STEP_TIMEOUT
 
 #: (robots, agent processes, updates, step timeout [s]) of ``drhcc bench net``; --quick
 #: takes a fifth of the updates. Every size runs with the default step timeout: lockstep
@@ -26,21 +25,6 @@ NET_SIZES = (
     (100, 20, 100, DEFAULT_STEP_TIMEOUT),
     (1000, 20, 20, DEFAULT_STEP_TIMEOUT),
 )
-#: the simulator's own phases of a step: publish the world and the poses, cut the true
-#: cells, handle the agents' samples, trust or compute the centroids and integrate; the
-#: raw samples they record (``sim_record_raw``) are recording, not counted in
-SIM_OWN = ("sim_publish", "sim_cells", "sim_handle", "sim_finish")
-
-
-def _own_wall(step: StepRecord) -> float:
-    """[s] the simulator's own phases of a step, wall time, recording excluded."""
-    t = step.timings
-    return sum(t.get(key, 0.0) for key in SIM_OWN) - t.get("sim_record_raw", 0.0)
-
-
-def _record_wall(step: StepRecord) -> float:
-    """[s] recording a step: its update (after it) and the raw samples (during it)."""
-    return step.timings.get("sim_record", 0.0) + step.timings.get("sim_record_raw", 0.0)
 
 
 def _keys_for(sc: Scenario, procs: int, root: Path) -> SecureDir:
@@ -66,8 +50,8 @@ def bench_net(
     sizes: (robots, agent processes, updates, step deadline [s]). A step's period is its
     wall time plus the recording after it. Returns the tables as text.
     """
+    from sim.config import SimConfig
     from sim.launcher import Launch, run_zenoh
-    from sim.world import SimConfig
 
     rate_rows, phase_rows, secure_rows = [], [], []
     for n, procs, updates, deadline in sizes:
@@ -89,11 +73,11 @@ def bench_net(
                 SimConfig(sc, step_timeout=deadline), Launch(out / "secure", secure=secure_dir)
             )
         mid = net.steps[1:-1]
-        own = np.array([_own_wall(s) for s in mid])
-        record = np.array([_record_wall(s) for s in mid])
-        record_cpu = np.array([s.timings.get("sim_record_cpu", 0.0) for s in mid])
+        own = np.array([s.runner.own_wall for s in mid])
+        record = np.array([s.runner.record_wall for s in mid])
+        record_cpu = np.array([s.runner.record_cpu for s in mid])
         period = np.array([step_period(s) for s in mid])
-        own_cpu = np.array([s.timings.get("sim_cpu", 0.0) for s in mid])
+        own_cpu = np.array([s.runner.cpu for s in mid])
         rx = net.received_per_robot_step
         rate = 1.0 / median_period(net)
         local_rate = 1.0 / float(np.median(local_walls))
@@ -126,9 +110,10 @@ def bench_net(
         secure_rows.append(
             [n, procs, deadline, rate, secure_rate, secure_rate / rate, secure.missed]
         )
-        keys = sorted({k for s in mid for k in s.timings})
+        named = [{**s.timings, **s.runner.named()} for s in mid]
+        keys = sorted({k for p in named for k in p})
         for key in keys:
-            vals = np.array([s.timings.get(key, 0.0) for s in mid])
+            vals = np.array([p.get(key, 0.0) for p in named])
             per = 1 if key.startswith("sim") else n
             phase_rows.append(
                 [
@@ -186,8 +171,7 @@ def bench_net(
         + secured
         + "\n\n"
         + rates
-        + "\n\nsim own = "
-        + " + ".join(SIM_OWN)
+        + "\n\nsim own = sim_publish + sim_cells + sim_handle + sim_finish"
         + " less the raw samples they record, wall time; sim own CPU: the CPU time of its "
         + "thread in those phases (its waits take none), recording excluded, without the "
         + "time the agent processes sharing the two cores take from it; sim record: the "

@@ -262,7 +262,7 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
-    from sim.world import step_timeout_for
+    from sim.config import step_timeout_for
 
     return step_timeout_for(args.step_timeout, bool(plan and plan.link_events()), args.hold)
 
@@ -325,8 +325,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "controller.kind: crhcc is centralised and has no agents; "
                     "use --transport local or another controller"
                 )
+            from sim.config import STARTUP_TIMEOUT, SimConfig
             from sim.launcher import Launch, run_zenoh
-            from sim.world import STARTUP_TIMEOUT, SimConfig
 
             finish = _finish_on_ctrl_c() if args.hold else None
             result = run_zenoh(
@@ -389,9 +389,10 @@ def _sim_bus(args: argparse.Namespace, secure: SecureDir | None) -> Bus:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
+    from sim.config import STARTUP_TIMEOUT, SimConfig
     from sim.launcher import make_simulator
     from sim.record.outputs import default_out_dir
-    from sim.world import STARTUP_TIMEOUT, SimConfig, open_recorder
+    from sim.simulator import open_recorder
 
     scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
     scene_hz = _scene_hz(args)

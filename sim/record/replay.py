@@ -59,7 +59,7 @@ import numpy as np
 from agents.node import protocol
 from agents.node.args import format_ids
 from agents.node.tls import SIM, SecureDir
-from sim.lockstep import covered, integrate, max_updates
+from sim.lockstep import Lockstep, covered, max_updates
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
 from sim.records import RunResult, RxMeter, StepRecord
@@ -246,7 +246,8 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
 
     The :class:`RunResult` has the scenario of the metadata, one :class:`StepRecord`
     per complete update (sorted by ``k``; ``timings`` are not recorded and stay
-    empty), and totals recomputed from those updates:
+    empty), and totals recomputed from those updates by the run's own sums
+    (``Lockstep.replayed``, ``Lockstep.result``):
 
     - ``converged``: final residual < ``residual_tol * diam(S)``, with robots in the
       world (an empty world covers nothing);
@@ -321,16 +322,12 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     # the simulator records running totals: the last update's are the run's
     dropped = {str(r): int(n) for r, n in (kept[-1][1]["metrics"].get("dropped") or {}).items()}
     stale, link, rx = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
-    result = RunResult(
-        scenario=scenario,
-        controller=controller,
-        ids=[int(i) for i in steps[-1].ids] or ids,
-        steps=steps,
-        converged=covered(scenario, steps[-1].ids, steps[-1].residual),
+    lock = Lockstep(scenario)  # the run's sums, through the run's own code
+    for step in steps:
+        lock.replayed(step)
+    result = lock.result(
+        [int(i) for i in steps[-1].ids] or ids,
         wall_time=float(sum(s.wall for s in steps)),
-        left_region=_left_region(scenario, steps),
-        fallbacks=sum(s.fallbacks for s in steps),
-        missed=sum(len(s.missed) for s in steps),
         dropped=dropped,
         stale=stale,
         removed=removed,
@@ -339,6 +336,7 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         link=link,
         received_per_robot_step=rx.per_robot_step(),
     )
+    result.controller = controller
 
     channels = Counter(m.topic for m in messages)
     info = RecordingInfo(
@@ -477,21 +475,6 @@ def republish(
     finally:
         bus.close()
     return len(samples)
-
-
-def _left_region(scenario: Scenario, steps: list[StepRecord]) -> int:
-    """Robot-steps (dt steps) outside S: each update's positions moved by its plans, as
-    the run moved them (the same function on the same recorded numbers)."""
-    params = scenario.params
-    left = 0
-    for s in steps:
-        if s.plans is None or len(s.positions) == 0:
-            continue
-        _, outside = integrate(
-            scenario.region, s.positions, s.plans, params.dt, params.update_every
-        )
-        left += outside
-    return left
 
 
 def _agent_reports(

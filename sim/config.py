@@ -1,0 +1,68 @@
+"""How the simulator runs one swarm (``SimConfig``): fixed for the whole run, and the
+defaults its step timeout comes from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+from agents.node import protocol
+from agents.node.agent import SIM_GRACE
+from agents.node.bus import LEASE_MS
+from agents.node.heard import STALE_LIMIT
+from agents.tiles import TileGrid
+from sim.record.outputs import SCENE_HZ
+from sim.scenario import Scenario
+
+#: [s] how long a step may go without news (no robot's first position, centroid or plan of
+#: the step arriving) before the simulator closes it, and then before it gives up the
+#: plans still missing (docs/reliability.md, "Lockstep waits for liveness")
+DEFAULT_STEP_TIMEOUT = 2.0
+LINK_FAULT_STEP_TIMEOUT = 0.3  # [s] where waiting out losses is normal
+
+
+def step_timeout_for(given: float | None, link_faults: bool, hold: bool) -> float:
+    """The step timeout [s] of a run: the one given, else LINK_FAULT_STEP_TIMEOUT when
+    link faults are planned or may be injected (a held run), else DEFAULT_STEP_TIMEOUT."""
+    if given is not None:
+        return float(given)
+    return LINK_FAULT_STEP_TIMEOUT if link_faults or hold else DEFAULT_STEP_TIMEOUT
+
+
+STARTUP_TIMEOUT = 120.0  # [s] for every scenario robot's token to appear
+
+
+def tile_grid(scenario: Scenario) -> TileGrid:
+    """The swarm's tiles (served to every agent with the scenario)."""
+    return TileGrid.for_swarm(scenario.region, len(scenario.ids))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """How the simulator runs one swarm: fixed for the whole run."""
+
+    scenario: Scenario
+    swarm: str = "default"  # the key prefix drhcc/<swarm>/ of all its traffic
+    step_timeout: float = DEFAULT_STEP_TIMEOUT  # [s] of silence before a step closes
+    stale_limit: int = STALE_LIMIT  # [steps] the agents' staleness rule (served to them)
+    #: [s] an outage the run outlives: an emptied world waits this long for its robots
+    #: to come back, and so does the simulator after its own freeze
+    sim_grace: float = SIM_GRACE
+    lease: float = LEASE_MS / 1000  # [s] the Zenoh lease of every session of the swarm
+    hold: bool = False  # run to the end of the duration even once converged
+    wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
+    seed: int = 0  # for random choices of runtime faults (an added robot's position)
+    scene_hz: float = SCENE_HZ  # [1/s of sim time] the scene and world/cells (first, last)
+
+    @property
+    def prefix(self) -> str:
+        return protocol.key(self.swarm)
+
+    @property
+    def request_key(self) -> str:
+        """Where ``drhcc faults`` sends its requests."""
+        return protocol.key(self.swarm, "fault", "request")
+
+    @cached_property
+    def grid(self) -> TileGrid:
+        return tile_grid(self.scenario)
