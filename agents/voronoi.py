@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -322,7 +322,7 @@ def _cut_all(
         r2[rows] = np.max(np.where(valid, rad, -np.inf), axis=1)
         open_ = rows
     left[open_] = True  # candidates used up
-    return _cells_of(region, ids, positions, xs, ys, labels, count, last2, left)
+    return _cells_of(region, ids, positions, _Polygons(xs, ys, labels, count), last2, left)
 
 
 def _clip_all(
@@ -370,19 +370,27 @@ def _clip_all(
     return out_x, out_y, out_l, new_count
 
 
+class _Polygons(NamedTuple):
+    """m polygons at once, as _clip_all cuts them: row i's first sizes[i] vertices
+    (xs, ys) [m], and the label of the edge from each vertex to the next."""
+
+    xs: FloatArray
+    ys: FloatArray
+    labels: NDArray[np.int64]
+    sizes: NDArray[np.int_]
+
+
 def _cells_of(
     region: ConvexRegion,
     ids: list[int],
     positions: FloatArray,
-    xs: FloatArray,
-    ys: FloatArray,
-    labels: NDArray[np.int64],
-    count: NDArray[np.int_],
+    polygons: _Polygons,
     last2: FloatArray,
     left: NDArray[np.bool_],
 ) -> list[Cell | None]:
     """The Cells of _cut_all's polygons (None where ``left``), finished as voronoi_cell
     finishes them: R^2 with Python's squares, neighbours by math.hypot near the threshold."""
+    xs, ys, labels, count = polygons
     n, wide = xs.shape
     valid = np.arange(wide) < count[:, None]
     px, py = positions[:, 0:1], positions[:, 1:2]

@@ -7,7 +7,14 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 
-from sim.record.figures import DPI, MAP_SIZE, METRICS_SIZE, metrics_size, write_figures
+from sim.record.figures import (
+    DPI,
+    MAP_SIZE,
+    METRICS_SIZE,
+    FigureRun,
+    metrics_size,
+    write_figures,
+)
 
 SQUARE = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
 
@@ -54,19 +61,21 @@ def test_four_panels_are_written(tmp_path: Path) -> None:
     out = tmp_path / "figs"
     paths = write_figures(
         out,
-        region=SQUARE,
-        density=gaussian,
-        ids=[3, 8],
-        trajectory=trajectory,
-        cells_start=halves(),
-        cells_end=halves(),
-        centroids_end=np.array([[1.0, 2.0], [3.0, 2.5]]),
-        t=list(t),
-        residual=list(residual),
-        J=list(10 - t),
-        H_star=[None if k < 3 else float(np.exp(-k)) for k in range(steps + 1)],
-        title="two robots",
-        events=[(0.5, "kill 3"), (1.5, "add 9")],
+        FigureRun(
+            region=SQUARE,
+            density=gaussian,
+            ids=[3, 8],
+            trajectory=trajectory,
+            cells_start=halves(),
+            cells_end=halves(),
+            centroids_end=np.array([[1.0, 2.0], [3.0, 2.5]]),
+            t=list(t),
+            residual=list(residual),
+            J=list(10 - t),
+            H_star=[None if k < 3 else float(np.exp(-k)) for k in range(steps + 1)],
+            title="two robots",
+            events=[(0.5, "kill 3"), (1.5, "add 9")],
+        ),
     )
     check_images(paths, out, n_events=2)
     # the markers' key makes the figure taller, a line per marker
@@ -78,18 +87,20 @@ def test_no_h_star_robot_outside_and_empty_cell(tmp_path: Path) -> None:
     trajectory = np.array([[[6.0, 5.0]], [[5.0, 4.5]], [[4.5, 4.2]]])  # outside the square
     paths = write_figures(
         tmp_path,
-        region=SQUARE,
-        density=None,
-        ids=[0],
-        trajectory=trajectory,
-        cells_start=[np.zeros((0, 2))],  # empty: skipped
-        cells_end=[SQUARE],
-        centroids_end=np.array([[2.0, 2.0]]),
-        t=[0.0, 0.1, 0.2],
-        residual=[1.0, 0.5, float("nan")],
-        J=[3.0, 2.0, 1.0],
-        H_star=None,
-        title="one robot",
+        FigureRun(
+            region=SQUARE,
+            density=None,
+            ids=[0],
+            trajectory=trajectory,
+            cells_start=[np.zeros((0, 2))],  # empty: skipped
+            cells_end=[SQUARE],
+            centroids_end=np.array([[2.0, 2.0]]),
+            t=[0.0, 0.1, 0.2],
+            residual=[1.0, 0.5, float("nan")],
+            J=[3.0, 2.0, 1.0],
+            H_star=None,
+            title="one robot",
+        ),
     )
     check_images(paths, tmp_path)
 
@@ -99,17 +110,19 @@ def test_all_h_star_unknown_and_uniform_density(tmp_path: Path) -> None:
     trajectory = np.array([[[1.0, 1.0], [3.0, 3.0]]] * 2)
     paths = write_figures(
         tmp_path,
-        region=SQUARE,
-        density=lambda x, y: np.asarray(1.0),
-        ids=[1, 2],
-        trajectory=trajectory,
-        cells_start=halves(),
-        cells_end=[np.zeros((2, 2)), halves()[1]],
-        centroids_end=np.array([[1.0, 2.0], [3.0, 2.0]]),
-        t=[0.0, 0.1],
-        residual=[0.0, 0.0],
-        J=[1.0, 1.0],
-        H_star=[None, None],
-        title="idle",
+        FigureRun(
+            region=SQUARE,
+            density=lambda x, y: np.asarray(1.0),
+            ids=[1, 2],
+            trajectory=trajectory,
+            cells_start=halves(),
+            cells_end=[np.zeros((2, 2)), halves()[1]],
+            centroids_end=np.array([[1.0, 2.0], [3.0, 2.0]]),
+            t=[0.0, 0.1],
+            residual=[0.0, 0.0],
+            J=[1.0, 1.0],
+            H_star=[None, None],
+            title="idle",
+        ),
     )
     check_images(paths, tmp_path)

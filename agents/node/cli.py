@@ -10,6 +10,7 @@ import argparse
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from agents.node import protocol
 from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
@@ -17,7 +18,7 @@ from agents.node.agent import __doc__ as agent_doc
 from agents.node.args import format_ids, lease_ms, parse_ids, positive_seconds
 from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
 from agents.node.hooks import LinkFactory
-from agents.node.setup import setup_from_message
+from agents.node.setup import SwarmSetup, setup_from_message
 from agents.node.tls import SecureDir, SecureDirError
 
 
@@ -25,12 +26,15 @@ def _raise_stop(signum: int, _frame: object) -> None:
     raise Stop(signal.Signals(signum).name)
 
 
-def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = None) -> int:
-    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``.
+class _Leave(Exception):
+    """The agent ends with exit code ``code``, saying why on stderr."""
 
-    ``link_factory`` builds the link faults from the plan the simulator serves
-    (``python -m faults.agent`` passes one; a plain agent has none).
-    """
+    def __init__(self, code: int, why: str) -> None:
+        super().__init__(why)
+        self.code = code
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drhcc agent", description=agent_doc.splitlines()[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--id", type=int, help="the robot's id")
@@ -64,12 +68,15 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         "--identity",
         help="which identity of --secure DIR (default: the one that speaks for these robots)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _robots_and_identity(args: argparse.Namespace) -> tuple[list[int], SecureDir | None, str]:
+    """The hosted ids, and the secure directory and identity (None, "": plain TCP)."""
     try:
         ids = [args.id] if args.id is not None else parse_ids(args.ids)
     except ValueError as err:
-        print(f"drhcc agent: {err}", file=sys.stderr)
-        return 2
+        raise _Leave(2, str(err)) from err
     secure, identity = None, ""
     if args.secure:
         try:
@@ -77,11 +84,56 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             identity = args.identity or secure.for_robots(ids).name
             secure.files(identity)
         except SecureDirError as err:
-            print(f"drhcc agent: {err}", file=sys.stderr)
-            return 2
+            raise _Leave(2, str(err)) from err
     if args.id is not None and args.id < 0:
-        print("drhcc agent: --id must be non-negative", file=sys.stderr)
-        return 2
+        raise _Leave(2, "--id must be non-negative")
+    return ids, secure, identity
+
+
+def _join(
+    bus: Bus, swarm: str, ids: list[int], connect: list[str]
+) -> tuple[dict[str, Any], SwarmSetup]:
+    """Subscribe to what the robots ``ids`` hear besides their tiles, and fetch the
+    simulator's scenario: its message and the setup built from it."""
+    prefix = protocol.key(swarm)
+    # positions and centroids come by tile (agents.node.view); neighbours' plans ride
+    # on their positions: agents never subscribe to plans
+    bus.subscribe(f"{prefix}/sim/world")
+    bus.subscribe(f"{prefix}/sim/control")
+    bus.subscribe(f"{prefix}/sim/faults")
+    for rid in ids:
+        bus.subscribe(f"{prefix}/robot/{rid}/pose")
+    bus.watch_liveliness(f"{prefix}/alive/**")
+    raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
+    if raw is None:
+        raise _Leave(
+            1,
+            f"no simulator answered on {prefix}/sim/scenario via {', '.join(connect)} "
+            f"within {STARTUP_TIMEOUT:.0f} s",
+        )
+    try:
+        message = protocol.decode("scenario", raw)
+        setup = setup_from_message(message)
+    except protocol.ProtocolError as err:
+        raise _Leave(1, f"the simulator's scenario is malformed ({err})") from err
+    unknown = [rid for rid in ids if rid not in setup.ids]
+    if unknown:
+        raise _Leave(2, f"ids {unknown} are not in the scenario (its ids: {setup.ids})")
+    return message, setup
+
+
+def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = None) -> int:
+    """``drhcc agent --id I | --ids 0-9 [--connect EP] [--swarm NAME]``.
+
+    ``link_factory`` builds the link faults from the plan the simulator serves
+    (``python -m faults.agent`` passes one; a plain agent has none).
+    """
+    args = _parser().parse_args(argv)
+    try:
+        ids, secure, identity = _robots_and_identity(args)
+    except _Leave as leave:
+        print(f"drhcc agent: {leave}", file=sys.stderr)
+        return leave.code
     connect = args.connect or [DEFAULT_ENDPOINT]
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
@@ -94,36 +146,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             identity=identity,
             inline_callbacks=True,
         )
-        prefix = protocol.key(args.swarm)
-        # positions and centroids come by tile (agents.node.view); neighbours' plans ride
-        # on their positions: agents never subscribe to plans
-        bus.subscribe(f"{prefix}/sim/world")
-        bus.subscribe(f"{prefix}/sim/control")
-        bus.subscribe(f"{prefix}/sim/faults")
-        for rid in ids:
-            bus.subscribe(f"{prefix}/robot/{rid}/pose")
-        bus.watch_liveliness(f"{prefix}/alive/**")
-        raw = bus.fetch(f"{prefix}/sim/scenario", STARTUP_TIMEOUT)
-        if raw is None:
-            print(
-                f"drhcc agent: no simulator answered on {prefix}/sim/scenario via "
-                f"{', '.join(connect)} within {STARTUP_TIMEOUT:.0f} s",
-                file=sys.stderr,
-            )
-            return 1
-        try:
-            message = protocol.decode("scenario", raw)
-            setup = setup_from_message(message)
-        except protocol.ProtocolError as err:
-            print(f"drhcc agent: the simulator's scenario is malformed ({err})", file=sys.stderr)
-            return 1
-        unknown = [rid for rid in ids if rid not in setup.ids]
-        if unknown:
-            print(
-                f"drhcc agent: ids {unknown} are not in the scenario (its ids: {setup.ids})",
-                file=sys.stderr,
-            )
-            return 2
+        message, setup = _join(bus, args.swarm, ids, connect)
         link = None
         if "faults" in message:
             if link_factory is None:
@@ -136,7 +159,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
                 link = link_factory(message["faults"], ids, setup.params.h_c)
         agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory, args.sim_grace)
         for rid in ids:
-            bus.token(f"{prefix}/alive/{rid}/{bus.nonce}")
+            bus.token(f"{protocol.key(args.swarm)}/alive/{rid}/{bus.nonce}")
         agent.run()
         if not agent.heard.stop:  # the simulator's token has been gone for the grace
             print(
@@ -146,6 +169,9 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
             )
             return 1
         return 0
+    except _Leave as leave:
+        print(f"drhcc agent: {leave}", file=sys.stderr)
+        return leave.code
     except Stop:
         if bus is not None:  # a graceful departure: say so before the tokens go
             for rid in ids:

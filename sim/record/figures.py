@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -37,26 +38,10 @@ METRICS_SIZE = (7.0, 7.5)
 _GRID = 200  # density samples per bbox side
 
 
-def write_figures(
-    out_dir: Path,
-    *,
-    region: np.ndarray,
-    density: DensityFn | None,
-    ids: Sequence[int],
-    trajectory: np.ndarray,
-    cells_start: Sequence[np.ndarray],
-    cells_end: Sequence[np.ndarray],
-    centroids_end: np.ndarray,
-    t: Sequence[float],
-    residual: Sequence[float],
-    J: Sequence[float],
-    H_star: Sequence[float | None] | None,
-    title: str,
-    events: Sequence[tuple[float, str]] = (),
-) -> list[Path]:
-    """Write ``start.png``, ``final.png``, ``trajectories.png``, ``metrics.png``.
+@dataclass(frozen=True)
+class FigureRun:
+    """What the figures of one run show.
 
-    :param out_dir: directory, created if missing.
     :param region: (K, 2) vertices of the region [m].
     :param density: ``phi(x, y)`` on coordinate arrays [m] -> same-shape array, drawn
         as the background inside the region; ``None`` for no background.
@@ -73,8 +58,30 @@ def write_figures(
         unknown (log axis).
     :param title: run name, put in every figure's title.
     :param events: ``(time [s], label)`` markers on the metrics (faults, joins).
-    :returns: the four paths, in the order above.
     """
+
+    region: np.ndarray
+    density: DensityFn | None
+    ids: Sequence[int]
+    trajectory: np.ndarray
+    cells_start: Sequence[np.ndarray]
+    cells_end: Sequence[np.ndarray]
+    centroids_end: np.ndarray
+    t: Sequence[float]
+    residual: Sequence[float]
+    J: Sequence[float]
+    H_star: Sequence[float | None] | None
+    title: str
+    events: Sequence[tuple[float, str]] = ()
+
+
+def write_figures(out_dir: Path, run: FigureRun) -> list[Path]:
+    """Write ``start.png``, ``final.png``, ``trajectories.png``, ``metrics.png`` of
+    ``run`` into ``out_dir`` (created if missing); returns the four paths, in that
+    order. Raises ValueError naming the field whose shape does not fit."""
+    region, density, ids, title = run.region, run.density, run.ids, run.title
+    trajectory, cells_start, cells_end = run.trajectory, run.cells_start, run.cells_end
+    centroids_end, t, H_star = run.centroids_end, run.t, run.H_star
     region = _points(region, "region")
     if len(region) < 3 or not np.isfinite(region).all():
         raise ValueError(f"region needs at least 3 finite vertices, got {region.tolist()}")
@@ -91,7 +98,7 @@ def write_figures(
     if len(centroids) != n:
         raise ValueError(f"centroids_end has {len(centroids)} rows for {n} ids")
     times = np.asarray(t, dtype=float)
-    series = {"residual": residual, "J": J}
+    series = {"residual": run.residual, "J": run.J}
     if H_star is not None:
         series["H_star"] = [math.nan if h is None else h for h in H_star]
     for name, values in series.items():
@@ -136,7 +143,7 @@ def write_figures(
     _save(fig, paths[2])
 
     paths.append(out_dir / "metrics.png")
-    marks = [(float(when), str(text)) for when, text in events if math.isfinite(when)]
+    marks = [(float(when), str(text)) for when, text in run.events if math.isfinite(when)]
     _metrics_figure(title, times, series, marks, paths[3])
     return paths
 

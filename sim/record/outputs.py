@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from agents.errors import DrhccError
-from sim.record.figures import write_figures
+from sim.record.figures import FigureRun, write_figures
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.recording import Recorder
 from sim.records import RunResult, StepRecord
@@ -218,21 +218,23 @@ def write_report(
     all_ids = result.all_ids
     figs = write_figures(
         out_dir,
-        region=result.scenario.region.vertices,
-        density=result.scenario.density,
-        ids=all_ids,
-        trajectory=result.trajectory,
-        cells_start=_by_id(result, first, first.cells, all_ids, np.zeros((0, 2))),
-        cells_end=_by_id(result, last, last.cells, all_ids, np.zeros((0, 2))),
-        centroids_end=np.array(
-            _by_id(result, last, list(last.centroids), all_ids, np.full(2, np.nan))
-        ).reshape(-1, 2),
-        t=summary["t"],
-        residual=summary["residual"],
-        J=summary["J"],
-        H_star=summary["H_star"],
-        title=f"{result.scenario.name} ({result.controller})",
-        events=result.events,
+        FigureRun(
+            region=result.scenario.region.vertices,
+            density=result.scenario.density,
+            ids=all_ids,
+            trajectory=result.trajectory,
+            cells_start=_by_id(result, first, first.cells, all_ids, np.zeros((0, 2))),
+            cells_end=_by_id(result, last, last.cells, all_ids, np.zeros((0, 2))),
+            centroids_end=np.array(
+                _by_id(result, last, list(last.centroids), all_ids, np.full(2, np.nan))
+            ).reshape(-1, 2),
+            t=summary["t"],
+            residual=summary["residual"],
+            J=summary["J"],
+            H_star=summary["H_star"],
+            title=f"{result.scenario.name} ({result.controller})",
+            events=result.events,
+        ),
     )
     for f in figs:
         paths[f.stem] = f
