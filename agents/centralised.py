@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from agents.arrays import FloatArray
+from agents.bodies import buffered_rows
 from agents.params import ControllerParams
 from agents.qp import QPData, QPResult, QPSolver
 from agents.region import ConvexRegion
@@ -84,6 +85,10 @@ def build_centralised(
         format="csc",
     )
     h_u = np.tile(region.b, n * n_rob)
+    if params.buffered:  # every robot's buffered cell, as in its own Problem 2
+        safe_g, safe_h = _buffered_block(p0, edges, n, params.radius)
+        g_mat = sp.vstack([g_mat, safe_g], format="csc")
+        h_u = np.concatenate([h_u, safe_h])
     x_l = np.concatenate([np.full(size, -params.u_max), np.full(size, -np.inf)])
     x_u = np.concatenate([np.full(size, params.u_max), np.full(size, np.inf)])
     if math.isfinite(params.terminal_half_width):
@@ -101,6 +106,31 @@ def build_centralised(
         x_l=x_l,
         x_u=x_u,
     )
+
+
+def _buffered_block(
+    p0: FloatArray, edges: Sequence[tuple[int, int]], n: int, radius: float
+) -> tuple[sp.csc_matrix, FloatArray]:
+    """Rows a^T p_i(k) <= b, k = 1..N, of every robot's buffered cell against each of its
+    neighbours (``agents.bodies.buffered_rows``; both directions of every edge), on the
+    staged variables: p_i(k) is 2 n_rob N + 2 n_rob k + 2 i (+1 for y)."""
+    n_rob = len(p0)
+    size = 2 * n_rob * n
+    pairs = [(i, j) for i, j in edges] + [(j, i) for i, j in edges]
+    a = np.zeros((len(pairs), 2))
+    b = np.zeros(len(pairs))
+    for r, (i, j) in enumerate(pairs):
+        rows_a, rows_b = buffered_rows(p0[i], p0[j : j + 1], radius)
+        a[r], b[r] = rows_a[0], rows_b[0]
+    owners = np.array([i for i, _ in pairs], dtype=np.int64)
+    q = len(pairs)
+    ks = np.repeat(np.arange(n), q)
+    rows = np.repeat(np.arange(n * q), 2)
+    cols = size + 2 * n_rob * np.repeat(ks, 2) + 2 * np.repeat(np.tile(owners, n), 2)
+    cols = cols + np.tile([0, 1], n * q)
+    vals = np.tile(a.ravel(), n)
+    block = sp.csc_matrix((vals, (rows, cols)), shape=(n * q, 2 * size))
+    return block, np.tile(b, n)
 
 
 def solve_centralised(

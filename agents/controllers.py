@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.arrays import FloatArray
+from agents.bodies import buffered_rows, scaled_into
 from agents.params import ControllerParams
 from agents.problem import LocalProblem, rollout, shift_and_pad
 from agents.qp import QPSolver
@@ -93,6 +94,10 @@ def build_local_problem(
     else:
         traj = np.zeros((0, n, 2))
         offsets = np.zeros((0, 2))
+    safe = None
+    if constrained and params.buffered:
+        others = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 2)
+        safe = buffered_rows(np.asarray(own.position, dtype=float), others, params.radius)
     compat_lo = compat_hi = None
     delta = params.delta
     if constrained and not first and math.isfinite(delta):
@@ -112,6 +117,7 @@ def build_local_problem(
         compat_lo=compat_lo,
         compat_hi=compat_hi,
         terminal_half_width=params.terminal_half_width if constrained else math.inf,
+        safe=safe,
     )
 
 
@@ -136,6 +142,18 @@ class Controller:
     def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
         raise NotImplementedError
 
+    def _kept_safe(
+        self, own: RobotView, neighbours: Sequence[RobotView], plan: FloatArray
+    ) -> FloatArray:
+        """``plan`` (N,2) [m/s] scaled down so that every position it predicts stays in the
+        robot's buffered cell (``params.buffered``; else the plan as it is)."""
+        if not self.params.buffered:
+            return plan
+        p0 = np.asarray(own.position, dtype=float)
+        others = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 2)
+        rows = buffered_rows(p0, others, self.params.radius)
+        return scaled_into(p0, plan, self.params.dt, rows)
+
 
 class DRHCC(Controller):
     """Distributed RHC: Problem 2 with input, region, compatibility and terminal constraints."""
@@ -153,12 +171,34 @@ class DRHCC(Controller):
         t2 = time.perf_counter()
         timings = {"qp_build": t1 - t0, "qp_solve": t2 - t1}
         n = self.params.horizon
+        if result.x is None and problem.safe is not None:
+            return self._safe_stop(problem, result.status, timings)
         if result.x is None:
             # the estimated control keeps compatibility and (if the last plan did) S
             plan = shift_and_pad(own.plan, self.params.update_every, n)
             return StepResult(plan, True, result.status, problem.cost(plan), timings)
         plan = result.x[: 2 * n].reshape(n, 2).copy()
         return StepResult(plan, False, result.status, problem.cost(plan), timings)
+
+    def _safe_stop(
+        self, problem: LocalProblem, status: str, timings: dict[str, float]
+    ) -> StepResult:
+        """Problem 2 with the buffered cell failed (``status``): the compatibility and
+        terminal constraints give way, never the cell. The problem without them is
+        feasible (u = 0 is a point of it), so it is solved instead (``safe_stop``); should
+        that fail too, the robot holds still (``hold``). The estimated control of an
+        unsafe run is no fallback here: it may leave the cell."""
+        t0 = time.perf_counter()
+        gateless = problem.without_gates()
+        data = gateless.staged() if self.params.qp_form == "sparse" else gateless.condensed()
+        result = self.solver.solve(data)
+        timings["qp_solve"] += time.perf_counter() - t0
+        n = self.params.horizon
+        if result.x is None:
+            plan = np.zeros((n, 2))
+            return StepResult(plan, True, f"hold: {status}", problem.cost(plan), timings)
+        plan = result.x[: 2 * n].reshape(n, 2).copy()
+        return StepResult(plan, True, f"safe_stop: {status}", problem.cost(plan), timings)
 
 
 class LQR(Controller):
@@ -167,7 +207,7 @@ class LQR(Controller):
     def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
         t0 = time.perf_counter()
         problem = build_local_problem(self.params, self.region, own, neighbours, constrained=False)
-        plan = problem.unconstrained()
+        plan = self._kept_safe(own, neighbours, problem.unconstrained())
         return StepResult(
             plan, False, "closed_form", problem.cost(plan), {"qp_solve": time.perf_counter() - t0}
         )
@@ -178,7 +218,8 @@ class Lloyd(Controller):
 
     def step(self, own: RobotView, neighbours: Sequence[RobotView]) -> StepResult:
         u = saturate(-self.params.lloyd_gain * (own.position - own.centroid), self.params.u_max)
-        return StepResult(np.tile(u, (self.params.horizon, 1)), False, "gradient", None)
+        plan = self._kept_safe(own, neighbours, np.tile(u, (self.params.horizon, 1)))
+        return StepResult(plan, False, "gradient", None)
 
 
 def make_controller(params: ControllerParams, region: ConvexRegion) -> Controller:

@@ -8,10 +8,14 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from agents.errors import DrhccError
-from agents.values import choice, integer, positive
+from agents.values import choice, integer, number, positive
 
 CONTROLLERS = ("drhcc", "crhcc", "lloyd", "lqr")
 QP_FORMS = ("sparse", "dense")
+#: how robots with bodies are kept apart: ``bvc``, every predicted position in the
+#: robot's buffered Voronoi cell (docs/algorithm.md, "Bodies"); ``none``, not at all;
+#: ``auto``, ``bvc`` for robots with a radius and ``none`` for points
+SAFETY = ("auto", "bvc", "none")
 #: the only parameters that may be inf (inf drops their constraint)
 MAY_BE_INF = ("kappa", "eps")
 
@@ -36,6 +40,8 @@ class ControllerParams:
     update_every m steps (h_c = m dt [s]), 1 <= m < N
     lloyd_gain  k_p of the Lloyd/Cortes law u = -k_p (p - C) [1/s]
     qp_form "sparse" (staged, piqp.SparseSolver) or "dense" (condensed, piqp.DenseSolver)
+    radius  every robot's body radius r [m]; 0: points
+    safety  "auto", "bvc" or "none" (SAFETY): how bodies are kept apart
     """
 
     kind: str = "drhcc"
@@ -50,6 +56,8 @@ class ControllerParams:
     update_every: int = 1
     lloyd_gain: float = 10.0
     qp_form: str = "sparse"
+    radius: float = 0.0
+    safety: str = "auto"
 
     @classmethod
     def from_mapping(
@@ -78,6 +86,10 @@ class ControllerParams:
         inf_hint = f"only {name('kappa')} and {name('eps')} may be inf"
         kind = choice(v["kind"], name("kind"), ParamsError, CONTROLLERS, "controller")
         qp_form = choice(v["qp_form"], name("qp_form"), ParamsError, QP_FORMS, "form")
+        safety = choice(v["safety"], name("safety"), ParamsError, SAFETY, "safety")
+        radius = number(v["radius"], name("radius"), ParamsError)
+        if radius < 0:
+            raise ParamsError(f"{name('radius')}: must be >= 0 m, got {radius:g} (0: points)")
         numbers = {
             key: positive(
                 v[key], name(key), ParamsError, allow_inf=key in MAY_BE_INF, inf_hint=inf_hint
@@ -95,7 +107,15 @@ class ControllerParams:
                 f"{name('update_every')}: must satisfy 1 <= update_every < horizon = {horizon}, "
                 f"got {every} (lower it or raise {name('horizon')})"
             )
-        return cls(kind=kind, qp_form=qp_form, horizon=horizon, update_every=every, **numbers)
+        return cls(
+            kind=kind,
+            qp_form=qp_form,
+            horizon=horizon,
+            update_every=every,
+            radius=radius,
+            safety=safety,
+            **numbers,
+        )
 
     @property
     def h_c(self) -> float:
@@ -106,6 +126,11 @@ class ControllerParams:
     def delta(self) -> float:
         """Compatibility bound delta = h_c^2 kappa [m] (inf when kappa is inf)."""
         return self.h_c**2 * self.kappa
+
+    @property
+    def buffered(self) -> bool:
+        """Whether every robot keeps to its buffered Voronoi cell (``safety``)."""
+        return self.safety == "bvc" or (self.safety == "auto" and self.radius > 0)
 
     @property
     def terminal_half_width(self) -> float:

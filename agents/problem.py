@@ -13,7 +13,7 @@ phat_j(k) - d_ij (weight dt xi/2 each), C_i (dt xi) and, at k = N, C_i (sigma).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -45,7 +45,8 @@ class LocalProblem:
 
     p0 (2,) [m]; centroid C_i (2,) [m]; neighbour_traj (n_i,N,2) estimated phat_j [m];
     offsets d_ij = C_j - C_i (n_i,2) [m]; compat_lo/hi (N,2) [m] or None; terminal box
-    half-width [m] (inf: none); region half-planes.
+    half-width [m] (inf: none); region half-planes; ``safe``: the buffered Voronoi cell
+    as rows (A_s (q,2), b_s (q,)) that every p(k), k = 1..N, obeys (None: none).
     """
 
     p0: FloatArray
@@ -61,6 +62,7 @@ class LocalProblem:
     compat_lo: FloatArray | None
     compat_hi: FloatArray | None
     terminal_half_width: float
+    safe: tuple[FloatArray, FloatArray] | None = None
 
     @property
     def horizon(self) -> int:
@@ -129,14 +131,20 @@ class LocalProblem:
             lo, hi = self.compat_lo, self.compat_hi  # position_bounds() without its copies
         else:
             lo, hi = self.position_bounds()
+        g_mat, h_l, h_u = fixed.g_mat, fixed.h_l, fixed.h_u
+        if self.safe is not None:  # A_s p(k) <= b_s, k = 1..N, below the region rows
+            a_s, b_s = self.safe
+            g_mat = _with_rows(self.region, n, a_s)
+            h_u = np.concatenate([h_u, np.tile(b_s, n)])
+            h_l = np.full(len(h_u), -np.inf)
         return QPData(
             P=weights.hessian,
             c=c,
             A=fixed.a_eq,
             b=b_eq,
-            G=fixed.g_mat,
-            h_l=fixed.h_l,
-            h_u=fixed.h_u,
+            G=g_mat,
+            h_l=h_l,
+            h_u=h_u,
             x_l=np.concatenate([fixed.u_lo, lo.ravel()]),
             x_u=np.concatenate([fixed.u_hi, hi.ravel()]),
         )
@@ -154,10 +162,15 @@ class LocalProblem:
         p0 = np.tile(self.p0, n)
         hess = 2.0 * (self.dt**2 * (t_mat.T * wd) @ t_mat + self.dt * self.eta * np.eye(2 * n))
         c = 2.0 * self.dt * t_mat.T @ (wd * (p0 - r.ravel()))
-        a_blk = np.kron(np.eye(n), self.region.A)
-        g_rows = [self.dt * a_blk @ t_mat]
-        h_u = [np.tile(self.region.b, n) - a_blk @ p0]
-        h_l = [np.full(len(h_u[0]), -np.inf)]
+        g_rows, h_u, h_l = [], [], []
+        halfplanes = [(self.region.A, self.region.b)]
+        if self.safe is not None:
+            halfplanes.append(self.safe)
+        for a_rows, b_rows in halfplanes:  # A p(k) <= b, k = 1..N
+            a_blk = np.kron(np.eye(n), a_rows)
+            g_rows.append(self.dt * a_blk @ t_mat)
+            h_u.append(np.tile(b_rows, n) - a_blk @ p0)
+            h_l.append(np.full(len(h_u[-1]), -np.inf))
         lo, hi = self.position_bounds()
         lo, hi = lo.ravel(), hi.ravel()
         box = np.isfinite(lo) | np.isfinite(hi)
@@ -176,6 +189,11 @@ class LocalProblem:
             x_l=np.full(2 * n, -self.u_max),
             x_u=np.full(2 * n, self.u_max),
         )
+
+    def without_gates(self) -> LocalProblem:
+        """The same problem without the compatibility and terminal constraints: with the
+        input box, S and the buffered cell only, u = 0 is always feasible (a safe stop)."""
+        return replace(self, compat_lo=None, compat_hi=None, terminal_half_width=math.inf)
 
     def unconstrained(self) -> FloatArray:
         """Closed-form minimiser of H_i with no constraint: u = -P^-1 c (N,2) [m/s]."""
@@ -290,6 +308,21 @@ def _staged_fixed(
             _fixed_cache.clear()
         _fixed_cache[key] = hit
     return hit
+
+
+def _with_rows(region: ConvexRegion, n: int, a_s: FloatArray) -> sp.csc_matrix:
+    """The staged G with rows A_s p(k), k = 1..N, below the region's rows A p(k) (p(k) is
+    variable 2N + 2k, 2N + 2k + 1), built straight as CSC: column (k, d) of p holds
+    A[:, d] at rows k E.. and A_s[:, d] at rows N E + k q.. (E region rows, q safe ones)."""
+    e, q = len(region.b), len(a_s)
+    ks = np.repeat(np.arange(n), 2)  # the step k of each p column, x and y
+    ds = np.tile([0, 1], n)  # its coordinate d
+    rows = np.concatenate(
+        [ks[:, None] * e + np.arange(e), n * e + ks[:, None] * q + np.arange(q)], axis=1
+    )
+    vals = np.concatenate([region.A.T[ds], np.asarray(a_s, dtype=float).T[ds]], axis=1)
+    indptr = np.concatenate([np.zeros(2 * n, dtype=np.int64), np.arange(2 * n + 1) * (e + q)])
+    return sp.csc_matrix((vals.ravel(), rows.ravel(), indptr), shape=(n * (e + q), 4 * n))
 
 
 _staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}

@@ -80,6 +80,19 @@ class ConvexRegion:
         d = self.vertices[:, None, :] - self.vertices[None, :, :]
         return float(np.sqrt(np.max(np.einsum("ijk,ijk->ij", d, d))))
 
+    @cached_property
+    def inradius(self) -> float:
+        """Radius [m] of the largest disc inside S (Chebyshev's): max t such that
+        A x + t <= b for some x (A's rows are unit normals), a linear program."""
+        from scipy.optimize import linprog
+
+        n_rows = len(self.b)
+        a_ub = np.column_stack([self.A, np.ones(n_rows)])
+        res = linprog(
+            c=[0.0, 0.0, -1.0], A_ub=a_ub, b_ub=self.b, bounds=[(None, None)] * 3, method="highs"
+        )
+        return float(res.x[2]) if res.status == 0 else 0.0
+
     def contains(self, points: FloatArray, tol: float = 1e-9) -> NDArray[np.bool_]:
         """True for points (shape (..., 2)) with A p <= b + tol [m]."""
         p = np.asarray(points, dtype=float)

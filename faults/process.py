@@ -88,12 +88,14 @@ class ProcessInjector:
 
 
 def join_position(
-    region: ConvexRegion, others: Sequence[FloatArray], seed: int, rid: int
+    region: ConvexRegion, others: Sequence[FloatArray], seed: int, rid: int, radius: float = 0.0
 ) -> FloatArray:
     """Where robot ``rid``, added without a position, starts [m]: a random free position
-    (``random_free_position``) drawn from a generator seeded by (the plan's seed, the
+    (``random_free_position``, and at least 2 ``radius`` [m] from every other robot's
+    centre: bodies do not overlap) drawn from a generator seeded by (the plan's seed, the
     robot's id), so a plan replays to the same start however the robot was added."""
-    return random_free_position(region, others, np.random.default_rng([seed, rid]))
+    rng = np.random.default_rng([seed, rid])
+    return random_free_position(region, others, rng, apart=2.0 * radius)
 
 
 def random_free_position(
@@ -101,11 +103,12 @@ def random_free_position(
     others: Sequence[FloatArray],
     rng: np.random.Generator,
     min_separation: float = 0.05,
+    apart: float = 0.0,
 ) -> FloatArray:
-    """A point [m] inside the region at least ``min_separation * diam`` from every other
-    robot (rejection sampling in the bounding box, seeded)."""
+    """A point [m] inside the region at least ``min_separation * diam`` and ``apart`` [m]
+    from every other robot (rejection sampling in the bounding box, seeded)."""
     lo, hi = region.vertices.min(axis=0), region.vertices.max(axis=0)
-    gap = min_separation * region.diameter
+    gap = max(min_separation * region.diameter, apart)
     pts = np.asarray(others, dtype=float).reshape(-1, 2)
     for _ in range(100_000):
         p = rng.uniform(lo, hi)

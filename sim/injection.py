@@ -76,7 +76,8 @@ def _apply(sim: Simulator, msg: dict[str, Any]) -> tuple[dict[str, Any], dict[st
         if request.get("position") is None:
             valid = rid if isinstance(rid, int) and rid >= 0 else 0  # stamp refuses a bad id
             others = list(members.world.values())
-            request["position"] = join_position(sc.region, others, sim.config.seed, valid).tolist()
+            start = join_position(sc.region, others, sim.config.seed, valid, sc.params.radius)
+            request["position"] = start.tolist()
     event, entry = stamp(
         request,
         t_start,

@@ -23,7 +23,7 @@ from typing import Any
 from agents.node import protocol
 from agents.voronoi import Cell
 from sim.record.foxglove import write_foxglove, write_log, write_metrics
-from sim.record.outputs import SCHEMA_VERSION, scene_due, step_messages
+from sim.record.outputs import SCHEMA_VERSION, body_size, scene_due, step_messages
 from sim.record.recording import Recorder
 from sim.records import StepRecord
 from sim.scenario import Scenario
@@ -153,6 +153,7 @@ class Journal:
                 rec.ids,
                 self.swarm,
                 region=self.scenario.region.vertices,
+                robot_size=body_size(self.scenario.params.radius),
                 dt=self.scenario.params.dt,
                 log_time_ns=time.time_ns(),
             )

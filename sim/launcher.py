@@ -308,9 +308,9 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
             rid = int(event.params["id"])
             pos = event.params.get("position")
             if pos is None:
-                pos = join_position(
-                    sim.scenario.region, list(sim.members.world.values()), seed, rid
-                )
+                others = list(sim.members.world.values())
+                radius = sim.scenario.params.radius
+                pos = join_position(sim.scenario.region, others, seed, rid, radius)
             sim.members.expect_robot(rid, np.asarray(pos, dtype=float))
         if event.kind in SIGNAL_KINDS:
             sim.members.note_signal(event.kind, event.robots)

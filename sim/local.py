@@ -135,6 +135,9 @@ def _central_step(
         params, scenario.region, rec.positions, rec.centroids, _edges(rec, cells), solver
     )
     rec.timings["qp_solve"] = result.solve_time
+    if u is None and params.buffered:  # shifted plans may leave the cells: hold still
+        still = np.zeros((params.horizon, 2))
+        return [StepResult(still, True, f"hold: {result.status}", None) for _ in plans]
     if u is None:
         m, horizon = params.update_every, params.horizon
         return [StepResult(shift_and_pad(p, m, horizon), True, result.status, None) for p in plans]

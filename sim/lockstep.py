@@ -27,8 +27,10 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from agents.arrays import FloatArray
+from agents.bodies import reachable_centroids
 from agents.controllers import StepResult
 from agents.region import ConvexRegion
 from agents.voronoi import Cell
@@ -54,6 +56,23 @@ def residual_of(positions: FloatArray, centroids: FloatArray) -> float:
     if len(positions) == 0:
         return 0.0
     return float(np.max(np.linalg.norm(positions - centroids, axis=1)))
+
+
+#: a pair of robots collides when its centres are closer than 2 r (1 - COLLISION_TOL): two
+#: robots on the edges of their buffered cells are 2 r apart to rounding, not closer
+COLLISION_TOL = 1e-9
+
+
+def separation(positions: FloatArray, radius: float) -> tuple[float, int]:
+    """The smallest distance between two centres [m] (inf with fewer than two robots) and
+    the pairs closer than 2 r, for robots of radius r [m] (none for points), with a k-d
+    tree (scipy's cKDTree: O(n log n), not the O(n^2) of every pair)."""
+    if len(positions) < 2:
+        return math.inf, 0
+    tree = cKDTree(positions)
+    nearest, _ = tree.query(positions, k=2)
+    collisions = len(tree.query_pairs(2.0 * radius * (1.0 - COLLISION_TOL))) if radius > 0 else 0
+    return float(np.min(nearest[:, 1])), collisions
 
 
 def max_updates(scenario: Scenario) -> int:
@@ -149,18 +168,29 @@ class Lockstep:
         runner: RunnerTimings | None = None,
     ) -> StepRecord:
         """The record of update k: the state at t_k [s], its cells, centroids C_i [m],
-        residual max_i |p_i - C_i| [m] and cost J = sum_i J_i."""
+        residual max_i |p_i - C_i| [m], cost J = sum_i J_i, and how close the robots
+        came (``separation``)."""
+        positions = np.array(positions, dtype=float).reshape(-1, 2)
+        params = self.scenario.params
+        closest, collisions = separation(positions, params.radius)
+        targets = centroids
+        if params.buffered:  # a robot with a body aims for its centroid in its buffered cell
+            nbrs = [c.neighbours for c in cells]
+            region = self.scenario.region
+            targets = reachable_centroids(region, ids, positions, nbrs, centroids, params.radius)
         return StepRecord(
             k=k,
             t=t,
-            positions=np.array(positions, dtype=float).reshape(-1, 2),
+            positions=positions,
             centroids=centroids,
             cells=[c.vertices for c in cells],
             neighbours=[c.neighbours for c in cells],
-            residual=residual_of(positions, centroids),
+            residual=residual_of(positions, targets),
             J=float(sum(costs)),
             runner=runner if runner is not None else RunnerTimings(),
             ids=list(ids),
+            min_separation=closest,
+            collisions=collisions,
         )
 
     def is_last(self, rec: StepRecord, settled: bool = True, forced: bool = False) -> bool:
@@ -252,6 +282,7 @@ class Lockstep:
         outside S (its recorded positions moved again by its recorded plans: the same
         function on the same numbers) and, for the last one, the stop rule's verdict."""
         self.fallbacks += rec.fallbacks
+        rec.min_separation, rec.collisions = separation(rec.positions, self.scenario.params.radius)
         if rec.plans is not None and len(rec.positions):
             self.advance(rec.positions, rec.plans)
         self.converged = covered(self.scenario, rec.ids, rec.residual)

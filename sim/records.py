@@ -6,6 +6,7 @@ same records through ``sim.lockstep``; the recording, replay, figures and bench 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -76,6 +77,10 @@ class StepRecord:
     #: agent as exact (computed it itself: the agent's was not the true one, or missing)
     stale: int = 0
     inexact: list[int] = field(default_factory=list)
+    #: the smallest distance between two robots' centres at t_k [m] (inf: fewer than
+    #: two), and the pairs closer than twice the robots' radius (collisions)
+    min_separation: float = math.inf
+    collisions: int = 0
 
     @property
     def exact(self) -> bool:
@@ -105,6 +110,16 @@ class RunResult:
     received_per_robot_step: dict[str, float] = field(default_factory=dict)
     #: why the run ended before its time, if it failed (the world emptied): one line
     failure: str | None = None
+
+    @property
+    def min_separation(self) -> float:
+        """[m] the closest two robots' centres came at any update (inf: never two)."""
+        return min((s.min_separation for s in self.steps), default=math.inf)
+
+    @property
+    def collisions(self) -> int:
+        """Pairs of robots closer than twice their radius, summed over updates."""
+        return sum(s.collisions for s in self.steps)
 
     @property
     def inexact(self) -> int:

@@ -27,6 +27,8 @@ Format (lengths in [m], times in [s])::
     seed = 1                       #   numpy default_rng(seed), uniform in the region
     # positions = [[0.1, 0.2], ...]  # ... or explicit start points [m] (count optional)
     # ids = [0, 1, ...]            # optional unique non-negative ints, default 0..n-1
+    # radius = 0.03                # every robot's body radius r [m] (default 0: points);
+                                   #   starts >= 2 r apart, r below S's inradius
 
     [controller]                   # optional; defaults are agents.params.ControllerParams
     kind = "drhcc"                 # drhcc | crhcc | lloyd | lqr
@@ -38,6 +40,7 @@ Format (lengths in [m], times in [s])::
     u_max = 1.0                    # input box |u|_inf <= u_max [m/s]
     lloyd_gain = 10.0              # k_p of the Lloyd law [1/s]
     qp_form = "sparse"             # sparse | dense
+    safety = "auto"                # bvc | none | auto (bvc with a radius, else none)
 
     [timing]                       # optional
     dt = 0.01                      # integration step [s]
@@ -89,8 +92,10 @@ MAX_DRAWS_PER_ROBOT = 10_000
 _TIMING_PARAMS = ("dt", "horizon", "update_every")
 _TABLES: dict[str, tuple[str, ...]] = {
     "region": ("vertices", "box"),
-    "robots": ("count", "seed", "positions", "ids"),
-    "controller": tuple(f.name for f in fields(ControllerParams) if f.name not in _TIMING_PARAMS),
+    "robots": ("count", "seed", "positions", "ids", "radius"),
+    "controller": tuple(
+        f.name for f in fields(ControllerParams) if f.name not in (*_TIMING_PARAMS, "radius")
+    ),
     "timing": (*_TIMING_PARAMS, "duration"),
     "stop": ("residual_tol",),
 }
@@ -152,16 +157,22 @@ def bundled_scenarios() -> list[tuple[str, str]]:
 
 
 def load_scenario(
-    name_or_path: str, *, controller: str | None = None, duration: float | None = None
+    name_or_path: str,
+    *,
+    controller: str | None = None,
+    duration: float | None = None,
+    safety: str | None = None,
 ) -> Scenario:
     """Load a bundled scenario by name, or a ``.toml`` file by path, and validate it.
 
-    ``controller`` overrides ``controller.kind``; ``duration`` [s] overrides
-    ``timing.duration``. Both are validated like the file's own values.
+    ``controller`` overrides ``controller.kind``, ``safety`` ``controller.safety`` and
+    ``duration`` [s] ``timing.duration``. All are validated like the file's own values.
     """
     table, source = load_toml(name_or_path, "sim.scenarios", "scenario", "scenario", ScenarioError)
     if controller is not None:
         table = _with(table, "controller", "kind", controller)
+    if safety is not None:
+        table = _with(table, "controller", "safety", safety)
     if duration is not None:
         table = _with(table, "timing", "duration", duration)
     return scenario_from_table(table, source)
@@ -191,7 +202,7 @@ def scenario_from_table(table: dict[str, Any], source: str) -> Scenario:
         density = density_from_table(density_table, _bbox(region))
     except DensityError as exc:
         raise ScenarioError(str(exc)) from None
-    params = _params(table.get("controller", {}), table.get("timing", {}))
+    params = _params(table.get("controller", {}), table.get("timing", {}), table["robots"])
     timing = table.get("timing", {})
     duration = _number(timing, "timing.duration", DEFAULT_DURATION)
     if duration < params.dt:
@@ -200,7 +211,7 @@ def scenario_from_table(table: dict[str, Any], source: str) -> Scenario:
             "(make duration >= dt)"
         )
     residual_tol = _number(table.get("stop", {}), "stop.residual_tol", DEFAULT_RESIDUAL_TOL)
-    ids, positions = _robots(table["robots"], region)
+    ids, positions = _robots(table["robots"], region, params.radius)
     return Scenario(
         name=name,
         description=description,
@@ -248,23 +259,35 @@ def _region(t: Mapping[str, Any]) -> ConvexRegion:
         raise ScenarioError(f"region: {exc}") from None
 
 
-def _params(ctrl: Mapping[str, Any], timing: Mapping[str, Any]) -> ControllerParams:
-    """[controller] and [timing] over the defaults of ControllerParams (its rules; the
-    messages name each key by its table)."""
+def _params(
+    ctrl: Mapping[str, Any], timing: Mapping[str, Any], robots: Mapping[str, Any]
+) -> ControllerParams:
+    """[controller], [timing] and robots.radius over the defaults of ControllerParams (its
+    rules; the messages name each key by its table)."""
     raw = {**ctrl, **{k: v for k, v in timing.items() if k in _TIMING_PARAMS}}
-    where = {k: "timing." if k in _TIMING_PARAMS else "controller." for k in raw}
+    if "radius" in robots:
+        raw["radius"] = robots["radius"]
+    where = {k: "controller." for k in raw}
+    where.update({k: "timing." for k in _TIMING_PARAMS}, radius="robots.")
     try:
         return ControllerParams.from_mapping(raw, where)
     except ParamsError as exc:
         raise ScenarioError(str(exc)) from None
 
 
-def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...], FloatArray]:
-    """[robots]: ids and (n,2) read-only start positions [m]."""
+def _robots(
+    t: Mapping[str, Any], region: ConvexRegion, radius: float
+) -> tuple[tuple[int, ...], FloatArray]:
+    """[robots]: ids and (n,2) read-only start positions [m] of robots of ``radius`` [m]."""
     count = _integer(t, "robots.count", None) if "count" in t else None
     if count is not None and count < 1:
         raise ScenarioError(f"robots.count: must be at least 1, got {count} (set count >= 1)")
     diam = region.diameter
+    if radius > 0 and radius >= region.inradius:
+        raise ScenarioError(
+            f"robots.radius: {radius:g} m does not fit the region (its largest disc has "
+            f"radius {region.inradius:g} m; make the robots smaller)"
+        )
     if "positions" in t:
         if "seed" in t:
             raise ScenarioError(
@@ -279,6 +302,7 @@ def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...]
             )
         _check_inside(positions, region)
         _check_apart(positions, SAME_POINT * diam)
+        _check_bodies_apart(positions, radius)
     else:
         if count is None:
             raise ScenarioError(
@@ -291,7 +315,7 @@ def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...]
         seed = _integer(t, "robots.seed", None)
         if seed < 0:
             raise ScenarioError(f"robots.seed: must be non-negative, got {seed} (use seed >= 0)")
-        positions = random_positions(region, count, seed)
+        positions = random_positions(region, count, seed, 2.0 * radius)
     n = len(positions)
     if "ids" in t:
         ids = _ids(t["ids"], n)
@@ -301,8 +325,8 @@ def _robots(t: Mapping[str, Any], region: ConvexRegion) -> tuple[tuple[int, ...]
     return ids, positions
 
 
-def random_positions(region: ConvexRegion, count: int, seed: int) -> FloatArray:
-    """``count`` points [m] uniform in the region, >= 1e-3 diam(S) apart.
+def random_positions(region: ConvexRegion, count: int, seed: int, apart: float = 0.0) -> FloatArray:
+    """``count`` points [m] uniform in the region, >= 1e-3 diam(S) and ``apart`` [m] apart.
 
     Rejection sampling in the bounding box with ``numpy.random.default_rng(seed)``: a
     candidate is kept if it lies in the region and far enough from those kept before.
@@ -310,7 +334,7 @@ def random_positions(region: ConvexRegion, count: int, seed: int) -> FloatArray:
     rng = np.random.default_rng(seed)
     lo = region.vertices.min(axis=0)
     hi = region.vertices.max(axis=0)
-    min_d2 = (RANDOM_SEPARATION * region.diameter) ** 2
+    min_d2 = max(RANDOM_SEPARATION * region.diameter, apart) ** 2
     kept: list[FloatArray] = []
     for _ in range(MAX_DRAWS_PER_ROBOT * count):
         p = rng.uniform(lo, hi)
@@ -323,7 +347,7 @@ def random_positions(region: ConvexRegion, count: int, seed: int) -> FloatArray:
             return np.array(kept, dtype=float)
     raise ScenarioError(
         f"robots.count: could not place {count} robots at least "
-        f"{RANDOM_SEPARATION} * diameter apart (lower count)"
+        f"{max(RANDOM_SEPARATION * region.diameter, apart):g} m apart (lower count or radius)"
     )
 
 
@@ -351,6 +375,20 @@ def _check_apart(positions: FloatArray, min_distance: float) -> None:
         raise ScenarioError(
             f"robots.positions[{i}] and robots.positions[{j}]: both at ({x:g}, {y:g}) "
             f"(closer than {SAME_POINT:g} * diameter; every robot needs its own start point)"
+        )
+
+
+def _check_bodies_apart(positions: FloatArray, radius: float) -> None:
+    """Robots of radius r [m] start at least 2 r apart (their bodies do not overlap)."""
+    if radius <= 0 or len(positions) < 2:
+        return
+    pairs = cKDTree(positions).query_pairs(2.0 * radius)
+    if pairs:
+        i, j = min(pairs)
+        gap = float(np.linalg.norm(positions[i] - positions[j]))
+        raise ScenarioError(
+            f"robots.positions[{i}] and robots.positions[{j}]: {gap:g} m apart, closer than "
+            f"2 * robots.radius = {2 * radius:g} m (their bodies overlap; move them apart)"
         )
 
 

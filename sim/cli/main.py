@@ -27,7 +27,7 @@ from agents.errors import DrhccError
 from agents.node.args import lease_ms, positive_seconds, stale_limit
 from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MIN_LEASE_MS
 from agents.node.heard import STALE_LIMIT
-from agents.params import CONTROLLERS
+from agents.params import CONTROLLERS, SAFETY
 from faults.plan import EVENT_KINDS
 from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
 
@@ -294,7 +294,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
     from sim.record.outputs import default_out_dir
 
-    scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
+    scenario = load_scenario(
+        args.scenario, controller=args.controller, duration=args.duration, safety=args.safety
+    )
     plan = _fault_plan(args, scenario)
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
@@ -394,7 +396,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.record.outputs import default_out_dir
     from sim.simulator import open_recorder
 
-    scenario = load_scenario(args.scenario, controller=args.controller, duration=args.duration)
+    scenario = load_scenario(
+        args.scenario, controller=args.controller, duration=args.duration, safety=args.safety
+    )
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     secure = _secure(args)
@@ -642,6 +646,9 @@ def _add_run(sub: Any) -> None:
     )
     run.add_argument("--controller", choices=CONTROLLERS, help="override the scenario's controller")
     run.add_argument(
+        "--safety", choices=SAFETY, help="override controller.safety: bvc keeps bodies apart"
+    )
+    run.add_argument(
         "--transport",
         default="zenoh",
         choices=("local", "zenoh"),
@@ -675,6 +682,7 @@ def _add_sim(sub: Any) -> None:
     sim.add_argument("--connect", action="append", help="use an existing router instead")
     sim.add_argument("--swarm", default="default", help="swarm name (key prefix)")
     sim.add_argument("--controller", choices=CONTROLLERS, help="override the controller")
+    sim.add_argument("--safety", choices=SAFETY, help="override controller.safety")
     sim.add_argument("--out", help="output folder")
     sim.add_argument("--duration", type=float, help="override the duration [s]")
     _secure_option(sim)

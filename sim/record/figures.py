@@ -17,14 +17,15 @@ import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PatchCollection
 from matplotlib.colors import Colormap
 from matplotlib.figure import Figure
-from matplotlib.patches import Polygon
+from matplotlib.patches import Circle, Polygon
 from matplotlib.path import Path as MplPath
 
 from agents.arrays import FloatArray
 
-__all__ = ["DPI", "MAP_SIZE", "METRICS_SIZE", "metrics_size", "write_figures"]
+__all__ = ["DPI", "MAP_SIZE", "METRICS_SIZE", "FigureRun", "metrics_size", "write_figures"]
 
 DensityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Rgba = tuple[float, float, float, float]
@@ -58,6 +59,7 @@ class FigureRun:
         unknown (log axis).
     :param title: run name, put in every figure's title.
     :param events: ``(time [s], label)`` markers on the metrics (faults, joins).
+    :param radius: the robots' body radius [m], drawn as discs (0: points).
     """
 
     region: np.ndarray
@@ -73,6 +75,7 @@ class FigureRun:
     H_star: Sequence[float | None] | None
     title: str
     events: Sequence[tuple[float, str]] = ()
+    radius: float = 0.0  # [m] the robots' bodies, drawn as discs (0: points)
 
 
 def write_figures(out_dir: Path, run: FigureRun) -> list[Path]:
@@ -113,7 +116,7 @@ def write_figures(out_dir: Path, run: FigureRun) -> list[Path]:
 
     fig, ax = map_figure(f"{title}: start", region, density, bounds)
     draw_cells(ax, cells_start, colors)
-    draw_robots(ax, _first_finite(traj), ids, colors)
+    draw_robots(ax, _first_finite(traj), ids, colors, run.radius)
     _save(fig, paths[0])
 
     fig, ax = map_figure(f"{title}: final", region, density, bounds)
@@ -121,7 +124,7 @@ def write_figures(out_dir: Path, run: FigureRun) -> list[Path]:
     ax.scatter(
         centroids[:, 0], centroids[:, 1], marker="x", s=30, c=colors, zorder=4, label="centroids"
     )
-    draw_robots(ax, _last_finite(traj), ids, colors)
+    draw_robots(ax, _last_finite(traj), ids, colors, run.radius)
     fig.legend(loc="outside lower center", ncols=3, fontsize=8, frameon=False)
     _save(fig, paths[1])
 
@@ -254,7 +257,20 @@ def draw_cells(ax: Axes, cells: Sequence[np.ndarray], colors: Sequence[Rgba]) ->
         )
 
 
-def draw_robots(ax: Axes, pos: FloatArray, ids: Sequence[int], colors: Sequence[Rgba]) -> None:
+def draw_robots(
+    ax: Axes, pos: FloatArray, ids: Sequence[int], colors: Sequence[Rgba], radius: float = 0.0
+) -> None:
+    """The robots at ``pos`` [m] with their ids; robots with a body (``radius`` [m] > 0)
+    as discs of that radius too, in the map's own units."""
+    if radius > 0:
+        shown = np.isfinite(pos).all(axis=1)
+        discs = [Circle((float(x), float(y)), radius) for x, y in pos[shown]]
+        face = [colors[int(j)] for j in np.flatnonzero(shown)]
+        ax.add_collection(
+            PatchCollection(
+                discs, facecolors=face, edgecolors="black", lw=0.4, alpha=0.45, zorder=5
+            )
+        )
     ax.scatter(
         pos[:, 0],
         pos[:, 1],

@@ -111,8 +111,10 @@ METRICS_SCHEMA: dict[str, Any] = {
         "residual": {"type": "number"},
         "J": {"type": "number"},
         "H_star": {"type": ["number", "null"]},
+        "min_separation": {"type": ["number", "null"]},
+        "collisions": {"type": "integer", "minimum": 0},
     },
-    "required": ["k", "t", "residual", "J", "H_star"],
+    "required": ["k", "t", "residual", "J", "H_star", "min_separation", "collisions"],
 }
 """JSON Schema of the ``foxglove/metrics`` channel."""
 _METRICS_NAME = "drhcc.Metrics"
@@ -338,6 +340,8 @@ def metrics_message(rec: StepRecord) -> dict[str, Any]:
         "residual": num(rec.residual),
         "J": num(rec.J),
         "H_star": num(rec.H_star),
+        "min_separation": num(rec.min_separation),
+        "collisions": int(rec.collisions),
     }
 
 

@@ -335,7 +335,7 @@ def _draw_frame(
     for j in range(n):
         ax.plot(traj[: i + 1, j, 0], traj[: i + 1, j, 1], color=colors[j], lw=0.8, zorder=3)
     ax.scatter(centroids[:, 0], centroids[:, 1], marker="x", s=16, c=colors, lw=0.8, zorder=4)
-    draw_robots(ax, traj[i], list(col), colors)
+    draw_robots(ax, traj[i], list(col), colors, result.scenario.params.radius)
     for m in marks:
         if m.t <= step.t:
             if m.kind == "removed":

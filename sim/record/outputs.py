@@ -61,6 +61,12 @@ def default_out_dir(scenario_name: str, root: Path = Path("recordings")) -> Path
     return root / f"{scenario_name}-{stamp[:-4]}Z"
 
 
+def body_size(radius: float) -> float | None:
+    """A robot's drawn diameter [m]: its body's, 2 r, or None for points (drawn at a
+    size of the scene's)."""
+    return 2.0 * radius if radius > 0 else None
+
+
 def _finite_or_none(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -108,6 +114,8 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
             "largest_relative": max(rises) if rises else 0.0,
         },
         "left_region": result.left_region,
+        "min_separation": _finite_or_none(result.min_separation),
+        "collisions": result.collisions,
         "fallbacks": result.fallbacks,
         "removed": list(result.removed),
         "added": list(result.added),
@@ -141,6 +149,8 @@ def step_messages(rec: StepRecord, ids: list[int], cells: bool = True) -> dict[s
             "H_star": rec.H_star,
             "fallbacks": rec.fallbacks,
             "wall": rec.wall,
+            "min_separation": _finite_or_none(rec.min_separation),
+            "collisions": rec.collisions,
         },
     }
     if rec.plans is not None:
@@ -192,7 +202,15 @@ def write_mcap(
                 )
             write_metrics(rec, step, swarm)
             if scene:
-                write_foxglove(rec, step, result.ids, swarm, region=region, dt=sc.params.dt)
+                write_foxglove(
+                    rec,
+                    step,
+                    result.ids,
+                    swarm,
+                    region=region,
+                    robot_size=body_size(sc.params.radius),
+                    dt=sc.params.dt,
+                )
         for t, text in events:
             write_log(rec, swarm, t, text, log_time_ns=int(round(t * 1e9)))
 
@@ -234,6 +252,7 @@ def write_report(
             H_star=summary["H_star"],
             title=f"{result.scenario.name} ({result.controller})",
             events=result.events,
+            radius=result.scenario.params.radius,
         ),
     )
     for f in figs:

@@ -1,0 +1,180 @@
+"""Robots with bodies: the buffered Voronoi cell keeps robots of radius r at least 2 r
+apart (agents/bodies.py), every controller keeps to it, the simulator counts collisions
+independently, and a scenario with bodies is checked before it runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from itertools import combinations
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents.bodies import buffered_cell, buffered_rows, project, scaled_into
+from agents.controllers import RobotView, make_controller
+from agents.density import density_from_table
+from agents.params import ControllerParams
+from agents.problem import rollout
+from agents.region import ConvexRegion
+from agents.voronoi import all_cell_metrics, all_cells
+from sim.local import run_local
+from sim.record.recording import read_messages
+from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
+
+ROOT = Path(__file__).resolve().parents[1]
+RADIUS = 0.03  # [m]
+PACKED = "packed-corner-30"
+#: a density away from the packed robots: every one of them is pulled towards the others
+PULL = {"kind": "gaussian", "center": [0.9, 0.9], "std": 0.2}
+
+
+def _cells_and_rows(
+    seed: int, n: int = 25
+) -> tuple[ConvexRegion, np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    region = ConvexRegion.box(0.0, 0.0, 1.0, 1.0)
+    pos = random_positions(region, n, seed, 2 * RADIUS)
+    cells = all_cells(region, list(range(n)), pos)
+    rows = [buffered_rows(pos[i], pos[list(c.neighbours)], RADIUS) for i, c in enumerate(cells)]
+    return region, pos, rows
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_buffered_cells_of_neighbours_alone_are_2r_apart(seed: int) -> None:
+    """Built from the Voronoi neighbours only, any two robots' buffered cells are at least
+    2 r apart: points drawn in them never come closer (docs/algorithm.md, "Bodies"); each
+    robot's own position lies in its cell."""
+    region, pos, rows = _cells_and_rows(seed)
+    rng = np.random.default_rng(seed)
+    polys = [buffered_cell(region, r) for r in rows]
+    samples = []
+    for i, poly in enumerate(polys):
+        a, b = rows[i]
+        assert np.all(a @ pos[i] <= b + 1e-12)  # standing still is in the cell
+        w = rng.dirichlet(np.ones(len(poly)), size=200)  # points of the convex polygon
+        samples.append(np.vstack([w @ poly, poly]))
+    closest = min(
+        float(np.min(np.linalg.norm(samples[i][:, None] - samples[j][None], axis=2)))
+        for i, j in combinations(range(len(pos)), 2)
+    )
+    assert closest >= 2 * RADIUS * (1 - 1e-9)
+
+
+def test_a_scaled_plan_stays_in_the_cell_and_a_projection_is_the_nearest_point() -> None:
+    """``scaled_into`` shortens a plan that would leave the cell until every predicted
+    position is in it, and leaves one inside alone; ``project`` gives the cell's nearest
+    point (checked against a fine sampling of the cell's boundary)."""
+    region, pos, rows = _cells_and_rows(5)
+    rng = np.random.default_rng(5)
+    for i in range(len(pos)):
+        plan = rng.uniform(-1.0, 1.0, (10, 2))
+        safe = scaled_into(pos[i], plan, 0.05, rows[i])
+        a, b = rows[i]
+        assert np.all(rollout(pos[i], safe, 0.05) @ a.T <= b + 1e-12)
+        tiny = plan * 1e-9
+        assert np.array_equal(scaled_into(pos[i], tiny, 0.05, rows[i]), tiny)
+        poly = buffered_cell(region, rows[i])
+        target = rng.uniform(-0.5, 1.5, 2)
+        near = project(target, poly)
+        edges = [
+            poly[k] + s * (poly[(k + 1) % len(poly)] - poly[k])
+            for k in range(len(poly))
+            for s in np.linspace(0.0, 1.0, 400)
+        ]
+        inside = np.all(a @ target <= b) and region.contains(target, tol=0.0)
+        best = 0.0 if inside else min(float(np.linalg.norm(target - e)) for e in edges)
+        assert np.linalg.norm(target - near) <= best + 1e-6
+
+
+@pytest.mark.parametrize("kind", ["drhcc", "lqr", "lloyd"])
+def test_every_controller_keeps_its_plan_in_the_buffered_cell(kind: str) -> None:
+    """One step of each per-robot controller, robots packed at 2.2 r and pulled towards a
+    density past them: every position the plan predicts is in the robot's buffered cell
+    (with safety none, some of lloyd's are not)."""
+    region = ConvexRegion.box(0.0, 0.0, 1.0, 1.0)
+    grid = np.array([[0.3 + 0.066 * i, 0.3 + 0.066 * j] for i in range(4) for j in range(4)])
+    cells = all_cells(region, list(range(16)), grid)
+    centroids = [m.centroid for m in all_cell_metrics(cells, density_from_table(PULL))]
+    params = ControllerParams(kind=kind, radius=RADIUS, u_max=2.0, lloyd_gain=50.0)
+    views = [RobotView(i, grid[i], centroids[i], None) for i in range(16)]
+    for i, cell in enumerate(cells):
+        nbrs = [views[j] for j in cell.neighbours]
+        plan = make_controller(params, region).step(views[i], nbrs).plan
+        a, b = buffered_rows(grid[i], grid[list(cell.neighbours)], RADIUS)
+        assert np.all(rollout(grid[i], plan, params.dt) @ a.T <= b + 1e-7), (kind, i)
+    unsafe = replace(params, kind="lloyd", safety="none")
+    moves = [
+        rollout(grid[i], make_controller(unsafe, region).step(views[i], []).plan, unsafe.dt)
+        for i in range(16)
+    ]
+    assert any(
+        np.any(
+            m @ buffered_rows(grid[i], grid[list(c.neighbours)], RADIUS)[0].T
+            > buffered_rows(grid[i], grid[list(c.neighbours)], RADIUS)[1] + 1e-7
+        )
+        for i, (m, c) in enumerate(zip(moves, cells, strict=True))
+    )
+
+
+def _pairs_closer(positions: np.ndarray, distance: float) -> int:
+    """Every pair, the plain way: how many are closer than ``distance`` [m]."""
+    d = np.linalg.norm(positions[:, None] - positions[None], axis=2)
+    return int(np.sum(np.triu(d < distance, k=1)))
+
+
+def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Path) -> None:
+    """30 robots of 3 cm packed 7.5 cm apart: with the buffered cells no update has a
+    pair closer than 2 r and the swarm converges; with safety none the simulator counts
+    collisions, as many as a pairwise count of the recorded positions finds, and not
+    zero (so the check can fail)."""
+    safe = run_local(load_scenario(PACKED, duration=6.0))
+    assert safe.converged and safe.collisions == 0
+    assert safe.min_separation >= 2 * RADIUS * (1 - 1e-9)
+    out = tmp_path / "unsafe"
+    run = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "run", PACKED, "--duration", "1.0", "--out", str(out)]
+        + ["--safety", "none", "--transport", "local"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    msgs, _ = read_messages(out / "run.mcap")
+    counted = sum(
+        _pairs_closer(np.array(m.decode()["positions"]), 2 * RADIUS * (1 - 1e-9))
+        for m in msgs
+        if m.topic.endswith("world/positions")
+    )
+    assert summary["collisions"] == counted > 0
+    assert summary["min_separation"] < 2 * RADIUS
+
+
+def _table(**robots: object) -> dict[str, Any]:
+    return {
+        "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+        "density": {"kind": "uniform"},
+        "robots": {"positions": [[0.2, 0.2], [0.3, 0.2]], **robots},
+    }
+
+
+def test_a_scenario_with_bodies_is_checked_before_it_runs() -> None:
+    """Starts closer than 2 r, a radius too large for the region, a negative radius and an
+    unknown safety are refused, each naming its key; radius 0 is points, as before."""
+    with pytest.raises(ScenarioError, match=r"robots.positions\[0\] and robots.positions\[1\]"):
+        scenario_from_table(_table(radius=0.06), "near.toml")
+    with pytest.raises(ScenarioError, match="robots.radius: 0.6 m does not fit"):
+        scenario_from_table(_table(radius=0.6), "big.toml")
+    with pytest.raises(ScenarioError, match="robots.radius: must be >= 0"):
+        scenario_from_table(_table(radius=-0.01), "negative.toml")
+    bad = {**_table(radius=0.01), "controller": {"safety": "sometimes"}}
+    with pytest.raises(ScenarioError, match="controller.safety: unknown safety"):
+        scenario_from_table(bad, "safety.toml")
+    points = scenario_from_table(_table(), "points.toml").params
+    assert points.radius == 0.0 and not points.buffered
+    assert scenario_from_table(_table(radius=0.01), "bodies.toml").params.buffered
