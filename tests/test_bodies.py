@@ -5,8 +5,6 @@ independently, and a scenario with bodies is checked before it runs."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 from itertools import combinations
 from pathlib import Path
@@ -22,11 +20,13 @@ from agents.params import ControllerParams
 from agents.problem import rollout
 from agents.region import ConvexRegion
 from agents.voronoi import all_cell_metrics, all_cells
+from sim.cli.main import main
+from sim.config import SimConfig
+from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
 from sim.record.recording import read_messages
 from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
 
-ROOT = Path(__file__).resolve().parents[1]
 RADIUS = 0.03  # [m]
 PACKED = "packed-corner-30"
 #: a density away from the packed robots: every one of them is pulled towards the others
@@ -135,15 +135,8 @@ def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Pa
     assert safe.converged and safe.collisions == 0
     assert safe.min_separation >= 2 * RADIUS * (1 - 1e-9)
     out = tmp_path / "unsafe"
-    run = subprocess.run(
-        [sys.executable, "-m", "sim.cli", "run", PACKED, "--duration", "1.0", "--out", str(out)]
-        + ["--safety", "none", "--transport", "local"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert run.returncode == 0, run.stderr
+    argv = ["run", PACKED, "--duration", "1.0", "--out", str(out), "--safety", "none"]
+    assert main([*argv, "--transport", "local"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     msgs, _ = read_messages(out / "run.mcap")
     counted = sum(
@@ -178,3 +171,39 @@ def test_a_scenario_with_bodies_is_checked_before_it_runs() -> None:
     points = scenario_from_table(_table(), "points.toml").params
     assert points.radius == 0.0 and not points.buffered
     assert scenario_from_table(_table(radius=0.01), "bodies.toml").params.buffered
+
+
+def test_over_zenoh_bodies_keep_apart_exactly_as_in_one_process(tmp_path: Path) -> None:
+    """The packed start over Zenoh (agent processes on a real router): no new message is
+    needed for the buffered cells (each agent has its neighbours' positions of the step),
+    so the run is exact, bit for bit the in-process trajectory, with no collision; and
+    the in-process run of the same start converges with none (above)."""
+    sc = load_scenario(PACKED, duration=0.3)
+    net = run_zenoh(SimConfig(sc), Launch(tmp_path / "net", max_processes=4))
+    local = run_local(sc)
+    assert net.exact and net.collisions == 0 and net.fallbacks == 0
+    assert np.array_equal(net.trajectory, local.trajectory)
+    assert net.min_separation == local.min_separation >= 2 * RADIUS * (1 - 1e-9)
+
+
+def test_compare_runs_each_controller_and_tabulates_its_own_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """drhcc compare writes one row per controller, each the numbers of that controller's
+    own run of the scenario, and one overlay figure; an unknown controller exits 2."""
+    out = tmp_path / "cmp"
+    assert (
+        main(["compare", "paper-lqr-3-far", "--controllers", "drhcc,lqr", "--out", str(out)]) == 0
+    )
+    rows = json.loads((out / "compare.json").read_text())
+    assert [r["controller"] for r in rows] == ["drhcc", "lqr"]
+    for row in rows:
+        own = run_local(load_scenario("paper-lqr-3-far", controller=row["controller"]))
+        assert row["steps"] == len(own.steps) - 1 and row["converged"] == own.converged
+        assert row["final_J"] == own.steps[-1].J and row["left_region"] == own.left_region
+        assert row["collisions"] == own.collisions == 0
+    assert "| lqr |" in (out / "compare.md").read_text()
+    assert (out / "compare.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main(["compare", "paper-lqr-3-far", "--controllers", "x"]) == 2
+    assert "--controllers: unknown x" in capsys.readouterr().err

@@ -635,6 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_inspect(sub)
     _add_bench(sub)
+    _add_compare(sub)
     return parser
 
 
@@ -827,6 +828,58 @@ def _add_bench(sub: Any) -> None:
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
     bench.set_defaults(func=_cmd_bench)
+
+
+def _add_compare(sub: Any) -> None:
+    """``drhcc compare``'s options."""
+    cmp = sub.add_parser("compare", help="several controllers on one scenario, side by side")
+    cmp.add_argument("scenario", help="a bundled scenario name or a TOML path")
+    cmp.add_argument(
+        "--controllers",
+        default="drhcc,lqr,lloyd",
+        help=f"comma-separated, of {', '.join(CONTROLLERS)} (default drhcc,lqr,lloyd)",
+    )
+    cmp.add_argument("--out", help="output folder (default recordings/<scenario>-compare-<stamp>/)")
+    cmp.add_argument(
+        "--transport",
+        choices=("local", "zenoh"),
+        default="local",
+        help="local: every robot in this process (default); zenoh: a process per robot",
+    )
+    cmp.add_argument("--duration", type=float, help="override the scenario's duration [s]")
+    cmp.set_defaults(func=_cmd_compare)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from sim.compare import compare
+    from sim.record.outputs import default_out_dir
+
+    kinds = [k.strip() for k in args.controllers.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in CONTROLLERS]
+    if not kinds or unknown:
+        raise UsageError(
+            f"--controllers: unknown {', '.join(unknown) or 'none given'} "
+            f"(use some of {', '.join(CONTROLLERS)}, comma-separated)"
+        )
+    if args.transport == "zenoh" and "crhcc" in kinds:
+        raise UsageError("--controllers: crhcc is centralised and has no agents; use local")
+    scenarios = [load_scenario(args.scenario, controller=k, duration=args.duration) for k in kinds]
+    out = Path(args.out) if args.out else default_out_dir(f"{scenarios[0].name}-compare")
+
+    def run(sc: Scenario) -> RunResult:
+        if args.transport == "local":
+            from sim.local import run_local
+
+            return run_local(sc)
+        from sim.config import SimConfig
+        from sim.launcher import Launch, run_zenoh
+
+        return run_zenoh(SimConfig(sc), Launch(out / sc.params.kind))
+
+    rows = compare(scenarios, run, out)
+    print((out / "compare.md").read_text(), end="")
+    print(f"drhcc compare: {len(rows)} runs; compare.md, compare.json, compare.png in {out}")
+    return 0
 
 
 def _finish_on_ctrl_c(name: str = "drhcc run") -> threading.Event:
