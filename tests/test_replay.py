@@ -299,11 +299,14 @@ class _FakeBus:
 
     instances: list[_FakeBus] = []
 
-    def __init__(self, config: Any, inline_callbacks: bool = False) -> None:
+    def __init__(self, config: Any, inline_callbacks: bool = False, lossless: bool = False) -> None:
         self.config = config
         self.put_calls: list[tuple[str, bytes]] = []
         self.closed = False
         _FakeBus.instances.append(self)
+
+    def heard_of_subscriber(self, key: str, timeout: float) -> bool:
+        return True
 
     def put(self, key: str, payload: bytes) -> None:
         if key.endswith("/boom"):

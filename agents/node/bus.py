@@ -134,12 +134,14 @@ def open_client(
     secure: SecureDir | None = None,
     identity: str = "",
     inline_callbacks: bool = False,
+    lossless: bool = False,
 ) -> Bus:
     """A client's Bus on ``connect`` (``make_config("client", ...)``), however long its
     router takes to come up: it tries ``CONNECT_TRY_MS`` at a time, and between tries this
     thread runs Python again, so a SIGTERM or Ctrl-C stops a process whose router is not
     up yet (a single unbounded ``zenoh.open`` waits in Rust, and the signal's handler with
-    it, until a router answers). Errors other than an unreachable router are raised."""
+    it, until a router answers). Errors other than an unreachable router are raised.
+    ``lossless``: see ``Bus``."""
     while True:
         config = make_config(
             "client",
@@ -150,7 +152,7 @@ def open_client(
             identity=identity,
         )
         try:
-            return Bus(config, inline_callbacks)
+            return Bus(config, inline_callbacks, lossless)
         except zenoh.ZError as err:
             if "Unable to connect" not in str(err):
                 raise
@@ -163,15 +165,22 @@ class Bus:
     exit, also on an exception.
     """
 
-    def __init__(self, config: zenoh.Config, inline_callbacks: bool = False) -> None:
+    def __init__(
+        self, config: zenoh.Config, inline_callbacks: bool = False, lossless: bool = False
+    ) -> None:
         """``inline_callbacks``: subscriber callbacks run on zenoh's own threads (they only
         queue the sample) instead of on a Python thread of their own each, which
         zenoh-python starts per callback by default: an agent that hears a hundred tiles
         would run a hundred threads (measured: 14 -> 21 steps/s at n = 20, 4 -> 6.7 at
         n = 100). The router's session keeps them off zenoh's threads, so that a callback
-        waiting for the GIL never holds up the routing."""
+        waiting for the GIL never holds up the routing. ``lossless``: publications use
+        BLOCK congestion control, never dropped, for a tool whose every sample counts (a
+        replay); the swarm's processes use DROP, so that a frozen peer stalls nobody."""
         self.session = zenoh.open(config)
         self.inline_callbacks = inline_callbacks
+        self._congestion = (
+            zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+        )
         self.events: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self._declared: list[Any] = []
         self._publishers: dict[str, Any] = {}
@@ -301,15 +310,29 @@ class Bus:
     # -- sending -----------------------------------------------------------------------
 
     def put(self, key: str, payload: bytes) -> None:
-        """Publish bytes on key (declared publisher, DROP congestion control)."""
+        """Publish bytes on key (declared publisher; DROP congestion control unless the
+        bus is ``lossless``)."""
+        self._publisher(key).put(payload)
+
+    def heard_of_subscriber(self, key: str, timeout: float) -> bool:
+        """Wait up to ``timeout`` [s] until this session knows of a subscriber matching
+        ``key``: a publisher drops what it puts before it has heard of one (a client
+        learns of the router's subscriptions just after it connects)."""
+        pub = self._publisher(key)
+        until = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            if time.monotonic() >= until:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP
-            )
+            pub = self.session.declare_publisher(key, congestion_control=self._congestion)
             self._publishers[key] = pub
             self._declared.append(pub)
-        pub.put(payload)
+        return pub
 
     def token(self, key: str) -> Any:
         """Declare a liveliness token; undeclare it (or close the bus) to depart."""

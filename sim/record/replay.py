@@ -432,6 +432,10 @@ def _channel_groups(channels: dict[str, int]) -> dict[str, tuple[int, int]]:
 # -- republish ---------------------------------------------------------------------------
 
 
+#: [s] at most, how long a republish waits to hear of a subscriber before its first sample
+ROUTE_WAIT = 2.0
+
+
 def republish(
     path: Path, swarm_connect: list[str], speed: float = 1.0, secure: SecureDir | None = None
 ) -> int:
@@ -462,8 +466,11 @@ def republish(
         return 0
     from agents.node.bus import open_client  # the only module importing zenoh
 
-    bus = open_client(list(swarm_connect), secure=secure, identity=SIM)
+    # lossless: a replay sheds no sample to a router that reads late (the swarm's DROP
+    # would, after WAIT_BEFORE_DROP); and the first goes out once a subscriber is known
+    bus = open_client(list(swarm_connect), secure=secure, identity=SIM, lossless=True)
     try:
+        bus.heard_of_subscriber(samples[0].topic, ROUTE_WAIT)
         start = time.monotonic()
         t0 = samples[0].log_time_ns
         for sample in samples:
