@@ -187,7 +187,7 @@ def make_simulator(
     """A simulator of the scenario's robots at their starts, with runtime fault requests
     answered (``sim.injection``); ``extra_ids`` may join later (planned adds)."""
     sc = config.scenario
-    members = Membership.starting(sc.ids, sc.positions, extra_ids)
+    members = Membership.starting(sc.ids, sc.positions, extra_ids, sc.params.radius)
     return Simulator(bus, config, recorder, members, on_step=on_step, on_request=handle_request)
 
 

@@ -5,8 +5,9 @@ The simulator feeds it the liveliness tokens (``alive/<id>/<pid>-<nonce>-<host>`
 the process faults it sends; once per update ``update(t)`` applies them. A robot whose
 token vanished leaves the world at that update (``departed`` if it said goodbye, else
 ``lost``); a returning or expected robot joins when its token is back (``returned``,
-``added``). The true positions [m] of the robots in the world live here too, since they
-move with the robots between the sets.
+``added``) and, for robots with a body, its position is at least 2 r from every robot
+in the world (until then it waits, an update at a time). The true positions [m] of the
+robots in the world live here too, since they move with the robots between the sets.
 """
 
 from __future__ import annotations
@@ -55,14 +56,28 @@ class Membership:
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
     removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
+    #: [m] the robots' body radius: a robot joins (or returns) only at an update where its
+    #: position is at least 2 r from every robot in the world (else it waits for one)
+    radius: float = 0.0
 
     @classmethod
     def starting(
-        cls, ids: Iterable[int], positions: Iterable[Any], extra_ids: tuple[int, ...] = ()
+        cls,
+        ids: Iterable[int],
+        positions: Iterable[Any],
+        extra_ids: tuple[int, ...] = (),
+        radius: float = 0.0,
     ) -> Membership:
-        """The scenario's robots at their start positions [m]."""
+        """The scenario's robots (of ``radius`` [m]) at their start positions [m]."""
         world = {rid: np.array(p, dtype=float) for rid, p in zip(ids, positions, strict=True)}
-        return cls(world=world, extra_ids=extra_ids)
+        return cls(world=world, extra_ids=extra_ids, radius=radius)
+
+    def _free(self, position: FloatArray) -> bool:
+        """Whether a body at ``position`` [m] overlaps no robot in the world."""
+        if self.radius <= 0 or not self.world:
+            return True
+        others = np.array(list(self.world.values()))
+        return bool(np.min(np.linalg.norm(others - position, axis=1)) >= 2.0 * self.radius)
 
     # -- tokens ----------------------------------------------------------------------------
 
@@ -134,9 +149,13 @@ class Membership:
             if rid in self.world:
                 continue
             if rid in self.pending:
+                if not self._free(self.pending[rid]):
+                    continue  # its spot is taken: it joins once it is free
                 self.world[rid] = self.pending.pop(rid)
                 cause = "added"
             elif rid in self.absent and rid not in self.departed:
+                if not self._free(self.absent[rid]):
+                    continue
                 self.world[rid] = self.absent.pop(rid)
                 self.returning.discard(rid)
                 cause = "returned"

@@ -4,6 +4,7 @@ independently, and a scenario with bodies is checked before it runs."""
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import replace
 from itertools import combinations
@@ -20,10 +21,12 @@ from agents.params import ControllerParams
 from agents.problem import rollout
 from agents.region import ConvexRegion
 from agents.voronoi import all_cell_metrics, all_cells
+from faults.plan import load_plan
 from sim.cli.main import main
 from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
+from sim.membership import Membership
 from sim.record.recording import read_messages
 from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
 
@@ -207,3 +210,66 @@ def test_compare_runs_each_controller_and_tabulates_its_own_run(
     capsys.readouterr()
     assert main(["compare", "paper-lqr-3-far", "--controllers", "x"]) == 2
     assert "--controllers: unknown x" in capsys.readouterr().err
+
+
+def test_two_hundred_robots_with_bodies_keep_apart(tmp_path: Path) -> None:
+    """swarm-200 with a 5 cm radius (random starts drawn 2 r apart), in one process: no
+    pair ever closer than 2 r, and the buffered cells cost no fallback."""
+    table = copy.deepcopy(load_scenario("swarm-200").table)
+    table["robots"]["radius"] = 0.05
+    table["timing"]["duration"] = 0.3
+    res = run_local(scenario_from_table(table, "swarm-200-bodies.toml"))
+    assert len(res.ids) == 200 and res.collisions == 0 and res.fallbacks == 0
+    assert res.min_separation >= 0.1 * (1 - 1e-9)
+
+
+def test_a_robot_added_next_to_another_joins_without_a_collision(tmp_path: Path) -> None:
+    """Over Zenoh, a robot added mid-run 2.25 r from a running one's start: it joins the
+    world and no update has a pair closer than 2 r."""
+    radius = 0.04
+    table = {
+        "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+        "density": {"kind": "gaussian", "center": [0.8, 0.8], "std": 0.2},
+        "robots": {
+            "radius": radius,
+            "positions": [[0.2, 0.2], [0.4, 0.2], [0.2, 0.4], [0.6, 0.6], [0.3, 0.7]],
+        },
+        "timing": {"duration": 1.0},
+    }
+    scenario = tmp_path / "join.toml"
+    scenario.write_text(_toml(table))
+    plan = tmp_path / "join-plan.toml"
+    plan.write_text(
+        'name = "join"\n[[events]]\nt = 0.1\nkind = "add"\nid = 5\n'
+        f"position = [{0.2 + 2.25 * radius * 0.7071:.6f}, {0.2 + 2.25 * radius * 0.7071:.6f}]\n"
+    )
+    sc = load_scenario(str(scenario))
+    res = run_zenoh(SimConfig(sc), Launch(tmp_path / "out", faults=load_plan(str(plan))))
+    assert [a["id"] for a in res.added] == [5] and 5 in res.ids
+    assert res.collisions == 0 and res.min_separation >= 2 * radius * (1 - 1e-9)
+
+
+def _toml(table: dict[str, Any]) -> str:
+    """A scenario table as TOML (two levels, numbers and lists of numbers)."""
+    lines = []
+    for section, values in table.items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            text = f'"{value}"' if isinstance(value, str) else json.dumps(value)
+            lines.append(f"{key} = {text}")
+    return "\n".join(lines) + "\n"
+
+
+def test_a_robot_whose_spot_is_taken_joins_once_it_is_free() -> None:
+    """A robot expected (or returning) where a body already is stays out of the world
+    until that robot has moved 2 r away; points join at once, as before."""
+    bodies = Membership.starting([0], [[0.5, 0.5]], radius=RADIUS)
+    points = Membership.starting([0], [[0.5, 0.5]])
+    for members in (bodies, points):
+        members.token_alive(0, "1-a-host")
+        members.expect_robot(1, np.array([0.5 + RADIUS, 0.5]))
+        members.token_alive(1, "2-b-host")
+    assert points.update(0.1)[0].id == 1 and 1 in points.world
+    assert bodies.update(0.1) == [] and 1 not in bodies.world
+    bodies.move([0], np.array([[0.5 - 1.1 * RADIUS, 0.5]]))  # 2.1 r away now
+    assert [c.id for c in bodies.update(0.2)] == [1] and 1 in bodies.world

@@ -523,6 +523,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         print("## The live view's cost over Zenoh (loopback, this machine)\n")
         print(bench_live(quick=args.quick), flush=True)
+    elif args.suite == "bodies":
+        from sim.bench.bodies import bench_bodies
+
+        print("## Bodies: the buffered Voronoi cells' cost and effect (this machine)\n")
+        print(bench_bodies(quick=args.quick), flush=True)
     elif args.suite == "faults":
         from sim.bench.faults import bench_faults
 
@@ -822,8 +827,9 @@ def _add_bench(sub: Any) -> None:
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
-        choices=("core", "net", "faults", "soak", "live"),
-        help="core: step split, swarm step, convergence; net: the Zenoh swarm",
+        choices=("core", "net", "faults", "soak", "live", "bodies"),
+        help="core: step split, swarm step, convergence; net: the Zenoh swarm; "
+        "bodies: the buffered Voronoi cells",
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")

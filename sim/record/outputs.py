@@ -314,6 +314,11 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("J (start -> end)", f"{summary['J'][0]:.4e} -> {summary['J'][-1]:.4e}"),
         ("H* rises", f"{summary['H_star_rises']['count']} of {summary['H_star_rises']['of']}"),
         ("left region [robot-steps]", summary["left_region"]),
+        (
+            "min separation [m]",
+            "-" if summary.get("min_separation") is None else f"{summary['min_separation']:.4g}",
+        ),
+        ("collisions [pair-updates]", summary.get("collisions", 0)),
         ("fallbacks", summary["fallbacks"]),
         ("missed plans [robot-steps]", summary.get("missed", 0)),
         ("stale waits", summary.get("stale_waits", 0)),

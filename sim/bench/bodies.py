@@ -1,0 +1,110 @@
+"""``drhcc bench bodies``: what the buffered Voronoi cells cost, and what they change.
+
+Table 1: one DRHCC step of a robot with 6 or 15 Voronoi neighbours (a ring of them),
+with and without the cell's rows: the QP's build and solve time per robot-step
+(medians), and the ratio. Table 2: the paper's scenarios with a robot radius, run in
+one process with safety ``bvc`` and ``none``: steps, convergence, J at the end,
+collisions and the closest two robots came.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+
+from agents.controllers import DRHCC, RobotView
+from agents.params import ControllerParams
+from agents.region import ConvexRegion
+from sim.bench.common import table
+from sim.local import run_local
+from sim.scenario import load_scenario, scenario_from_table
+
+RADIUS = 0.03  # [m] in table 1
+RING = 0.2  # [m] the neighbours' distance in table 1
+#: (scenario, radius [m]) of table 2: bodies large enough to matter near the CVT (the
+#: paper's 20 robots end about 0.22 m apart in the unit square), and the packed start
+BODIES = (
+    ("paper-uniform-20", 0.08),
+    ("paper-gaussian-20", 0.05),
+    ("paper-lqr-3-far", 0.4),
+    ("packed-corner-30", 0.03),
+)
+
+
+def step_cost(neighbours: int, safety: str, reps: int) -> tuple[float, float]:
+    """Median [s] of qp_build and qp_solve of one DRHCC step of a robot at the centre of
+    a ring of ``neighbours`` robots (every one a Voronoi neighbour), previous plans
+    known (the compatibility constraint on, as in a run after its first update)."""
+    region = ConvexRegion.box(-1.0, -1.0, 1.0, 1.0)
+    params = ControllerParams(radius=RADIUS, safety=safety, kappa=1000.0, u_max=1.0)
+    angles = 2 * math.pi * np.arange(neighbours) / neighbours
+    ring = RING * np.column_stack([np.cos(angles), np.sin(angles)])
+    plan = np.full((params.horizon, 2), 0.1)
+    own = RobotView(0, np.zeros(2), np.array([0.05, 0.02]), plan)
+    nbrs = [RobotView(j + 1, p, 0.9 * p, plan) for j, p in enumerate(ring)]
+    controller = DRHCC(params, region)
+    build, solve = [], []
+    for _ in range(reps):
+        res = controller.step(own, nbrs)
+        build.append(res.timings["qp_build"])
+        solve.append(res.timings["qp_solve"])
+    return float(np.median(build)), float(np.median(solve))
+
+
+def bench_bodies(quick: bool = False) -> str:
+    """Both tables (see the module docstring)."""
+    reps = 50 if quick else 300
+    cost_rows = []
+    for k in (6, 15):
+        (b0, s0), (b1, s1) = step_cost(k, "none", reps), step_cost(k, "bvc", reps)
+        cost_rows.append([k, b0 * 1e3, s0 * 1e3, b1 * 1e3, s1 * 1e3, (b1 + s1) / (b0 + s0)])
+    costs = table(
+        [
+            "neighbours",
+            "build [ms] none",
+            "solve [ms] none",
+            "build [ms] bvc",
+            "solve [ms] bvc",
+            "ratio (bvc / none)",
+        ],
+        cost_rows,
+    )
+    run_rows = []
+    for name, radius in BODIES[:2] if quick else BODIES:
+        table_ = copy.deepcopy(load_scenario(name).table)
+        table_["robots"]["radius"] = radius  # checked as a file's: starts 2 r apart
+        for safety in ("bvc", "none"):
+            table_.setdefault("controller", {})["safety"] = safety
+            res = run_local(scenario_from_table(table_, f"{name}.toml"))
+            run_rows.append(
+                [
+                    name,
+                    radius,
+                    safety,
+                    len(res.steps) - 1,
+                    res.converged,
+                    res.steps[-1].J,
+                    res.collisions,
+                    res.min_separation,
+                ]
+            )
+    runs = table(
+        [
+            "scenario",
+            "radius [m]",
+            "safety",
+            "steps",
+            "converged",
+            "final J",
+            "collisions",
+            "min separation [m]",
+        ],
+        run_rows,
+    )
+    return (
+        f"One DRHCC step, a robot amid a ring of neighbours {RING} m away (r = {RADIUS} m), "
+        f"median of {reps}, per robot-step:\n\n{costs}\n\n"
+        f"The paper's scenarios with a radius, in one process:\n\n{runs}"
+    )
