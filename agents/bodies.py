@@ -14,6 +14,7 @@ and standing still keeps a robot in its cell once robots are 2 r apart.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -53,6 +54,39 @@ def scaled_into(
         limits = np.where(moves > 0, room / moves, np.inf)
     s = min(1.0, float(np.min(limits)))
     return plan if s >= 1.0 else plan * s
+
+
+@dataclass(frozen=True)
+class KeepOut:
+    """Rows A x <= b that keep a robot away from robots it has not heard this step, and
+    whether its own position obeys them (``clear``; if not, it holds still)."""
+
+    rows: tuple[FloatArray, FloatArray]
+    clear: bool
+
+
+def keep_out(
+    p0: FloatArray, squares: Sequence[tuple[FloatArray, FloatArray]], distance: float
+) -> KeepOut:
+    """For robots known only by their tile (the step's roster says which; their position
+    did not come: a partition, a lost sample): each may be anywhere in its square
+    (lo, hi) [m], and move ``distance - 2 r`` before the next update. The robot at p0
+    keeps ``distance`` [m] (2 r plus that move) from each square, by the half-plane at
+    the square's point q nearest p0: n^T x <= n^T q - distance, n = (q - p0) / |q - p0|.
+    The square lies beyond n^T y >= n^T q (q is its nearest point), so every x obeying
+    the row is 2 r from wherever that robot can be. A p0 closer than ``distance`` to a
+    square is not ``clear``: the robot holds still (the other keeps away from its tile
+    by the same rule, or holds too)."""
+    a, b, clear = [], [], True
+    for lo, hi in squares:
+        q = np.clip(p0, lo, hi)
+        gap = float(np.hypot(*(q - p0)))
+        clear = clear and gap >= distance
+        if gap > 0.0:
+            n = (q - p0) / gap
+            a.append(n)
+            b.append(float(n @ q) - distance)
+    return KeepOut((np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float)), clear)
 
 
 def buffered_cell(region: ConvexRegion, rows: tuple[FloatArray, FloatArray]) -> FloatArray:

@@ -134,7 +134,9 @@ def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Pa
     pair closer than 2 r and the swarm converges; with safety none the simulator counts
     collisions, as many as a pairwise count of the recorded positions finds, and not
     zero (so the check can fail)."""
-    safe = run_local(load_scenario(PACKED, duration=6.0))
+    table = copy.deepcopy(load_scenario(PACKED).table)
+    table["stop"]["residual_tol"] = 1e-2  # converged to 1 % of diam(S): 2.8 cm, about r
+    safe = run_local(scenario_from_table(table, "packed.toml"))
     assert safe.converged and safe.collisions == 0
     assert safe.min_separation >= 2 * RADIUS * (1 - 1e-9)
     out = tmp_path / "unsafe"
@@ -273,3 +275,31 @@ def test_a_robot_whose_spot_is_taken_joins_once_it_is_free() -> None:
     assert bodies.update(0.1) == [] and 1 not in bodies.world
     bodies.move([0], np.array([[0.5 - 1.1 * RADIUS, 0.5]]))  # 2.1 r away now
     assert [c.id for c in bodies.update(0.2)] == [1] and 1 in bodies.world
+
+
+def test_a_partitioned_swarm_with_bodies_keeps_apart_and_heals(tmp_path: Path) -> None:
+    """Ten robots of 3 cm in two packed rows, cut into a left and a right group that both
+    head for the same Gaussian: each group hears only itself, yet with bodies no pair
+    ever comes closer than 2 r (the robots it does not hear are kept away from by their
+    tiles, or it holds still); after the heal the swarm goes on as one."""
+    radius = 0.03
+    positions = [[0.1 + 0.075 * i, 0.1 + 0.075 * j] for j in range(2) for i in range(5)]
+    table = {
+        "region": {"box": [0.0, 0.0, 2.0, 2.0]},
+        "density": {"kind": "gaussian", "center": [1.4, 1.3], "std": 0.5},
+        "robots": {"radius": radius, "positions": positions},
+        "timing": {"duration": 0.8},
+    }
+    scenario = tmp_path / "cut.toml"
+    scenario.write_text(_toml(table))
+    plan = tmp_path / "cut-plan.toml"
+    plan.write_text(
+        'name = "cut"\n[[events]]\nt = 0.02\nkind = "partition"\n'
+        "groups = [[0, 1, 5, 6], [2, 3, 4, 7, 8, 9]]\n"
+        '[[events]]\nt = 0.4\nkind = "heal"\n'
+    )
+    sc = load_scenario(str(scenario))
+    res = run_zenoh(SimConfig(sc), Launch(tmp_path / "out", faults=load_plan(str(plan))))
+    assert res.link.get("partition", 0) > 0 and len(res.ids) == 10
+    assert res.collisions == 0 and res.min_separation >= 2 * radius * (1 - 1e-9)
+    assert res.steps[-1].residual < res.steps[0].residual  # it went on covering

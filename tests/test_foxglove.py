@@ -143,7 +143,8 @@ def test_log_is_the_run_events(recording: Path) -> None:
 
 
 def test_metrics_channel_every_update(recording: Path, result: RunResult) -> None:
-    """JSON metrics for Foxglove's plots: every update's residual, J, H* as run."""
+    """JSON metrics for Foxglove's plots: every update's residual, J, H*, the closest two
+    robots came and the collisions, as run."""
     metrics = _read(recording)[_topic("metrics")]
     assert len(metrics) == len(result.steps)
     for (schema, channel, _, payload), step in zip(metrics, result.steps, strict=True):
@@ -155,6 +156,8 @@ def test_metrics_channel_every_update(recording: Path, result: RunResult) -> Non
             "residual": step.residual,
             "J": step.J,
             "H_star": step.H_star,
+            "min_separation": step.min_separation,
+            "collisions": step.collisions,
         }
 
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from agents.arrays import FloatArray
+from agents.bodies import KeepOut, keep_out
 from agents.controllers import Controller, RobotView, make_controller
 from agents.node import protocol
 from agents.node.heard import Heard
@@ -484,6 +485,29 @@ class Robots:
         arrivals = self.heard.arrivals
         return any(arrivals[j] != seen for j, seen in waiting.items())
 
+    def _away(self, robot: Robot) -> KeepOut | None:
+        """With bodies: the robots of the robot's view whose position of this step did not
+        come (a partition, a lost sample) are kept away from by their tiles, which the
+        step's roster gives (``agents.bodies.keep_out``: 2 r plus the farthest they can
+        move in one update). None when every one came, as in every exact step."""
+        setup, w = self.setup, self.heard
+        if not setup.params.buffered:
+            return None
+        have = w.positions.get(robot.k, {})
+        roster = w.roster_at(robot.k)
+        unheard = [j for j in robot.expected if j not in have]
+        if not unheard or roster is None:
+            return None
+        grid = setup.grid
+        squares = []
+        for j in unheard:
+            if j in roster.order:
+                tx, ty = grid.split(roster.tiles[roster.order[j]])
+                lo = np.array([grid.x0 + tx * grid.side, grid.y0 + ty * grid.side])
+                squares.append((lo, lo + grid.side))
+        distance = 2.0 * setup.params.radius + setup.step_move
+        return keep_out(robot.position, squares, distance)
+
     def _solve(self, robot: Robot, now: float) -> None:
         w = self.heard
         own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
@@ -494,7 +518,7 @@ class Robots:
             if p is not None and c is not None:
                 nbrs.append(RobotView(j, p, c, neighbour_plan(w, self.setup, j, robot.k)))
         t0 = time.perf_counter()
-        res = robot.controller.step(own, nbrs)
+        res = robot.controller.step(own, nbrs, self._away(robot))
         if self.link is not None and (extra := self.link.extra_compute(robot.id, robot.k)) > 0:
             time.sleep(extra)  # the injected "slow" fault: this step takes longer
         compute = time.perf_counter() - t0
