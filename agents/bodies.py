@@ -21,6 +21,7 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.problem import rollout
 from agents.region import ConvexRegion
+from agents.voronoi import clip_polygon
 
 
 def buffered_rows(
@@ -91,10 +92,10 @@ def keep_out(
 
 def buffered_cell(region: ConvexRegion, rows: tuple[FloatArray, FloatArray]) -> FloatArray:
     """The vertices (K,2) [m] of B_i = S n {A_s x <= b_s}, counter-clockwise (K = 0: empty),
-    by clipping S's polygon with each row (Sutherland-Hodgman)."""
-    poly = [tuple(v) for v in region.vertices.tolist()]
+    by clipping S's polygon with each row (``voronoi.clip_polygon``)."""
+    poly = region.vertex_list
     for a, b in zip(*rows, strict=True):
-        poly = _clip(poly, float(a[0]), float(a[1]), float(b))
+        poly = clip_polygon(poly, float(a[0]), float(a[1]), float(b))
         if not poly:
             break
     return np.array(poly, dtype=float).reshape(-1, 2)
@@ -138,19 +139,3 @@ def project(point: FloatArray, polygon: FloatArray) -> FloatArray:
     s = np.clip(np.einsum("ij,ij->i", p - start, edge) / length2, 0.0, 1.0)
     feet = start + s[:, None] * edge
     return feet[np.argmin(np.hypot(*(feet - p).T))]
-
-
-def _clip(poly: list[tuple[float, ...]], nx: float, ny: float, c: float) -> list[tuple[float, ...]]:
-    """The part of a convex polygon with nx x + ny y <= c."""
-    d = [nx * x + ny * y - c for x, y in poly]
-    out: list[tuple[float, ...]] = []
-    for k, (x0, y0) in enumerate(poly):
-        k1 = (k + 1) % len(poly)
-        d0, d1 = d[k], d[k1]
-        if d0 <= 0.0:
-            out.append((x0, y0))
-        if (d0 <= 0.0) != (d1 <= 0.0):
-            x1, y1 = poly[k1]
-            t = d0 / (d0 - d1)
-            out.append((x0 + t * (x1 - x0), y0 + t * (y1 - y0)))
-    return out

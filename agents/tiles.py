@@ -100,6 +100,12 @@ class TileGrid:
         """(tx, ty) of a tile index."""
         return index % self.nx, index // self.nx
 
+    def square(self, index: int) -> tuple[FloatArray, FloatArray]:
+        """The corners (lo, hi) [m] of a tile, by its index."""
+        tx, ty = self.split(index)
+        lo = np.array([self.x0 + tx * self.side, self.y0 + ty * self.side])
+        return lo, lo + self.side
+
     def within(self, p: FloatArray | Iterable[float], r: float) -> set[int]:
         """Every tile that meets the disc of radius r [m] around p (r = inf: all)."""
         x, y = (float(c) for c in p)

@@ -114,6 +114,14 @@ def _clip(
     return out, out_labels
 
 
+def clip_polygon(
+    poly: list[tuple[float, float]], nx: float, ny: float, c: float
+) -> list[tuple[float, float]]:
+    """The part of a convex polygon [m] with nx x + ny y <= c (``_clip``, edge labels
+    dropped)."""
+    return _clip(poly, [0] * len(poly), nx, ny, c, 0)[0]
+
+
 def voronoi_cell(
     region: ConvexRegion,
     owner: int,

@@ -21,13 +21,14 @@ from agents.params import ControllerParams
 from agents.problem import rollout
 from agents.region import ConvexRegion
 from agents.voronoi import all_cell_metrics, all_cells
-from faults.plan import load_plan
+from faults.plan import plan_from_table
 from sim.cli.main import main
 from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
 from sim.membership import Membership
 from sim.record.recording import read_messages
+from sim.records import RunResult
 from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
 
 RADIUS = 0.03  # [m]
@@ -238,28 +239,18 @@ def test_a_robot_added_next_to_another_joins_without_a_collision(tmp_path: Path)
         },
         "timing": {"duration": 1.0},
     }
-    scenario = tmp_path / "join.toml"
-    scenario.write_text(_toml(table))
-    plan = tmp_path / "join-plan.toml"
-    plan.write_text(
-        'name = "join"\n[[events]]\nt = 0.1\nkind = "add"\nid = 5\n'
-        f"position = [{0.2 + 2.25 * radius * 0.7071:.6f}, {0.2 + 2.25 * radius * 0.7071:.6f}]\n"
-    )
-    sc = load_scenario(str(scenario))
-    res = run_zenoh(SimConfig(sc), Launch(tmp_path / "out", faults=load_plan(str(plan))))
+    near = 0.2 + 2.25 * radius * 0.7071
+    add = {"t": 0.1, "kind": "add", "id": 5, "position": [near, near]}
+    res = _over_zenoh(table, [add], tmp_path)
     assert [a["id"] for a in res.added] == [5] and 5 in res.ids
     assert res.collisions == 0 and res.min_separation >= 2 * radius * (1 - 1e-9)
 
 
-def _toml(table: dict[str, Any]) -> str:
-    """A scenario table as TOML (two levels, numbers and lists of numbers)."""
-    lines = []
-    for section, values in table.items():
-        lines.append(f"[{section}]")
-        for key, value in values.items():
-            text = f'"{value}"' if isinstance(value, str) else json.dumps(value)
-            lines.append(f"{key} = {text}")
-    return "\n".join(lines) + "\n"
+def _over_zenoh(table: dict[str, Any], events: list[dict[str, Any]], tmp_path: Path) -> RunResult:
+    """The scenario ``table`` over Zenoh with a fault plan of ``events``."""
+    plan = plan_from_table({"name": "plan", "events": events}, "plan")
+    sc = scenario_from_table(table, f"{tmp_path.name}.toml")
+    return run_zenoh(SimConfig(sc), Launch(tmp_path / "out", faults=plan))
 
 
 def test_a_robot_whose_spot_is_taken_joins_once_it_is_free() -> None:
@@ -290,16 +281,8 @@ def test_a_partitioned_swarm_with_bodies_keeps_apart_and_heals(tmp_path: Path) -
         "robots": {"radius": radius, "positions": positions},
         "timing": {"duration": 0.8},
     }
-    scenario = tmp_path / "cut.toml"
-    scenario.write_text(_toml(table))
-    plan = tmp_path / "cut-plan.toml"
-    plan.write_text(
-        'name = "cut"\n[[events]]\nt = 0.02\nkind = "partition"\n'
-        "groups = [[0, 1, 5, 6], [2, 3, 4, 7, 8, 9]]\n"
-        '[[events]]\nt = 0.4\nkind = "heal"\n'
-    )
-    sc = load_scenario(str(scenario))
-    res = run_zenoh(SimConfig(sc), Launch(tmp_path / "out", faults=load_plan(str(plan))))
+    cut = {"t": 0.02, "kind": "partition", "groups": [[0, 1, 5, 6], [2, 3, 4, 7, 8, 9]]}
+    res = _over_zenoh(table, [cut, {"t": 0.4, "kind": "heal"}], tmp_path)
     assert res.link.get("partition", 0) > 0 and len(res.ids) == 10
     assert res.collisions == 0 and res.min_separation >= 2 * radius * (1 - 1e-9)
     assert res.steps[-1].residual < res.steps[0].residual  # it went on covering

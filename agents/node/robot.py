@@ -498,13 +498,9 @@ class Robots:
         unheard = [j for j in robot.expected if j not in have]
         if not unheard or roster is None:
             return None
-        grid = setup.grid
-        squares = []
-        for j in unheard:
-            if j in roster.order:
-                tx, ty = grid.split(roster.tiles[roster.order[j]])
-                lo = np.array([grid.x0 + tx * grid.side, grid.y0 + ty * grid.side])
-                squares.append((lo, lo + grid.side))
+        squares = [
+            setup.grid.square(roster.tiles[roster.order[j]]) for j in unheard if j in roster.order
+        ]
         distance = 2.0 * setup.params.radius + setup.step_move
         return keep_out(robot.position, squares, distance)
 
