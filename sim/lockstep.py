@@ -173,11 +173,8 @@ class Lockstep:
         positions = np.array(positions, dtype=float).reshape(-1, 2)
         params = self.scenario.params
         closest, collisions = separation(positions, params.radius)
-        targets = centroids
-        if params.buffered:  # a robot with a body aims for its centroid in its buffered cell
-            nbrs = [c.neighbours for c in cells]
-            region = self.scenario.region
-            targets = reachable_centroids(region, ids, positions, nbrs, centroids, params.radius)
+        nbrs = [c.neighbours for c in cells]
+        targets, blocked = self.reachable(ids, positions, nbrs, centroids)
         return StepRecord(
             k=k,
             t=t,
@@ -191,7 +188,29 @@ class Lockstep:
             ids=list(ids),
             min_separation=closest,
             collisions=collisions,
+            blocked=blocked,
         )
+
+    def reachable(
+        self,
+        ids: Sequence[int],
+        positions: FloatArray,
+        neighbours: Sequence[Sequence[int]],
+        centroids: FloatArray,
+    ) -> tuple[FloatArray, list[int]]:
+        """The points the robots aim for, (n,2) [m], and the robots their bodies keep from
+        their centroid. Points aim for C_i itself. With bodies, a robot aims for C_i
+        projected into its buffered cell B_i, and is *blocked* when that point is farther
+        than the stop rule's tolerance from C_i: |C_i - proj_B_i(C_i)| > residual_tol
+        diam(S), so even at rest it stays off its centroid."""
+        params = self.scenario.params
+        if not params.buffered:
+            return centroids, []
+        region = self.scenario.region
+        targets = reachable_centroids(region, ids, positions, neighbours, centroids, params.radius)
+        gap = np.linalg.norm(np.asarray(centroids) - targets, axis=1)
+        tol = self.scenario.residual_tol * region.diameter
+        return targets, [rid for rid, g in zip(ids, gap, strict=True) if g > tol]
 
     def is_last(self, rec: StepRecord, settled: bool = True, forced: bool = False) -> bool:
         """The stop rule: converged (and settled: no fault still to come), the duration
@@ -283,6 +302,8 @@ class Lockstep:
         function on the same numbers) and, for the last one, the stop rule's verdict."""
         self.fallbacks += rec.fallbacks
         rec.min_separation, rec.collisions = separation(rec.positions, self.scenario.params.radius)
+        if len(rec.positions):
+            _, rec.blocked = self.reachable(rec.ids, rec.positions, rec.neighbours, rec.centroids)
         if rec.plans is not None and len(rec.positions):
             self.advance(rec.positions, rec.plans)
         self.converged = covered(self.scenario, rec.ids, rec.residual)

@@ -81,6 +81,9 @@ class StepRecord:
     #: two), and the pairs closer than twice the robots' radius (collisions)
     min_separation: float = math.inf
     collisions: int = 0
+    #: robots of radius r whose centroid lies beyond their buffered cell by more than the
+    #: stop rule's tolerance: other robots' bodies keep them from it
+    blocked: list[int] = field(default_factory=list)
 
     @property
     def exact(self) -> bool:
@@ -120,6 +123,19 @@ class RunResult:
     def collisions(self) -> int:
         """Pairs of robots closer than twice their radius, summed over updates."""
         return sum(s.collisions for s in self.steps)
+
+    @property
+    def blocked(self) -> list[int]:
+        """The robots that other robots' bodies keep from their centroid at the last
+        update."""
+        return list(self.steps[-1].blocked) if self.steps else []
+
+    @property
+    def deadlocked(self) -> bool:
+        """The run converged (every robot at the point of its buffered cell nearest its
+        centroid) but some robot is ``blocked``: the swarm is at rest short of a centroidal
+        Voronoi configuration, held there by its own bodies."""
+        return self.converged and bool(self.blocked)
 
     @property
     def inexact(self) -> int:

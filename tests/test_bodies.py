@@ -27,6 +27,7 @@ from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
 from sim.membership import Membership
+from sim.record.outputs import summary_dict, summary_table
 from sim.record.recording import read_messages
 from sim.records import RunResult
 from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
@@ -152,6 +153,24 @@ def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Pa
     )
     assert summary["collisions"] == counted > 0
     assert summary["min_separation"] < 2 * RADIUS
+
+
+def test_bodies_that_keep_the_swarm_from_its_cvt_are_reported_as_a_deadlock() -> None:
+    """Four robots of radius 0.3 in the unit square: their CVT (the quarters' centres,
+    0.5 apart) is closer than 2 r, so each comes to rest 0.3 from the bisectors, short of
+    its centroid. The run converges by the safe residual and says that every robot is
+    blocked and the swarm deadlocked; with radius 0.2 the CVT fits and nothing is."""
+    corners = [[0.15, 0.15], [0.85, 0.15], [0.15, 0.85], [0.85, 0.85]]
+    table = {**_table(positions=corners, radius=0.3), "timing": {"duration": 2.0}}
+    stuck = run_local(scenario_from_table(table, "stuck.toml"))
+    assert stuck.converged and stuck.blocked == [0, 1, 2, 3] and stuck.deadlocked
+    assert np.allclose(np.abs(stuck.steps[-1].positions - 0.5), 0.3, atol=0.01)
+    summary = summary_dict(stuck)
+    assert summary["deadlocked"] and summary["blocked"] == [0, 1, 2, 3]
+    assert "4 (deadlocked" in summary_table(summary)
+    table["robots"]["radius"] = 0.2
+    free = run_local(scenario_from_table(table, "free.toml"))
+    assert free.converged and free.blocked == [] and not free.deadlocked
 
 
 def _table(**robots: object) -> dict[str, Any]:

@@ -116,6 +116,8 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "left_region": result.left_region,
         "min_separation": _finite_or_none(result.min_separation),
         "collisions": result.collisions,
+        "blocked": result.blocked,
+        "deadlocked": result.deadlocked,
         "fallbacks": result.fallbacks,
         "removed": list(result.removed),
         "added": list(result.added),
@@ -151,6 +153,7 @@ def step_messages(rec: StepRecord, ids: list[int], cells: bool = True) -> dict[s
             "wall": rec.wall,
             "min_separation": _finite_or_none(rec.min_separation),
             "collisions": rec.collisions,
+            "blocked": list(rec.blocked),
         },
     }
     if rec.plans is not None:
@@ -158,6 +161,16 @@ def step_messages(rec: StepRecord, ids: list[int], cells: bool = True) -> dict[s
     else:  # the last update of a run (converged, out of time, or ended early)
         msgs["metrics"]["final"] = True
     return msgs
+
+
+def _blocked_line(summary: dict[str, Any]) -> str:
+    """The robots that other robots' bodies keep from their centroid at the end, and
+    whether the swarm came to rest that way (deadlocked)."""
+    blocked = summary.get("blocked") or []
+    if not blocked:
+        return "0"
+    state = "deadlocked: at rest short of a CVT" if summary.get("deadlocked") else "not converged"
+    return f"{len(blocked)} ({state})"
 
 
 def write_mcap(
@@ -319,6 +332,7 @@ def summary_table(summary: dict[str, Any]) -> str:
             "-" if summary.get("min_separation") is None else f"{summary['min_separation']:.4g}",
         ),
         ("collisions [pair-updates]", summary.get("collisions", 0)),
+        ("blocked by bodies (end)", _blocked_line(summary)),
         ("fallbacks", summary["fallbacks"]),
         ("missed plans [robot-steps]", summary.get("missed", 0)),
         ("stale waits", summary.get("stale_waits", 0)),
