@@ -280,7 +280,7 @@ def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
                 {g[0]: p.pid for g, p in zip(groups, procs, strict=True)},
                 spawn_one,
             )
-            sim.before_step = partial(_inject, injector, faults.seed)
+            sim.before_step = partial(_inject, injector, faults.seed, launch.startup_timeout)
             sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
         sim.wait_for_robots(
             launch.startup_timeout,
@@ -301,11 +301,16 @@ def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
         bus.close()
 
 
-def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> None:
-    """The simulator's before-step hook: fire what is due, record it."""
+def _inject(
+    injector: ProcessInjector, seed: int, startup_timeout: float, sim: Simulator, t: float
+) -> None:
+    """The simulator's before-step hook: fire what is due, record it, and wait for the
+    added robots' agents to come up (at most ``startup_timeout`` [s])."""
+    added: list[int] = []
     for event in injector.due(t):
         if event.kind == "add":
             rid = int(event.params["id"])
+            added.append(rid)
             pos = event.params.get("position")
             if pos is None:
                 others = list(sim.members.world.values())
@@ -315,3 +320,5 @@ def _inject(injector: ProcessInjector, seed: int, sim: Simulator, t: float) -> N
         if event.kind in SIGNAL_KINDS:
             sim.members.note_signal(event.kind, event.robots)
         sim.record_event(t, injector.fire(event))
+    if added:
+        sim.wait_for_added(t, added, startup_timeout)

@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -224,6 +224,10 @@ class Simulator:
     ) -> None:
         """Block until every scenario robot's token is alive (``Waits.wait_for_robots``)."""
         self.waits.wait_for_robots(timeout, failed)
+
+    def wait_for_added(self, t: float, rids: Iterable[int], timeout: float) -> None:
+        """Block until robots added at t [s] are up (``Waits.wait_for_added``)."""
+        self.waits.wait_for_added(t, rids, timeout)
 
     def _close(self, k: int, t: float, due: list[int] | None) -> None:
         self.put(f"{self.prefix}/sim/control", self.close_payload(k, t, due))

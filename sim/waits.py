@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from agents.errors import DrhccError
@@ -134,6 +134,22 @@ class Waits:
             raise StartupError(
                 f"robots {late} did not come up within {timeout:.0f} s; "
                 "start their agents (drhcc agent --id I --connect ...) or raise the timeout"
+            )
+
+    def wait_for_added(self, t: float, rids: Iterable[int], timeout: float) -> None:
+        """After an ``add`` at sim time t [s]: block (the world does not step meanwhile)
+        until the added robots' tokens are alive, at most ``timeout`` [s], so that a robot
+        joins at the update of its add however long its process takes to start, as in
+        every run of the plan. A robot not up by then joins when its token comes (a world
+        event says so)."""
+        want = set(rids)
+        self.pump(time.monotonic() + timeout, lambda: want <= self.members.alive)
+        if late := sorted(want - self.members.alive):
+            self.journal.event(
+                t,
+                f"added robots {format_ids(late)} did not come up within {timeout:.0f} s; "
+                "they join when their agents do",
+                kind="fault",
             )
 
     def update_membership(self, t: float) -> None:

@@ -67,9 +67,12 @@ def test_paused_robot_is_dropped_and_taken_back(tmp_path: Path) -> None:
 
 
 def test_added_robots_are_taken_in(tmp_path: Path) -> None:
-    """Three new agent processes join mid-run: 23 robots converge."""
+    """Three new agent processes join mid-run, at the update of their add (the world
+    waits for their processes to start, so every run of the plan has them join then):
+    23 robots converge."""
     res = _run("add-3", tmp_path)
     assert sorted(a["id"] for a in res.added) == [20, 21, 22]
+    assert all(a["t"] == pytest.approx(0.5) for a in res.added)
     assert len(res.ids) == 23
     _check_adapted(res, load_scenario("paper-uniform-20"))
     last = res.steps[-1]
