@@ -4,7 +4,8 @@ Table 1: one DRHCC step of a robot with 6 or 15 Voronoi neighbours (a ring of th
 with and without the cell's rows: the QP's build and solve time per robot-step
 (medians), and the ratio. Table 2: the paper's scenarios with a robot radius, run in
 one process with safety ``bvc`` and ``none``: steps, convergence, J at the end,
-collisions and the closest two robots came.
+collisions, the closest two robots came, and the robots whose centroid the others' bodies
+keep out of reach at the end (blocked).
 """
 
 from __future__ import annotations
@@ -23,11 +24,15 @@ from sim.scenario import load_scenario, scenario_from_table
 
 RADIUS = 0.03  # [m] in table 1
 RING = 0.2  # [m] the neighbours' distance in table 1
-#: (scenario, radius [m]) of table 2: bodies large enough to matter near the CVT (the
-#: paper's 20 robots end about 0.22 m apart in the unit square), and the packed start
+#: (scenario, radius [m]) of table 2: bodies that fit the CVT (the paper's 20 robots end
+#: about 0.22 m apart in the unit square, closer under the Gaussian) and bodies that do
+#: not (2 r at or above that spacing: the cells bind at the end, robots are blocked), and
+#: the packed start
 BODIES = (
     ("paper-uniform-20", 0.08),
+    ("paper-uniform-20", 0.1),
     ("paper-gaussian-20", 0.05),
+    ("paper-gaussian-20", 0.1),
     ("paper-lqr-3-far", 0.4),
     ("packed-corner-30", 0.03),
 )
@@ -88,6 +93,7 @@ def bench_bodies(quick: bool = False) -> str:
                     res.steps[-1].J,
                     res.collisions,
                     res.min_separation,
+                    len(res.blocked),
                 ]
             )
     runs = table(
@@ -100,6 +106,7 @@ def bench_bodies(quick: bool = False) -> str:
             "final J",
             "collisions",
             "min separation [m]",
+            "blocked (end)",
         ],
         run_rows,
     )
