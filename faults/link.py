@@ -32,7 +32,7 @@ from typing import Any
 
 from agents.node import protocol
 from agents.node.bus import Event
-from faults.plan import MESSAGE_KINDS, FaultEvent, FaultPlan, plan_from_table
+from faults.plan import LOSING_KINDS, FaultEvent, FaultPlan, plan_from_table
 
 Delivery = tuple[float, Event]  # (delay [s] wall time, the sample to deliver)
 
@@ -84,7 +84,7 @@ class LinkFaults:
 
     plan: FaultPlan
     hosts: Sequence[int]
-    h_c: float  # [s] update period: sim time t = k h_c
+    h_c: float  # [s] sim time per step k (t = k h_c): the update period, dt in real time
     decisions: dict[str, int] = field(default_factory=dict)  # kind -> count
     log: list[list[Any]] = field(default_factory=list)  # [kind, key, k] not yet reported
 
@@ -168,16 +168,17 @@ class LinkFaults:
         return out
 
     def lossy(self, k: int) -> bool:
-        """Whether samples may be lost or held back on their way to this process at step
-        k: a message fault (drop, delay, duplicate, reorder, corrupt) acts on it, or a
-        partition is in force. (A ``slow`` robot is late, not lost: it is waited for.)"""
+        """Whether samples may be lost on their way to this process at step k: a drop or
+        corrupt fault acts on it, or a partition is in force. (A delayed, reordered or
+        duplicated sample comes, late, and a ``slow`` robot is late, not lost: lockstep
+        waits for them.)"""
         t = k * self.h_c
         if partition_at(self.plan, t) is not None:
             return True
         hosts = set(self.hosts)
         for e in self.plan.events:
             to = e.params.get("to", ())
-            if e.kind in MESSAGE_KINDS and e.active(t) and (not to or hosts & set(to)):
+            if e.kind in LOSING_KINDS and e.active(t) and (not to or hosts & set(to)):
                 return True
         return False
 

@@ -127,6 +127,9 @@ PROCESS_KINDS = (*SIGNAL_KINDS, "add")
 #: events that act in the message path (and ``slow``, in the agent's step)
 #: link faults on single messages: they take keys, robots (senders) and to (receivers)
 MESSAGE_KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt")
+#: the message faults that lose a sample (a corrupt one is dropped where it is decoded);
+#: the others only make it late (or come twice), and lockstep waits for it
+LOSING_KINDS = ("drop", "corrupt")
 LINK_KINDS = (*MESSAGE_KINDS, "partition", "heal", "slow")
 #: link faults that act over a window of sim time (``until``)
 WINDOW_KINDS = (*MESSAGE_KINDS, "slow")
@@ -210,6 +213,11 @@ class FaultPlan:
     def process_events(self) -> list[FaultEvent]:
         """The events the launcher carries out: kill, terminate, pause, resume, add."""
         return [e for e in self.events if e.kind in PROCESS_KINDS]
+
+    def loses(self) -> bool:
+        """Whether the plan may lose samples on their way: a drop or corrupt fault, or a
+        partition (the short step timeout is then the default)."""
+        return any(e.kind in (*LOSING_KINDS, "partition") for e in self.events)
 
     def link_events(self) -> list[FaultEvent]:
         """The events that act in the message path or step: link faults, heal and slow."""

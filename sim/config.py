@@ -23,7 +23,8 @@ LINK_FAULT_STEP_TIMEOUT = 0.3  # [s] where waiting out losses is normal
 
 def step_timeout_for(given: float | None, link_faults: bool, hold: bool) -> float:
     """The step timeout [s] of a run: the one given, else LINK_FAULT_STEP_TIMEOUT when
-    link faults are planned or may be injected (a held run), else DEFAULT_STEP_TIMEOUT."""
+    link faults that lose samples are planned (``link_faults``: drop, corrupt, partition)
+    or may be injected (a held run), else DEFAULT_STEP_TIMEOUT."""
     if given is not None:
         return float(given)
     return LINK_FAULT_STEP_TIMEOUT if link_faults or hold else DEFAULT_STEP_TIMEOUT
@@ -53,6 +54,25 @@ class SimConfig:
     wall_limit: float | None = None  # [s] of wall time: end the run then (soak tests)
     seed: int = 0  # for random choices of runtime faults (an added robot's position)
     scene_hz: float = SCENE_HZ  # [1/s of sim time] the scene and world/cells (first, last)
+    #: "lockstep" (the simulator waits for every plan) or "realtime" (it runs on the
+    #: wall clock at ``speed`` sim seconds per wall second; robots plan on their timers)
+    clock: str = "lockstep"
+    speed: float = 1.0
+
+    @property
+    def realtime(self) -> bool:
+        return self.clock == "realtime"
+
+    @property
+    def truth_limit(self) -> int:
+        """[steps k] how old an agent's message may be and still be checked against the
+        truth: the staleness rule's limit in lockstep; in real time, where step k is a
+        sensing tick, the oldest data a robot uses (its horizon N) plus the staleness
+        limit's updates."""
+        p = self.scenario.params
+        if self.realtime:
+            return p.horizon + self.stale_limit * p.update_every
+        return self.stale_limit
 
     @property
     def prefix(self) -> str:

@@ -81,6 +81,9 @@ class Inbox:
     news: set[tuple[int, str]] = field(default_factory=set)
     last_news: float = 0.0  # [s] monotonic time of the step's latest news
     stale: int = 0  # the agents' waits that the step's close ended, this step
+    #: real time: every vetted plan is also kept here, in arrival order, until taken
+    keep_plans: bool = False
+    arrived: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._request_key = protocol.key(self.swarm, "fault", "request")  # checked often
@@ -203,6 +206,13 @@ class Inbox:
         if msg["k"] == self.k:
             self.plans[rid] = msg
             self._arrived(rid)
+        if self.keep_plans:
+            self.arrived.append(msg)
+
+    def take_arrived(self) -> list[dict[str, Any]]:
+        """The plans vetted since the last call (real time), in arrival order."""
+        out, self.arrived = self.arrived, []
+        return out
 
     def result(self, rid: int) -> StepResult | None:
         """Robot rid's ``plan`` of this step as the controller's step result (None: it

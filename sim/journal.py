@@ -104,6 +104,19 @@ class Journal:
             publish_time_ns=t_ns,
         )
 
+    def clock(self, t: float, clock: str, fields: dict[str, Any]) -> None:
+        """How the run's time ran, once at its end (t [s]): ``world/clock`` with the
+        clock ("lockstep" or "realtime") and what a real-time run measured of its
+        robots' clocks (the summary's fields), which a replay reads back."""
+        if self.recorder is None:
+            return
+        self.recorder.write(
+            f"{self.prefix}/world/clock",
+            {"v": SCHEMA_VERSION, "t": t, "clock": clock, **fields},
+            log_time_ns=time.time_ns(),
+            publish_time_ns=int(round(t * 1e9)),
+        )
+
     def neighbours(self, t: float, cells: Sequence[Cell]) -> None:
         """A world event at t [s] for every robot whose neighbour set changed since the
         last update (not a marker)."""

@@ -320,5 +320,5 @@ def _inject(
         if event.kind in SIGNAL_KINDS:
             sim.members.note_signal(event.kind, event.robots)
         sim.record_event(t, injector.fire(event))
-    if added:
+    if added and not sim.config.realtime:  # on the wall clock nobody waits
         sim.wait_for_added(t, added, startup_timeout)

@@ -149,6 +149,13 @@ class Lockstep:
     fallbacks: int = 0
     converged: bool = False
     start: float = field(default_factory=time.perf_counter)  # [s] perf_counter
+    #: dt steps the world moves per step k: m = update_every in lockstep (one update), 1
+    #: in real time (one sensing tick); None: m
+    moves_per_step: int | None = None
+
+    def elapsed(self) -> float:
+        """[s] wall time since the run's core began."""
+        return time.perf_counter() - self.start
 
     def updates(self) -> Iterator[tuple[int, float]]:
         """(k, t_k [s]) for k = 0 .. max_updates."""
@@ -285,9 +292,8 @@ class Lockstep:
     def advance(self, positions: FloatArray, plans: FloatArray) -> FloatArray:
         """C1 over one update: m = update_every steps of dt [s]; counts steps outside S."""
         params = self.scenario.params
-        positions, outside = integrate(
-            self.scenario.region, positions, plans, params.dt, params.update_every
-        )
+        moves = params.update_every if self.moves_per_step is None else self.moves_per_step
+        positions, outside = integrate(self.scenario.region, positions, plans, params.dt, moves)
         self.left_region += outside
         return positions
 

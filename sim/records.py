@@ -113,6 +113,10 @@ class RunResult:
     received_per_robot_step: dict[str, float] = field(default_factory=dict)
     #: why the run ended before its time, if it failed (the world emptied): one line
     failure: str | None = None
+    #: how the swarm's time ran: "lockstep", or "realtime" with what its clocks measured
+    #: (``sim.realtime.ClockStats.summary``)
+    clock: str = "lockstep"
+    realtime: dict[str, Any] = field(default_factory=dict)
 
     @property
     def min_separation(self) -> float:

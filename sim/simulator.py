@@ -37,6 +37,7 @@ from sim.journal import Journal
 from sim.linktable import LinkTable
 from sim.lockstep import Lockstep, Sensed
 from sim.membership import Membership
+from sim.realtime import RealtimeClock
 from sim.record.foxglove import write_density
 from sim.record.outputs import SCHEMA_VERSION
 from sim.record.recording import LiveSink, Recorder
@@ -54,6 +55,8 @@ def scenario_message(
     faults: dict[str, Any] | None = None,
     stale_limit: int = STALE_LIMIT,
     sim: str | None = None,
+    clock: str = "lockstep",
+    speed: float = 1.0,
 ) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start; ``sim`` names the simulator
     (the nonce of its token ``alive/sim/<sim>``), whose controls alone agents obey."""
@@ -73,6 +76,7 @@ def scenario_message(
         stale_limit=stale_limit,
         **({"faults": faults} if faults else {}),
         **({"sim": sim} if sim is not None else {}),
+        **({"clock": clock, "speed": speed} if clock != "lockstep" else {}),
     )
 
 
@@ -145,11 +149,12 @@ class Simulator:
 
     def __post_init__(self) -> None:
         cfg = self.config
-        self.truth = Truth.of(cfg.scenario, cfg.stale_limit)
+        self.truth = Truth.of(cfg.scenario, cfg.truth_limit, cfg.realtime)
         self.journal = Journal(self.recorder, cfg.scenario, cfg.swarm, cfg.scene_hz)
         hook = self.on_request
         requests = None if hook is None else partial(hook, self)
         self.inbox = Inbox(cfg.swarm, self.journal, self.members, self.truth, requests)
+        self.inbox.keep_plans = cfg.realtime
         self.waits = Waits(self.bus, cfg, self.inbox, self.members, self.journal)
 
     @property
@@ -203,6 +208,8 @@ class Simulator:
                 self.links.table,
                 cfg.stale_limit,
                 self.bus.nonce,
+                cfg.clock,
+                cfg.speed,
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")
@@ -269,15 +276,24 @@ class Simulator:
         and the result holds every update finished before it."""
         lock = Lockstep(self.scenario)
         self._started = lock.start
+        clock = None
         try:
-            lock.run(self)
+            if self.config.realtime:
+                clock = RealtimeClock(self, self.config.speed)
+                clock.run(lock)
+            else:
+                lock.run(self)
         finally:
             if self.waits.watch is not None:
                 self.waits.watch.stop()
         self.put(f"{self.prefix}/sim/control", self.stop_payload())
         steps = lock.steps
+        measured = clock.stats.summary(lock) if clock is not None else {}
+        self.journal.clock(steps[-1].t if steps else 0.0, self.config.clock, measured)
         return lock.result(
             steps[-1].ids if steps else list(self.scenario.ids),
+            clock=self.config.clock,
+            realtime=measured,
             dropped=self.traffic.dropped_counts(),
             stale=sum(self.traffic.agent_stale.values()),
             link=self.traffic.link_decisions(),
@@ -305,21 +321,12 @@ class Simulator:
         """Update k at t [s] begins: planned faults, the tokens, the world's poses out;
         while the agents work, the true cells for the record; then the agents' centroids
         and plans (``_collect``), the centroids trusted or computed (``_centroids``)."""
-        self.inbox.k = k
-        self._clocks = _StepClocks.now(self)
-        if self.before_step is not None:
-            self.before_step(self, t)
+        self.begin(k)
+        emptied = self.world_at(t)
         waits = self.waits
-        waits.drain()  # what came in since the last step, tokens too
-        waits.check_freeze()
-        waits.outlive(t, self.finish)
-        waits.update_membership(t)
-        if not self.members.world:
-            self.failure = waits.await_return(t, self.finish)
-        emptied = not self.members.world
         ids, positions = self.members.ids(), self.members.positions()
         self.inbox.begin(ids)
-        self._publish_poses(k, t, ids, positions)
+        self.publish_poses(k, t, ids, positions)
         clocks = self._clocks
         clocks.published = time.perf_counter()
         self._cells = tessellate(self.scenario.region, ids, positions)
@@ -329,14 +336,7 @@ class Simulator:
         clocks.collected = time.perf_counter()
         centroids, costs, borrowed = self._centroids(self._cells)
         self.journal.neighbours(t, self._cells)
-        if self.finish.is_set() and self._finish_at is None:
-            self._finish_at = k + 1  # one more step: it takes in what was noticed until now
-        wall_limit = self.config.wall_limit
-        forced = (
-            emptied
-            or (self._finish_at is not None and k >= self._finish_at)
-            or (wall_limit is not None and time.perf_counter() - self._started > wall_limit)
-        )
+        forced = self.ended(k) or emptied
         return Sensed(
             ids,
             positions,
@@ -353,6 +353,36 @@ class Simulator:
                 for c in self._cells
                 if not self.inbox.reported.get(c.owner, {}).get("exact")
             ],
+        )
+
+    def begin(self, k: int) -> None:
+        """Step k begins: what is recorded now is of it; its clocks start."""
+        self.inbox.k = k
+        self._clocks = _StepClocks.now(self)
+
+    def world_at(self, t: float) -> bool:
+        """Who is in the world at sim time t [s]: planned faults fire, what came is
+        handled (tokens too), the simulator's own freezes outlived, the tokens applied;
+        an emptied world waits for a robot that may come back. True if it stays empty."""
+        if self.before_step is not None:
+            self.before_step(self, t)
+        waits = self.waits
+        waits.drain()  # what came in since the last step, tokens too
+        waits.check_freeze()
+        waits.outlive(t, self.finish)
+        waits.update_membership(t)
+        if not self.members.world:
+            self.failure = waits.await_return(t, self.finish)
+        return not self.members.world
+
+    def ended(self, k: int) -> bool:
+        """Whether the run must end at step k: Ctrl-C (one more step after it, to take in
+        what was noticed until then) or the wall-time limit."""
+        if self.finish.is_set() and self._finish_at is None:
+            self._finish_at = k + 1
+        wall_limit = self.config.wall_limit
+        return (self._finish_at is not None and k >= self._finish_at) or (
+            wall_limit is not None and time.perf_counter() - self._started > wall_limit
         )
 
     def own_centroids(self, sensed: Sensed) -> tuple[FloatArray, list[float]]:
@@ -400,7 +430,7 @@ class Simulator:
         lock.finish(rec, time.perf_counter())
         self._finish_step(rec)
 
-    def _publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
+    def publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
         """B1's input: the world of step k once (who is in it, and in which tile), then
         every robot's sensed pose p_i(t_k) [m]; the truth the agents' messages of step k
         are checked against."""

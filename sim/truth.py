@@ -49,13 +49,15 @@ class Truth:
     bound: float  # [m/s] the input bound plans obey (trust.input_bound)
     stale_limit: int  # [steps] how late a message may legitimately be
     total_mass: float  # M(S), the density's mass over all of S
+    realtime: bool = False  # the clock: step k is a sensing tick (dt), else an update
     k: int = -1  # the newest posed step
     posed: dict[int, dict[int, list[float]]] = field(default_factory=dict)  # k -> id -> p
     cells: Tessellation | None = None  # step k's cells, once cut
     rows: dict[int, int] = field(default_factory=dict)  # id -> row of ``cells``
 
     @classmethod
-    def of(cls, scenario: Scenario, stale_limit: int) -> Truth:
+    def of(cls, scenario: Scenario, stale_limit: int, realtime: bool = False) -> Truth:
+        """``stale_limit`` [steps k]: how old a message may be and still be checked."""
         region, params = scenario.region, scenario.params
         return cls(
             region,
@@ -63,6 +65,7 @@ class Truth:
             trust.input_bound(params, region),
             stale_limit,
             polygon_moments(region.vertices, scenario.density).mass,
+            realtime,
         )
 
     # -- what the simulator tells it -------------------------------------------------------
@@ -101,7 +104,7 @@ class Truth:
         if max(abs(px - x), abs(py - y)) > POSITION_TOL * self.region.diameter:
             raise refuse(WRONG_POSITION, f"robot {rid} at step {msg['k']} is at {[x, y]}")
         if "u" in msg:
-            if msg["uk"] >= msg["k"]:
+            if msg["uk"] > trust.newest_plan_step(msg["k"], self.realtime):
                 raise refuse(WRONG_STEP, f"a plan of step {msg['uk']} sent at {msg['k']}")
             trust.check_plan(protocol.points(msg["u"], "u"), self.horizon, self.bound)
 

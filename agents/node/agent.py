@@ -7,7 +7,8 @@ A thin loop (``AgentProcess.run``): receive, feed the robots' phases, send.
 - **feed**: ``agents.node.robot.Robots.round`` moves each due robot through as many of
   its phases as its data allows (lockstep with the simulator: its ``sim/world`` says who
   is in which tile, ``robot/<id>/pose`` gives p_i(t_k); positions and centroids come by
-  tile, a neighbour's plan rides on its position);
+  tile, a neighbour's plan rides on its position); in real time
+  ``agents.node.timed.TimedRobots.round`` ticks each robot whose timer is due instead;
 - **send**: the tiles the robots want are subscribed to (and asked for) first, then the
   round's messages go out, one sample per kind and tile (``agents.node.view``).
 
@@ -35,6 +36,7 @@ from agents.node.hooks import LinkFactory, LinkHook
 from agents.node.receive import Receiver
 from agents.node.robot import Robots
 from agents.node.setup import SwarmSetup
+from agents.node.timed import TimedRobots
 from agents.node.view import TileView
 
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
@@ -71,7 +73,8 @@ class AgentProcess:
         self._seq = 0
         self.setup = setup
         self.heard = Heard(stale_limit=setup.stale_limit)
-        self.robots = Robots(setup, self.heard, ids, swarm)
+        machine = TimedRobots if setup.realtime else Robots  # the clock's robot machine
+        self.robots: Robots | TimedRobots = machine(setup, self.heard, ids, swarm)
         self.robots.link = link
         self.receiver = Receiver(swarm, setup, self.heard, ids, self.robots, self._new_link_table)
         self.view = TileView(bus, swarm, setup.grid)
@@ -86,7 +89,7 @@ class AgentProcess:
             self.heard.dropped.drop("no_fault_support")  # a plain agents.node.agent process
             return
         try:
-            link = self.link_factory(table, list(self.robots.robots), self.setup.params.h_c)
+            link = self.link_factory(table, list(self.robots.robots), self.setup.tick)
         except ValueError as err:  # the plan's own validation (FaultPlanError)
             raise protocol.ProtocolError("schema", f"faults table: {err}") from err
         if self.link is not None:

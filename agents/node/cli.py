@@ -156,7 +156,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
                     file=sys.stderr,
                 )
             else:
-                link = link_factory(message["faults"], ids, setup.params.h_c)
+                link = link_factory(message["faults"], ids, setup.tick)
         agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory, args.sim_grace)
         for rid in ids:
             bus.token(f"{protocol.key(args.swarm)}/alive/{rid}/{bus.nonce}")

@@ -23,5 +23,6 @@ class LinkHook(Protocol):
     def take_log(self, limit: int) -> list[list[Any]]: ...
 
 
-#: (the sim/faults table, the hosted robots, the control period h_c [s]) -> the hook
+#: (the sim/faults table, the hosted robots, the sim time [s] per step k: h_c in
+#: lockstep, dt in real time) -> the hook
 LinkFactory = Callable[[dict[str, Any], Sequence[int], float], LinkHook]

@@ -149,6 +149,12 @@ def _list(v: Any, name: str) -> list[Any]:
     return v
 
 
+def _nums(v: Any, name: str) -> list[float]:
+    if not isinstance(v, list):
+        raise ProtocolError("schema", f"{name}: expected a list of numbers")
+    return [_num(x, f"{name}[{i}]") for i, x in enumerate(v)]
+
+
 def _ids(v: Any, name: str) -> list[int]:
     if not isinstance(v, list):
         raise ProtocolError("schema", f"{name}: expected a list of ids")
@@ -233,13 +239,19 @@ OPTIONAL: dict[str, dict[str, Checker]] = {
         "fault_log": _fault_log,
         "rx": _num,
         "rx_bytes": _num,
+        # real time: the ages [s of sim time] of the neighbours' data the plan used, and
+        # the robot's timer so far: ticks due, and those skipped (overruns)
+        "ages": _nums,
+        "ticks": _int,
+        "overruns": _int,
     },
     # the window's length [s] from the stamped start (absent: to the end of the run)
     "inject": {"span": _num, "host": _str},  # host: the requester's (signals need it)
     # robot id -> [pid, host] of the process holding its token (process faults)
     "injected": {"pids": _map},
     # sim: the nonce of the simulator's token (alive/sim/<sim>), whose controls count
-    "scenario": {"faults": _map, "stale_limit": _int, "sim": _str},
+    # clock: "lockstep" (absent) or "realtime", at ``speed`` sim seconds per wall second
+    "scenario": {"faults": _map, "stale_limit": _int, "sim": _str, "clock": _str, "speed": _num},
     # the simulator names itself in everything only it publishes to agents
     # due: in a close, the robots whose centroids of step k are still to come
     "control": {"sim": _str, "due": _ids},

@@ -194,7 +194,7 @@ class Receiver:
         roster = roster_of(self.heard, rid, k)
         if roster is not None and roster.tiles[roster.order[rid]] != self.setup.grid.index(p):
             raise trust.refuse(trust.WRONG_POSITION, f"robot {rid} is not in that tile")
-        if "uk" in m and m["uk"] >= k:
+        if "uk" in m and m["uk"] > trust.newest_plan_step(k, self.setup.realtime):
             raise trust.refuse(trust.WRONG_STEP, f"a plan of step {m['uk']} sent at step {k}")
 
 

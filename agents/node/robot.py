@@ -157,6 +157,21 @@ class Outbox:
         ]
 
 
+def first_view(setup: SwarmSetup, rid: int) -> tuple[float, Want | None]:
+    """Robot rid's view [m] at step 0 from the scenario's start positions, and the tiles
+    it wants: those within its first cell's reach plus the margin. A robot not among the
+    starts (added at run time) hears FIRST_VIEW_TILES tiles around it until its first
+    cell is cut (no tiles wanted before: it has no position yet)."""
+    starts = dict(zip(setup.ids, setup.positions, strict=False))
+    if rid not in starts:
+        return FIRST_VIEW_TILES * setup.grid.side, None
+    others = [j for j in starts if j != rid]
+    pts = np.array([starts[j] for j in others]).reshape(-1, 2)
+    cell = voronoi_cell(setup.region, rid, starts[rid], others, pts)
+    view = cell.reach + setup.view_margin
+    return view, Want(rid, setup.grid.within(starts[rid], view), False)
+
+
 class Robots:
     """The phases of the robots ``ids`` hosted by one process (see the module
     docstring): fed what came (the ``agents.node.receive.Listener`` calls), advanced one
@@ -180,21 +195,11 @@ class Robots:
         self._first_views()
 
     def _first_views(self) -> None:
-        """Each robot's view at step 0 from the scenario's start positions: the tiles
-        within its first cell's reach plus the margin, wanted before its token is declared
-        (so before the first step). A robot not among the starts (added at run time)
-        hears FIRST_VIEW_TILES tiles around it until its first cell is cut."""
-        setup = self.setup
-        starts = dict(zip(setup.ids, setup.positions, strict=False))
+        """Each robot's first view (``first_view``), wanted before its token is declared."""
         for rid, robot in self.robots.items():
-            if rid not in starts:
-                robot.view = FIRST_VIEW_TILES * setup.grid.side
-                continue
-            others = [j for j in starts if j != rid]
-            pts = np.array([starts[j] for j in others]).reshape(-1, 2)
-            cell = voronoi_cell(setup.region, rid, starts[rid], others, pts)
-            robot.view = cell.reach + setup.view_margin
-            self.wants.append(Want(rid, setup.grid.within(starts[rid], robot.view), False))
+            robot.view, want = first_view(self.setup, rid)
+            if want is not None:
+                self.wants.append(want)
 
     def round(self, now: float) -> bool:
         """Advance every due robot as far as its data allows at monotonic time ``now``

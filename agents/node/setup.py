@@ -21,6 +21,9 @@ from agents.values import integer, positive
 #: robot moves in one update, sqrt(2) u_max m dt [m] (it and its neighbours move, and the
 #: reach with them); a cell that still reaches farther widens the view mid-step
 VIEW_MARGIN_MOVES = 5.0
+#: how a swarm's time runs: the simulator waits for every plan (lockstep), or runs on the
+#: wall clock while every robot plans on its own timer (realtime)
+CLOCKS = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,20 @@ class SwarmSetup:
     #: the simulator, as the nonce of its token alive/sim/<sim> (None: the scenario named
     #: none; then any simulator's token counts and no control does)
     sim: str | None = None
+    #: "lockstep", or "realtime": the simulator runs on the wall clock at ``speed`` sim
+    #: seconds per wall second and every robot plans on its own timer
+    clock: str = "lockstep"
+    speed: float = 1.0
+
+    @property
+    def realtime(self) -> bool:
+        return self.clock == "realtime"
+
+    @property
+    def tick(self) -> float:
+        """[s] of sim time per step k of the simulator's messages: h_c in lockstep (one
+        update), dt in real time (one sensing tick)."""
+        return self.params.dt if self.realtime else self.params.h_c
 
     @property
     def input_bound(self) -> float:
@@ -69,6 +86,10 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
         if stale_limit < 0:
             raise ParamsError(f"stale_limit: must be >= 0 steps, got {stale_limit}")
         grid = TileGrid.from_dict(msg["tiles"])
+        clock = msg.get("clock", "lockstep")
+        if clock not in CLOCKS:
+            raise ParamsError(f"clock: must be one of {', '.join(CLOCKS)}, got {clock!r}")
+        speed = positive(msg.get("speed", 1.0), "speed", ParamsError)
     except (RegionError, DensityError, ParamsError, ValueError) as err:
         raise protocol.ProtocolError("schema", str(err)) from err
     positions = np.array(msg["positions"], dtype=float).reshape(-1, 2)
@@ -84,4 +105,6 @@ def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
         grid,
         positions,
         msg.get("sim"),
+        clock,
+        speed,
     )

@@ -75,6 +75,13 @@ def refuse(reason: str, detail: str) -> ProtocolError:
     return ProtocolError(reason, detail)
 
 
+def newest_plan_step(k: int, realtime: bool) -> int:
+    """The newest step a plan riding on a position of step k may be of: in lockstep the
+    previous one (a robot publishes its position before it plans), in real time k itself
+    (a robot publishes its position with the plan it just made from that pose)."""
+    return k if realtime else k - 1
+
+
 def input_bound(params: ControllerParams, region: ConvexRegion) -> float:
     """[m/s] the largest |u|_inf a plan may hold: u_max for the controllers that obey the
     input box (drhcc, lloyd); lqr has none, so diam(S) / dt: no plan may carry a robot

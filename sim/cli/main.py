@@ -264,7 +264,28 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
     from sim.config import step_timeout_for
 
-    return step_timeout_for(args.step_timeout, bool(plan and plan.link_events()), args.hold)
+    return step_timeout_for(args.step_timeout, bool(plan and plan.loses()), args.hold)
+
+
+class ClockError(DrhccError, ValueError):
+    """--realtime / --speed that cannot run."""
+
+
+def _clock(args: argparse.Namespace, transport: str = "zenoh") -> tuple[str, float]:
+    """(clock, speed) from --realtime and --speed [sim s / wall s], checked."""
+    from agents.values import positive
+
+    if args.speed is not None and not args.realtime:
+        raise ClockError("--speed: only with --realtime (lockstep has no wall clock)")
+    if not args.realtime:
+        return "lockstep", 1.0
+    if transport == "local":
+        raise ClockError(
+            "--realtime needs --transport zenoh: every robot plans on its own timer in its "
+            "own process (a local run is lockstep)"
+        )
+    speed = 1.0 if args.speed is None else positive(args.speed, "--speed", ClockError)
+    return "realtime", speed
 
 
 def _sim_grace(args: argparse.Namespace) -> float:
@@ -315,6 +336,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     live = _live(args, "drhcc run")
+    _clock(args, args.transport)  # checked before anything starts
     progress = Progress(scenario.duration)
     try:
         if args.transport == "local":
@@ -331,6 +353,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             from sim.launcher import Launch, run_zenoh
 
             finish = _finish_on_ctrl_c() if args.hold else None
+            clock, speed = _clock(args)
             result = run_zenoh(
                 SimConfig(
                     scenario,
@@ -341,6 +364,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     stale_limit=args.stale_limit,
                     sim_grace=_sim_grace(args),
                     scene_hz=scene_hz,
+                    clock=clock,
+                    speed=speed,
                 ),
                 Launch(
                     out_dir,
@@ -402,6 +427,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scene_hz = _scene_hz(args)
     out_dir = Path(args.out) if args.out else default_out_dir(scenario.name)
     secure = _secure(args)
+    clock, speed = _clock(args)
     progress = Progress(scenario.duration)
     sim_config = SimConfig(
         scenario,
@@ -412,6 +438,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         lease=args.lease / 1000,
         hold=args.hold,
         scene_hz=scene_hz,
+        clock=clock,
+        speed=speed,
     )
     live = _live(args, "drhcc sim")
     with (
@@ -607,6 +635,22 @@ def _hold_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _clock_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run on the wall clock: the simulator integrates in real time and every "
+        "robot plans on its own timer, waiting for nobody (default: lockstep)",
+    )
+    parser.add_argument(
+        "--speed",
+        type=float,
+        metavar="X",
+        help="with --realtime: sim seconds per wall second (default 1; 0.25 runs at a "
+        "quarter of wall-clock speed, for swarms the machine cannot keep up with)",
+    )
+
+
 def _live_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--live",
@@ -671,6 +715,7 @@ def _add_run(sub: Any) -> None:
     _live_option(run)
     _hold_option(run)
     _scene_option(run)
+    _clock_option(run)
     run.add_argument(
         "--max-processes",
         type=int,
@@ -696,6 +741,7 @@ def _add_sim(sub: Any) -> None:
     _net_options(sim)
     _hold_option(sim)
     _scene_option(sim)
+    _clock_option(sim)
     sim.set_defaults(func=_cmd_sim)
 
 

@@ -100,6 +100,8 @@ def summary_dict(result: RunResult) -> dict[str, Any]:
         "sim_time": last.t,
         "wall_time": result.wall_time,
         "converged": result.converged,
+        "clock": result.clock,
+        **result.realtime,
         "residual_tol": sc.residual_tol * sc.region.diameter,
         "final_residual": last.residual,
         "residual_at_0.2s": at_02[0] if at_02 else None,
@@ -161,6 +163,31 @@ def step_messages(rec: StepRecord, ids: list[int], cells: bool = True) -> dict[s
     else:  # the last update of a run (converged, out of time, or ended early)
         msgs["metrics"]["final"] = True
     return msgs
+
+
+def _clock_rows(summary: dict[str, Any]) -> list[tuple[str, Any]]:
+    """The summary table's rows of a real-time run: its robots' clocks."""
+    if summary.get("clock", "lockstep") != "realtime":
+        return [("clock", "lockstep")]
+
+    def fmt(x: float | None, spec: str = ".1f") -> str:
+        return "-" if x is None else format(x, spec)
+
+    rate, lat, age = (
+        summary[key] for key in ("control_rate_hz", "plan_latency_ms", "neighbour_age_ms")
+    )
+    kept = summary.get("ticks_kept")
+    return [
+        ("clock", "realtime"),
+        ("control rate [Hz] (median, min)", f"{fmt(rate['median'])}, {fmt(rate['min'])}"),
+        ("plan latency [ms] (median, p99)", f"{fmt(lat['median'])}, {fmt(lat['p99'])}"),
+        ("neighbour age [ms] (median, p99)", f"{fmt(age['median'])}, {fmt(age['p99'])}"),
+        ("speed [sim s / wall s] (achieved)", fmt(summary.get("speed_achieved"), ".3f")),
+        (
+            "overruns [ticks]",
+            f"{summary['overruns']} of {summary['ticks']} ({fmt(kept and 100 * kept)} % kept)",
+        ),
+    ]
 
 
 def _blocked_line(summary: dict[str, Any]) -> str:
@@ -319,6 +346,7 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("sim time [s]", f"{summary['sim_time']:.3f}"),
         ("wall time [s]", f"{summary['wall_time']:.2f}"),
         ("converged", summary["converged"]),
+        *_clock_rows(summary),
         ("residual [m]", f"{summary['final_residual']:.3e} (tol {summary['residual_tol']:.1e})"),
         (
             "residual at 0.2 s [m]",

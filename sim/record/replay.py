@@ -322,7 +322,9 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     # the simulator records running totals: the last update's are the run's
     dropped = {str(r): int(n) for r, n in (kept[-1][1]["metrics"].get("dropped") or {}).items()}
     stale, link, rx = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
+    clock, measured = _clock(messages, swarm)
     lock = Lockstep(scenario)  # the run's sums, through the run's own code
+    lock.moves_per_step = 1 if clock == "realtime" else None
     for step in steps:
         lock.replayed(step)
     result = lock.result(
@@ -335,6 +337,8 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         events=events,
         link=link,
         received_per_robot_step=rx.per_robot_step(),
+        clock=clock,
+        realtime=measured,
     )
     result.controller = controller
 
@@ -521,6 +525,17 @@ def _agent_reports(
         for kind, n in counts.items():
             totals[kind] = totals.get(kind, 0) + n
     return sum(stale.values()), dict(sorted(totals.items())), rx
+
+
+def _clock(messages: list[RecordedMessage], swarm: str) -> tuple[str, dict[str, Any]]:
+    """How the run's time ran, from its ``world/clock`` (lockstep when there is none: a
+    recording from before the clock was written, or of an in-process run)."""
+    topic = f"drhcc/{swarm}/world/clock"
+    last = next((m.decode() for m in reversed(messages) if m.topic == topic), None)
+    if last is None:
+        return "lockstep", {}
+    fields = {k: v for k, v in last.items() if k not in ("v", "t", "clock")}
+    return str(last["clock"]), fields
 
 
 def _world_events(
