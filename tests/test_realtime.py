@@ -82,9 +82,7 @@ def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> No
     their own timers converge to the scenario's tolerance; the summary says how the
     clocks ran, and the recording replays to the same trajectory and the same numbers."""
     out = tmp_path / "run"
-    done = drhcc(
-        "run", "paper-gaussian-20", "--realtime", "--speed", str(SPEED), "--out", str(out)
-    )
+    done = drhcc("run", "paper-gaussian-20", "--realtime", "--speed", str(SPEED), "--out", str(out))
     assert done.returncode == 0, done.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["converged"] and summary["final_residual"] < summary["residual_tol"]
