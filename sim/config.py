@@ -64,6 +64,13 @@ class SimConfig:
         return self.clock == "realtime"
 
     @property
+    def step_time(self) -> float:
+        """[s] sim time per step k of the simulator's messages: h_c in lockstep (an
+        update), dt in real time (a sensing tick)."""
+        p = self.scenario.params
+        return p.dt if self.realtime else p.h_c
+
+    @property
     def truth_limit(self) -> int:
         """[steps k] how old an agent's message may be and still be checked against the
         truth: the staleness rule's limit in lockstep; in real time, where step k is a

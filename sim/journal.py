@@ -40,6 +40,9 @@ class Journal:
     scenario: Scenario
     swarm: str
     scene_hz: float  # [1/s of sim time] the scene and world/cells (first, last always)
+    #: [s] sim time per step k: h_c in lockstep (an update), dt in real time (a tick);
+    #: None: h_c
+    step_time: float | None = None
     events: list[tuple[float, str]] = field(default_factory=list)  # (t [s], text) markers
     #: robot -> its neighbours at the last update (a change is a world event)
     neighbour_sets: dict[int, tuple[int, ...]] = field(default_factory=dict)
@@ -51,9 +54,14 @@ class Journal:
     def prefix(self) -> str:
         return protocol.key(self.swarm)
 
+    @property
+    def tick(self) -> float:
+        """[s] sim time per step k (``step_time``, else h_c)."""
+        return self.scenario.params.h_c if self.step_time is None else self.step_time
+
     def sim_time_ns(self, k: int) -> int:
-        """[ns] the sim time t_k = k h_c of update k."""
-        return int(round(k * self.scenario.params.h_c * 1e9))
+        """[ns] the sim time t_k = k tick of step k."""
+        return int(round(k * self.tick * 1e9))
 
     def raw(self, key: str, payload: bytes, log_time_ns: int, k: int) -> None:
         """One sample verbatim, during update k; its wall and CPU time add to
@@ -74,7 +82,7 @@ class Journal:
         write_log(
             self.recorder,
             self.swarm,
-            k * self.scenario.params.h_c,
+            k * self.tick,
             f"{kind} {key}",
             log_time_ns=log_time_ns,
             publish_time_ns=self.sim_time_ns(k),
@@ -141,8 +149,7 @@ class Journal:
         if self.recorder is None:
             return
         t_ns = int(round(rec.t * 1e9))
-        h_c = self.scenario.params.h_c
-        scene = scene_due(rec.k, h_c, self.scene_hz, final=rec.plans is None)
+        scene = scene_due(rec.k, self.tick, self.scene_hz, final=rec.plans is None)
         for kind, payload in step_messages(rec, rec.ids, cells=scene).items():
             if kind == "metrics":
                 payload = {

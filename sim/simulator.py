@@ -82,7 +82,8 @@ def scenario_message(
 
 def stop_message(sim: str, k: int, h_c: float) -> bytes:
     """The ``sim/control`` ``stop`` of the simulator ``sim`` (its token's nonce) at step
-    k (t = k h_c [s]): agents leave on it, and on no one else's (docs/reliability.md)."""
+    k (t = k h_c [s]; h_c: the sim time per step, dt in real time): agents leave on it,
+    and on no one else's (docs/reliability.md)."""
     return protocol.encode("control", k, k * h_c, cmd="stop", sim=sim)
 
 
@@ -150,7 +151,7 @@ class Simulator:
     def __post_init__(self) -> None:
         cfg = self.config
         self.truth = Truth.of(cfg.scenario, cfg.truth_limit, cfg.realtime)
-        self.journal = Journal(self.recorder, cfg.scenario, cfg.swarm, cfg.scene_hz)
+        self.journal = Journal(self.recorder, cfg.scenario, cfg.swarm, cfg.scene_hz, cfg.step_time)
         hook = self.on_request
         requests = None if hook is None else partial(hook, self)
         self.inbox = Inbox(cfg.swarm, self.journal, self.members, self.truth, requests)
@@ -245,7 +246,7 @@ class Simulator:
         """A new link-fault table (a runtime fault): the agents get it on ``sim/faults``
         before the next step's poses, late joiners with the scenario."""
         self.links.table = table
-        message = self.links.message(self.k, self.scenario.params.h_c, self.bus.nonce)
+        message = self.links.message(self.k, self.config.step_time, self.bus.nonce)
         self.put(f"{self.prefix}/sim/faults", message)
 
     def fault_until(self, t: float) -> None:
@@ -306,7 +307,7 @@ class Simulator:
 
     def stop_payload(self) -> bytes:
         """This simulator's ``stop`` at the current step (agents check who sends it)."""
-        return stop_message(self.bus.nonce, self.k, self.scenario.params.h_c)
+        return stop_message(self.bus.nonce, self.k, self.config.step_time)
 
     def close_payload(self, k: int, t: float, due: list[int] | None = None) -> bytes:
         """This simulator's ``close`` of step k at t [s]: in part (``due``: the robots

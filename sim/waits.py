@@ -182,7 +182,7 @@ class Waits:
                 robots |= self.outage.robots
             self.outage = Outage(robots, now, self.config.lease, self.config.sim_grace)
             if frozen >= self.config.lease:  # the links ran out (a shorter one: a hiccup)
-                t = self.inbox.k * self.config.scenario.params.h_c
+                t = self.inbox.k * self.config.step_time
                 self.journal.event(
                     t, f"the simulator did not run for {frozen:.1f} s", kind="outage"
                 )

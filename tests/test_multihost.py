@@ -81,16 +81,19 @@ SWARMS = {
     # mutual TLS and the router's access control, one identity per host: the same
     # trajectory as in process (which the plain run equals too)
     "20-secure": (SCENARIO, "0-9", "10-19", 0.5),
+    # every robot on its own timer, the simulator on the wall clock at a quarter speed:
+    # the 20 converge (a real-time run is not the in-process run to the bit)
+    "20-realtime": (SCENARIO, "0-9", "10-19", None),
 }
 
 
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("size", list(SWARMS))
 def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, size: str) -> None:
-    """20 robots on two agent hosts converge; 200 robots step in lockstep for 25 updates
-    and equal the in-process run to the bit, and so do 20 robots of a secure swarm (each
-    host with its own certificate, the router's name its address on the bridge). The sim
-    host records every robot's plans."""
+    """20 robots on two agent hosts converge, in lockstep and in real time; 200 robots
+    step in lockstep for 25 updates and equal the in-process run to the bit, and so do 20
+    robots of a secure swarm (each host with its own certificate, the router's name its
+    address on the bridge). The sim host records every robot's plans."""
     scenario, ids_a, ids_b, duration = SWARMS[size]
     extra = ["--duration", str(duration)] if duration is not None else []
     out = tmp_path / "run"
@@ -98,6 +101,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     logs.mkdir()
     endpoint = f"tcp/{hosts.addr['sim']}:{PORT}"
     secure: list[str] = []
+    clock = ["--realtime", "--speed", "0.25"] if size.endswith("realtime") else []
     if size.endswith("secure"):
         from sim.keys import make_keys
 
@@ -111,7 +115,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
             "sim",
             [
                 "-m", "sim.cli", "sim", scenario, "--listen", endpoint, "--swarm", SWARM,
-                "--out", str(out), "--startup-timeout", "120", *extra, *secure,
+                "--out", str(out), "--startup-timeout", "120", *extra, *secure, *clock,
             ],
         ),
         "agent-a": ("a", ["-m", "agents.node.agent", "--ids", ids_a, "--connect", endpoint,
@@ -163,6 +167,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     ids = list(range(int(size.split("-")[0])))
     assert summary["ids"] == ids
     assert summary["missed"] == 0
+    assert summary["clock"] == ("realtime" if clock else "lockstep")
     if duration is None:
         assert summary["converged"] is True
         assert summary["final_residual"] < summary["residual_tol"]

@@ -556,6 +556,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         print("## Bodies: the buffered Voronoi cells' cost and effect (this machine)\n")
         print(bench_bodies(quick=args.quick), flush=True)
+    elif args.suite == "realtime":
+        from sim.bench.realtime import bench_realtime
+
+        print("## Real time: robots on their own clocks, against lockstep (this machine)\n")
+        print(bench_realtime(quick=args.quick), flush=True)
     elif args.suite == "faults":
         from sim.bench.faults import bench_faults
 
@@ -873,9 +878,9 @@ def _add_bench(sub: Any) -> None:
     bench = sub.add_parser("bench", help="performance tables")
     bench.add_argument(
         "suite",
-        choices=("core", "net", "faults", "soak", "live", "bodies"),
+        choices=("core", "net", "faults", "soak", "live", "bodies", "realtime"),
         help="core: step split, swarm step, convergence; net: the Zenoh swarm; "
-        "bodies: the buffered Voronoi cells",
+        "bodies: the buffered Voronoi cells; realtime: robots on their own clocks",
     )
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
