@@ -55,11 +55,11 @@ def scenario_message(
     faults: dict[str, Any] | None = None,
     stale_limit: int = STALE_LIMIT,
     sim: str | None = None,
-    clock: str = "lockstep",
-    speed: float = 1.0,
+    clock: tuple[str, float] = ("lockstep", 1.0),
 ) -> bytes:
     """The ``sim/scenario`` payload agents fetch at start; ``sim`` names the simulator
-    (the nonce of its token ``alive/sim/<sim>``), whose controls alone agents obey."""
+    (the nonce of its token ``alive/sim/<sim>``), whose controls alone agents obey;
+    ``clock``: (how time runs, speed [sim s / wall s]), sent unless lockstep."""
     params = asdict(scenario.params)
     return protocol.encode(
         "scenario",
@@ -76,7 +76,7 @@ def scenario_message(
         stale_limit=stale_limit,
         **({"faults": faults} if faults else {}),
         **({"sim": sim} if sim is not None else {}),
-        **({"clock": clock, "speed": speed} if clock != "lockstep" else {}),
+        **({"clock": clock[0], "speed": clock[1]} if clock[0] != "lockstep" else {}),
     )
 
 
@@ -209,8 +209,7 @@ class Simulator:
                 self.links.table,
                 cfg.stale_limit,
                 self.bus.nonce,
-                cfg.clock,
-                cfg.speed,
+                (cfg.clock, cfg.speed),
             ),
         )
         self.bus.token(f"{self.prefix}/alive/sim/{self.bus.nonce}")

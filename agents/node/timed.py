@@ -14,9 +14,13 @@ first pose came. On each tick it plans from the newest data it has and waits for
 4. it publishes its position with the new plan riding on it and its centroid (under its
    tile), and its plan (for the simulator), all stamped with k_i.
 
-A tick that comes while the robot has no new pose (the simulator is behind) or that has
-passed by a whole period before the robot could take it (the process was busy) is
-skipped and counted (``overruns``). Data older than the horizon h_p = N dt is not used:
+The robots it takes into account are those the newest roster puts in the tiles of its
+view (as in lockstep). Before its first plan a robot waits, holding still and publishing
+its position, until it has heard each of them once (at most the horizon): one that
+planned before hearing its neighbours would take all of S for its cell. A tick that
+comes while the robot has no new pose (the simulator is behind) or that has passed by a
+whole period before the robot could take it (the process was busy) is skipped and
+counted (``overruns``). Data older than the horizon h_p = N dt is not used:
 a neighbour's announced plan predicts it only that far (``age_limit``).
 
 The same controller and the same vetting as in lockstep (``agents.node.receive``); the
@@ -94,6 +98,7 @@ class TimedRobot:
     position: FloatArray = field(default_factory=lambda: np.zeros(2))
     own_plan: FloatArray | None = None
     k_plan: int = -1
+    first: int = -1  # the sensing tick of its first pose taken (-1: none yet)
     ticks: int = 0  # ticks due so far
     overruns: int = 0  # of those, skipped
 
@@ -178,26 +183,57 @@ class TimedRobots:
 
     # -- one tick ------------------------------------------------------------------------
 
-    def _others(self, robot: TimedRobot, k: int) -> dict[int, tuple[int, FloatArray]]:
-        """The robots heard of at tick k: in the newest roster, token not gone, position
-        at most ``age_limit`` dt old; id -> (tick of that position, its position moved
-        on to tick k along the plan that came with it)."""
+    def _expected(self, robot: TimedRobot, k: int, position: FloatArray) -> list[int]:
+        """The robots the newest roster at tick k puts in the tiles of the robot's view
+        around ``position``, whose tokens are not gone (as in lockstep: the robots it
+        must hear)."""
+        roster = self.heard.roster_at(k)
+        if roster is None:
+            return []
+        tiles = self.setup.grid.within(position, robot.view)
+        return [j for j in roster.in_tiles(tiles) if j != robot.id and j not in self.heard.gone]
+
+    def _others(self, expected: list[int], k: int) -> dict[int, tuple[int, FloatArray]]:
+        """Of the ``expected`` robots, those with a position at most ``age_limit`` dt old
+        at tick k: id -> (tick of that position, its position moved on to tick k along
+        the plan that came with it)."""
         w, dt = self.heard, self.setup.params.dt
-        roster = w.roster_at(k)
-        members = roster.order if roster is not None else {}
         out = {}
-        for j, (k_j, p_j) in w.latest_pos.items():
-            if j == robot.id or j not in members or j in w.gone or k - k_j > self.age_limit:
+        for j in expected:
+            entry = w.latest_pos.get(j)
+            if entry is None or k - entry[0] > self.age_limit:
                 continue
+            k_j, p_j = entry
             plan = checked_plan(w, self.setup, j, k_j) if k_j in w.plans.get(j, {}) else None
             out[j] = (k_j, predicted(p_j, plan, k - k_j, dt))
         return out
+
+    def _warming_up(self, robot: TimedRobot, k: int, expected: list[int]) -> bool:
+        """Before its first plan a robot waits to have heard every robot it expects at
+        least once, for at most ``age_limit`` dt from its first pose: a robot that plans
+        before it has heard its neighbours takes all of S for its cell. Meanwhile it
+        holds still and publishes its position, so that the others hear it too."""
+        if robot.own_plan is not None:
+            return False
+        if robot.first < 0:
+            robot.first = k
+        unheard = [j for j in expected if j not in self.heard.latest_pos]
+        return bool(unheard) and k - robot.first < self.age_limit
 
     def _tick(self, robot: TimedRobot, k: int, position: FloatArray) -> None:
         """Plan from the pose of sensing tick k (the module docstring, 1-4)."""
         setup, w, m = self.setup, self.heard, self.setup.params.update_every
         t0 = time.perf_counter()
-        others = self._others(robot, k)
+        expected = self._expected(robot, k, position)
+        if self._warming_up(robot, k, expected):
+            robot.k, robot.position = k, position
+            w.remember(w.latest_pos, robot.id, k, position)
+            msg = protocol.message(
+                "position", k, k * setup.params.dt, id=robot.id, p=position.tolist()
+            )
+            self.outbox.in_tile("position", position, msg)
+            return
+        others = self._others(expected, k)
         ids = list(others)
         pts = np.array([others[j][1] for j in ids]).reshape(-1, 2)
         cell = voronoi_cell(setup.region, robot.id, position, ids, pts)
