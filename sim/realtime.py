@@ -32,10 +32,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents.arrays import FloatArray
-from agents.tessellation import tessellate
+from agents.density import Density
+from agents.tessellation import Tessellation, tessellate
+from agents.voronoi import all_cell_metrics
 from sim.lockstep import Lockstep, covered
 from sim.records import RunnerTimings
-from sim.truth import record_centroids
 
 if TYPE_CHECKING:
     from sim.simulator import Simulator
@@ -48,6 +49,16 @@ def input_at(plan: FloatArray, k_plan: int, k: int) -> FloatArray:
     if 0 <= j < len(plan):
         return np.asarray(plan[j], dtype=float)
     return np.zeros(2)
+
+
+def _metrics(cells: Tessellation, density: Density) -> tuple[FloatArray, list[float]]:
+    """The record's centroids C_i [m] and costs J_i of a tick, from the vectorised cut in
+    one batch. No agent's centroid is of this very tick, so none stands for the true one
+    (lockstep borrows the agents' exact ones, and cuts the others again with the agents'
+    own code to equal them to the bit; real time has nothing to equal)."""
+    metrics = all_cell_metrics([cells[row] for row in range(len(cells))], density)
+    centroids = np.array([m.centroid for m in metrics], dtype=float).reshape(-1, 2)
+    return centroids, [m.cost for m in metrics]
 
 
 def _percentile(values: Sequence[float], q: float) -> float | None:
@@ -149,7 +160,7 @@ class RealtimeClock:
         fallbacks = self._take_plans()
         cells = tessellate(sim.scenario.region, ids, positions)
         sim.journal.neighbours(t, cells)
-        centroids, costs, _ = record_centroids(cells, {}, sim.scenario.density)
+        centroids, costs = _metrics(cells, sim.scenario.density)
         runner = RunnerTimings(publish=published - t0, cells=time.perf_counter() - published)
         rec = lock.measure(k, t, ids, positions, cells, centroids, costs, runner)
         rec.fallbacks = fallbacks

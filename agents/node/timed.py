@@ -183,13 +183,13 @@ class TimedRobots:
 
     # -- one tick ------------------------------------------------------------------------
 
-    def _expected(self, robot: TimedRobot, k: int, position: FloatArray) -> list[int]:
+    def _expected(self, robot: TimedRobot, k: int, position: FloatArray) -> list[int] | None:
         """The robots the newest roster at tick k puts in the tiles of the robot's view
         around ``position``, whose tokens are not gone (as in lockstep: the robots it
-        must hear)."""
+        must hear); None before any roster came (its pose may overtake it)."""
         roster = self.heard.roster_at(k)
         if roster is None:
-            return []
+            return None
         tiles = self.setup.grid.within(position, robot.view)
         return [j for j in roster.in_tiles(tiles) if j != robot.id and j not in self.heard.gone]
 
@@ -225,6 +225,9 @@ class TimedRobots:
         setup, w, m = self.setup, self.heard, self.setup.params.update_every
         t0 = time.perf_counter()
         expected = self._expected(robot, k, position)
+        if expected is None:  # no roster yet: the robot does not know whom to hear
+            robot.overruns += 1
+            return
         if self._warming_up(robot, k, expected):
             robot.k, robot.position = k, position
             w.remember(w.latest_pos, robot.id, k, position)

@@ -7,8 +7,8 @@ sim time], the ticks kept and the speed achieved; then the sim time to converge 
 at the end, beside the in-process lockstep run of the same scenario (its time to
 converge, and its J at the real-time run's last sim time).
 
-Table 2: n = 20 with every agent link delayed 0, 10, 50, 100 ms (jitter half the mean)
-of wall time: the time to converge and the final J, for compatibility bounds
+Table 2: n = 20 with every agent link delayed 0, 10, 50, 100 and 300 ms (jitter half
+the mean) of wall time: the time to converge and the final J, for compatibility bounds
 delta = h_c^2 kappa from none (kappa = inf) to 1 mm, the paper's knob for trusting the
 trajectory a robot announced.
 """
@@ -30,13 +30,15 @@ from sim.scenario import Scenario, load_scenario, scenario_from_table
 #: (robots, sim duration [s], speeds [sim s / wall s]) of table 1; --quick: the first
 #: speed of each and a third of the duration
 SIZES: tuple[tuple[int, float, tuple[float, ...]], ...] = (
-    (20, 3.0, (0.5, 0.25, 0.1)),
-    (100, 0.6, (0.1, 0.05, 0.025)),
-    (1000, 0.1, (0.01, 0.005)),
+    (20, 3.0, (0.25, 0.1, 0.05)),
+    (100, 0.6, (0.05, 0.025, 0.01)),
+    (1000, 0.1, (0.005, 0.002)),
 )
-DELAYS = (0.0, 0.01, 0.05, 0.1)  # [s] of wall time, table 2
+#: [s] of wall time, table 2: the sweep asked for, and 300 ms, 3 ticks of sim time at
+#: SWEEP_SPEED
+DELAYS = (0.0, 0.01, 0.05, 0.1, 0.3)
 KAPPAS = (float("inf"), 1000.0, 100.0, 10.0)  # [1/s^2], table 2
-SWEEP_SPEED = 0.25  # [sim s / wall s] of table 2
+SWEEP_SPEED = 0.1  # [sim s / wall s] of table 2: the speed 20 robots keep up with here
 KEPT = 0.95  # the share of ticks a speed must keep to count as kept up with
 PROCESSES = 20
 
