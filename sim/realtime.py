@@ -33,6 +33,7 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.density import Density
+from agents.node.timed import input_at
 from agents.tessellation import Tessellation, tessellate
 from agents.voronoi import all_cell_metrics
 from sim.lockstep import Lockstep, covered
@@ -40,15 +41,6 @@ from sim.records import RunnerTimings
 
 if TYPE_CHECKING:
     from sim.simulator import Simulator
-
-
-def input_at(plan: FloatArray, k_plan: int, k: int) -> FloatArray:
-    """The input [m/s] a plan stamped k_plan gives over the tick [t_k, t_k + dt): u_j,
-    j = k - k_plan, zero past the horizon (and before the plan's own start)."""
-    j = k - k_plan
-    if 0 <= j < len(plan):
-        return np.asarray(plan[j], dtype=float)
-    return np.zeros(2)
 
 
 def _metrics(cells: Tessellation, density: Density) -> tuple[FloatArray, list[float]]:

@@ -12,13 +12,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.node.timed import as_of, phase_of, predicted
+from agents.node import protocol
+from agents.node.timed import as_of, input_at, phase_of, predicted
 from agents.problem import rollout, shift_and_pad
 from faults.plan import load_plan, plan_from_table
 from sim.config import SimConfig
 from sim.launcher import Launch, run_zenoh
 from sim.local import run_local
-from sim.realtime import input_at
+from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.records import RunResult
 from sim.scenario import load_scenario
@@ -108,23 +109,28 @@ def test_with_a_delay_on_every_link_the_swarm_converges_in_real_time(tmp_path: P
 
 
 def test_killing_five_of_twenty_in_real_time_the_survivors_converge(tmp_path: Path) -> None:
-    """SIGKILL 5 of 20 while every robot runs on its own timer: each leaves the world and
-    every neighbour set at once, and the 15 converge."""
+    """SIGKILL 5 of 20 while every robot runs on its own timer: each leaves the world,
+    and from the next tick on no robot's own cell (the neighbours its centroid message
+    names) has it; the 15 converge."""
     sc = load_scenario("paper-uniform-20")
     plan = load_plan("kill-5")
-    res = run_zenoh(
-        SimConfig(sc, clock="realtime", speed=SPEED), Launch(tmp_path / "out", faults=plan)
-    )
+    out = tmp_path / "out"
+    res = run_zenoh(SimConfig(sc, clock="realtime", speed=SPEED), Launch(out, faults=plan))
     killed = {3, 7, 11, 15, 19}
-    assert {r["id"] for r in res.removed} == killed and sorted(res.ids) == sorted(
-        set(range(20)) - killed
-    )
-    assert res.converged
+    assert {r["id"] for r in res.removed} == killed
+    assert sorted(res.ids) == sorted(set(range(20)) - killed) and res.converged
     gone_at = {r["id"]: r["t"] for r in res.removed}
-    for step in res.steps:
-        gone = {rid for rid, t in gone_at.items() if t <= step.t}
-        assert not gone & set(step.ids)
-        assert all(not gone & set(nbrs) for nbrs in step.neighbours)
+    dt = sc.params.dt
+    said = 0
+    msgs, _ = read_messages(out / "run.mcap")
+    for m in msgs:
+        if "/agent/" not in m.topic or not m.topic.endswith("/centroid"):
+            continue
+        for entry in protocol.decode_batch("centroid", m.data, int(m.topic.split("/")[3])):
+            gone = {rid for rid, t in gone_at.items() if t + 1.5 * dt < entry["t"]}
+            assert not gone & set(entry["neighbours"]), (entry["id"], entry["t"])
+            said += bool(gone)
+    assert said > 0  # centroids from after the kills were checked
 
 
 def test_in_lockstep_a_delay_changes_no_result(tmp_path: Path) -> None:

@@ -5,14 +5,16 @@ is ``h_c / speed`` of wall time, started at a seeded random phase of the period 
 first pose came. On each tick it plans from the newest data it has and waits for nobody:
 
 1. its newest pose p_i(t_i), stamped with the sim time t_i = k_i dt it was sensed at;
-2. every robot it heard of (in the newest roster, its token not gone) whose position is
-   at most ``age_limit`` old: that position p_j(t_j) moved on to t_i along the plan j
-   announced with it (C3): ``p_j(t_i) = p_j(t_j) + dt sum_{s < a} u_j[s]``, a = (t_i -
-   t_j) / dt (``predicted``);
-3. its cell from those positions (B2), its centroid (B3), and the controller step
-   (B5-B7) with its neighbours' newest centroids and their plans as of t_i (``as_of``);
-4. it publishes its position with the new plan riding on it and its centroid (under its
-   tile), and its plan (for the simulator), all stamped with k_i.
+2. every robot the newest roster puts in its view whose position is at most
+   ``age_limit`` old: that position p_j(t_j) moved on along the plan j announced with it
+   (C3): ``p_j(t) = p_j(t_j) + dt sum_{s < a} u_j[s]``, a = (t - t_j) / dt
+   (``predicted``);
+3. it plans for t_i + dt, the earliest its plan can act (``LEAD``): from its position
+   moved on by the input it applies now, its neighbours predicted to then, its cell
+   (B2), its centroid (B3), and the controller step (B5-B7) with its neighbours' newest
+   centroids and their plans as of then (``as_of``);
+4. it publishes its plan stamped with k_i (the input under way first, then the new
+   plan), its position with that plan riding on it and its centroid (under its tile).
 
 The robots it takes into account are those the newest roster puts in the tiles of its
 view (as in lockstep). Before its first plan a robot waits, holding still and publishing
@@ -47,6 +49,20 @@ from agents.node.receive import checked_plan, decode_pending
 from agents.node.robot import FAULT_LOG_LIMIT, Outbox, Want, first_view
 from agents.node.setup import SwarmSetup
 from agents.voronoi import cell_metrics, voronoi_cell
+
+#: [ticks] a plan acts from this many ticks after its pose at the earliest: the simulator
+#: publishes the pose of tick k, and takes the plans that came at its next tick
+LEAD = 1
+
+
+def input_at(plan: FloatArray | None, k_plan: int, k: int) -> FloatArray:
+    """The input [m/s] a plan stamped k_plan gives over the tick [t_k, t_k + dt): u_j,
+    j = k - k_plan, zero past the horizon, before the plan's start, or without a plan
+    (the simulator's rule, and the robot's own idea of what it is doing now)."""
+    j = k - k_plan
+    if plan is not None and 0 <= j < len(plan):
+        return np.asarray(plan[j], dtype=float)
+    return np.zeros(2)
 
 
 def predicted(p: FloatArray, plan: FloatArray | None, steps: int, dt: float) -> FloatArray:
@@ -236,10 +252,15 @@ class TimedRobots:
             )
             self.outbox.in_tile("position", position, msg)
             return
-        others = self._others(expected, k)
+        # the plan acts from the next tick at the earliest (the simulator applies u_j,
+        # j = k' - k): it is made for then, from where the robot will be by then
+        u_now = input_at(robot.own_plan, robot.k_plan, k)
+        at = k + LEAD
+        ahead = position + setup.params.dt * u_now  # C1 over the tick under way
+        others = self._others(expected, at)
         ids = list(others)
         pts = np.array([others[j][1] for j in ids]).reshape(-1, 2)
-        cell = voronoi_cell(setup.region, robot.id, position, ids, pts)
+        cell = voronoi_cell(setup.region, robot.id, ahead, ids, pts)
         met = cell_metrics(cell, setup.density)
         t_cell = time.perf_counter()
         nbrs, ages = [], []
@@ -250,19 +271,21 @@ class TimedRobots:
                 continue
             k_j, p_j = others[j]
             plan = checked_plan(w, setup, j, k_j) if k_j in w.plans.get(j, {}) else None
-            nbrs.append(RobotView(j, p_j, cen[1], as_of(plan, k - k_j, m)))
+            nbrs.append(RobotView(j, p_j, cen[1], as_of(plan, at - k_j, m)))
             ages.append((k - k_j) * setup.params.dt)
-        own_prev = as_of(robot.own_plan, k - robot.k_plan, m)
-        res = robot.controller.step(RobotView(robot.id, position, met.centroid, own_prev), nbrs)
+        own_prev = as_of(robot.own_plan, at - robot.k_plan, m)
+        res = robot.controller.step(RobotView(robot.id, ahead, met.centroid, own_prev), nbrs)
         if self.link is not None and (extra := self.link.extra_compute(robot.id, k)) > 0:
             time.sleep(extra)  # the injected "slow" fault: this tick takes longer
         compute = time.perf_counter() - t_cell
-        robot.k, robot.position, robot.own_plan, robot.k_plan = k, position, res.plan, k
+        # stamped with the pose's tick: the tick under way's input, then the new plan
+        plan = np.vstack([u_now, res.plan[:-LEAD]])
+        robot.k, robot.position, robot.own_plan, robot.k_plan = k, position, plan, k
         robot.view = cell.reach + setup.view_margin
         self.wants.append(Want(robot.id, setup.grid.within(position, robot.view), True))
         t = k * setup.params.dt
-        u = res.plan.tolist()
-        w.plans.setdefault(robot.id, {})[k] = res.plan
+        u = plan.tolist()
+        w.plans.setdefault(robot.id, {})[k] = plan
         w.remember(w.latest_pos, robot.id, k, position)
         w.remember(w.latest_cen, robot.id, k, met.centroid)
         for kind, fields in (
@@ -279,10 +302,17 @@ class TimedRobots:
             ),
         ):
             self.outbox.in_tile(kind, position, protocol.message(kind, k, t, id=robot.id, **fields))
-        self.outbox.plan(self._plan_message(robot, res, t, ages, compute, t_cell - t0))
+        self.outbox.plan(self._plan_message(robot, res, u, t, ages, compute, t_cell - t0))
 
     def _plan_message(
-        self, robot: TimedRobot, res: Any, t: float, ages: list[float], compute: float, cell: float
+        self,
+        robot: TimedRobot,
+        res: Any,
+        u: list[list[float]],
+        t: float,
+        ages: list[float],
+        compute: float,
+        cell: float,
     ) -> dict[str, Any]:
         """The plan of robot's tick for the simulator: stamped with its pose's tick, with
         the ages [s] of the neighbours' data it used and its timer's counts."""
@@ -293,7 +323,7 @@ class TimedRobots:
             robot.k,
             t,
             id=robot.id,
-            u=res.plan.tolist(),
+            u=u,
             fallback=res.fallback,
             cost=res.cost,
             status=res.status[:64],
