@@ -133,6 +133,29 @@ def test_killing_five_of_twenty_in_real_time_the_survivors_converge(tmp_path: Pa
     assert said > 0  # centroids from after the kills were checked
 
 
+def test_a_paused_robot_follows_its_last_plan_until_it_runs_out(tmp_path: Path) -> None:
+    """SIGSTOP robot 4 at t = 0.2 s in real time: the world keeps applying its last plan,
+    so it moves on for at most the horizon (and the tick or two its last plan was late)
+    after the pause, then stands still, as a real robot would, until its lease runs out
+    and it leaves the world; resumed, it comes back and the swarm converges."""
+    pause = {"t": 0.2, "kind": "pause", "robots": [4]}
+    resume = {"t": 0.8, "kind": "resume", "robots": [4]}
+    res = _realtime("paper-uniform-20", tmp_path, [pause, resume])
+    assert [(r["id"], r["cause"]) for r in res.removed] == [(4, "lost")]
+    assert [(a["id"], a["cause"]) for a in res.added] == [(4, "returned")] and res.converged
+    horizon = res.scenario.params.horizon
+    track = [
+        (s.k, s.positions[s.ids.index(4)])
+        for s in res.steps
+        if 4 in s.ids and pause["t"] <= s.t <= res.removed[0]["t"]
+    ]
+    k0 = track[0][0]
+    still = [p for k, p in track if k > k0 + horizon + 2]
+    assert len(still) > 5 and all(np.array_equal(p, still[0]) for p in still)
+    moved = [p for k, p in track if k <= k0 + horizon + 2]
+    assert not np.array_equal(moved[0], still[0])  # it went on along its plan first
+
+
 def test_in_lockstep_a_delay_changes_no_result(tmp_path: Path) -> None:
     """Lockstep with every agent link delayed 20 ms +- 10 ms: the waits are longer, and
     the run equals the in-process run to the bit (a late sample is waited for)."""
