@@ -174,22 +174,24 @@ def test_a_removal_is_marked_from_the_frame_of_its_event_on(
 def test_replay_writes_the_movie_of_a_truncated_recording(
     recording: Path, tmp_path: Path, uniform_run: RunResult
 ) -> None:
-    """`drhcc replay cut.mcap --movie m.gif --frames 4`: the GIF of the updates the cut
-    file still holds, at most 4 frames, and the command says where it is."""
+    """`drhcc replay cut.mcap --movie m.gif --frames F`, F one fewer than the updates the
+    cut file still holds (which chunks survive depends on the messages' sizes): the GIF
+    of those updates, F frames, and the command says where it is."""
     cut = tmp_path / "cut.mcap"
     shutil.copy(recording, cut)
     with cut.open("r+b") as f:
         f.truncate(int(0.6 * cut.stat().st_size))
     updates = len(load_recording(cut)[0].steps)
-    assert 4 < updates < len(uniform_run.steps)
+    assert 2 < updates < len(uniform_run.steps)
+    frames = updates - 1
     gif = tmp_path / "m.gif"
     out = drhcc("replay", str(cut), "--out", str(tmp_path / "rep"), "--movie", str(gif),
-                "--frames", "4", "--fps", "5", timeout=120)  # fmt: skip
+                "--frames", str(frames), "--fps", "5", timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
-    assert f"movie in {gif} (4 frames at 5 frames/s)" in out.stdout
+    assert f"movie in {gif} ({frames} frames at 5 frames/s)" in out.stdout
     with Image.open(gif) as im:
         assert (
-            getattr(im, "n_frames", 1) == 4 and im.info["duration"] == 200
+            getattr(im, "n_frames", 1) == frames and im.info["duration"] == 200
         )  # [ms] per frame at 5 fps
     frames = _frames(gif)
     assert ImageChops.difference(Image.fromarray(frames[0]), Image.fromarray(frames[-1])).getbbox()

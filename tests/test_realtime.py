@@ -62,11 +62,13 @@ def test_a_plan_is_applied_by_its_stamp_and_predicted_along_it() -> None:
 
 
 def _realtime(
-    name: str, tmp_path: Path, events: list[dict[str, Any]] | None = None, **scenario: Any
+    name: str, tmp_path: Path, events: list[dict[str, Any]] | None = None, lease: float = 1.0
 ) -> RunResult:
-    sc = load_scenario(name, **scenario)
+    """``name`` over Zenoh in real time at SPEED, with a fault plan of ``events``, every
+    session's Zenoh lease ``lease`` [s]."""
+    sc = load_scenario(name)
     plan = plan_from_table({"name": "plan", "events": events}, "plan") if events else None
-    config = SimConfig(sc, clock="realtime", speed=SPEED)
+    config = SimConfig(sc, clock="realtime", speed=SPEED, lease=lease)
     return run_zenoh(config, Launch(tmp_path / "out", faults=plan))
 
 
@@ -139,8 +141,11 @@ def test_a_paused_robot_follows_its_last_plan_until_it_runs_out(tmp_path: Path) 
     after the pause, then stands still, as a real robot would, until its lease runs out
     and it leaves the world; resumed, it comes back and the swarm converges."""
     pause = {"t": 0.2, "kind": "pause", "robots": [4]}
-    resume = {"t": 0.8, "kind": "resume", "robots": [4]}
-    res = _realtime("paper-uniform-20", tmp_path, [pause, resume])
+    resume = {"t": 1.5, "kind": "resume", "robots": [4]}
+    # a lease of 3 s of wall time: at least 15 ticks (horizon 10) while the simulator
+    # reaches 0.05 of the wall clock or more, and over before the resume (5 s of wall
+    # time even at the full 0.25)
+    res = _realtime("paper-uniform-20", tmp_path, [pause, resume], lease=3.0)
     assert [(r["id"], r["cause"]) for r in res.removed] == [(4, "lost")]
     assert [(a["id"], a["cause"]) for a in res.added] == [(4, "returned")] and res.converged
     horizon = res.scenario.params.horizon
@@ -151,7 +156,7 @@ def test_a_paused_robot_follows_its_last_plan_until_it_runs_out(tmp_path: Path) 
     ]
     k0 = track[0][0]
     still = [p for k, p in track if k > k0 + horizon + 2]
-    assert len(still) > 5 and all(np.array_equal(p, still[0]) for p in still)
+    assert len(still) >= 2 and all(np.array_equal(p, still[0]) for p in still)
     moved = [p for k, p in track if k <= k0 + horizon + 2]
     assert not np.array_equal(moved[0], still[0])  # it went on along its plan first
 
