@@ -10,6 +10,7 @@ from agents.node import protocol
 from agents.node.agent import SIM_GRACE
 from agents.node.bus import LEASE_MS
 from agents.node.heard import STALE_LIMIT
+from agents.node.setup import step_time
 from agents.tiles import TileGrid
 from sim.record.outputs import SCENE_HZ
 from sim.scenario import Scenario
@@ -65,10 +66,8 @@ class SimConfig:
 
     @property
     def step_time(self) -> float:
-        """[s] sim time per step k of the simulator's messages: h_c in lockstep (an
-        update), dt in real time (a sensing tick)."""
-        p = self.scenario.params
-        return p.dt if self.realtime else p.h_c
+        """[s] sim time per step k of the simulator's messages (``setup.step_time``)."""
+        return step_time(self.scenario.params, self.realtime)
 
     @property
     def truth_limit(self) -> int:

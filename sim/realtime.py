@@ -9,7 +9,8 @@ every sensing tick k (sim time t_k = k dt):
 4. the true cells, centroids, residual and J: the metrics of every tick, recorded;
 5. physics: each robot applies the input of the newest plan of its that has arrived, the
    one for now: ``u_j``, ``j = k - k_plan`` (a plan is stamped with the tick of the pose
-   it was made from), and holds still past the horizon (``input_at``):
+   it was made from), and holds still past the horizon
+   (``agents.node.timed.input_at``):
    ``p(t_k + dt) = p(t_k) + dt u_j``.
 
 **The physics rate is the sensing rate, 1/dt of sim time.** A plan's inputs are constant
@@ -33,7 +34,6 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.density import Density
-from agents.node.timed import input_at
 from agents.tessellation import Tessellation, tessellate
 from agents.voronoi import all_cell_metrics
 from sim.lockstep import Lockstep, covered
@@ -125,7 +125,7 @@ class RealtimeClock:
         self.stats = ClockStats(self.dt)
         #: robot -> (tick of the pose it was made from, plan (N,2) [m/s]): the newest
         self.newest: dict[int, tuple[int, FloatArray]] = {}
-        self._applied: set[tuple[int, int]] = set()  # (robot, k_plan) first applied
+        self._applied: dict[int, int] = {}  # robot -> k_plan of the plan it applies
 
     def run(self, lock: Lockstep) -> None:
         """Tick until the stop rule (converged and settled, the duration, forced)."""
@@ -192,10 +192,10 @@ class RealtimeClock:
                 self.stats.held += 1
                 continue
             k_plan, plan = entry
-            if (rid, k_plan) not in self._applied:
-                self._applied.add((rid, k_plan))
+            if self._applied.get(rid) != k_plan:  # its first input applied now
+                self._applied[rid] = k_plan
                 self.stats.plans[rid] = self.stats.plans.get(rid, 0) + 1
                 self.stats.latencies.append(k - k_plan)
-            for s in range(horizon):
-                out[row, s] = input_at(plan, k_plan, k + s)
+            j = k - k_plan  # u_j, u_j+1, ... from now on (input_at, for the horizon)
+            out[row, : horizon - j] = plan[j:]
         return out

@@ -26,6 +26,12 @@ VIEW_MARGIN_MOVES = 5.0
 CLOCKS = ("lockstep", "realtime")
 
 
+def step_time(params: ControllerParams, realtime: bool) -> float:
+    """[s] of sim time per step k of the simulator's messages: h_c in lockstep (one
+    update), dt in real time (one sensing tick)."""
+    return params.dt if realtime else params.h_c
+
+
 @dataclass(frozen=True)
 class SwarmSetup:
     """What an agent needs from the simulator's scenario message."""
@@ -52,9 +58,8 @@ class SwarmSetup:
 
     @property
     def tick(self) -> float:
-        """[s] of sim time per step k of the simulator's messages: h_c in lockstep (one
-        update), dt in real time (one sensing tick)."""
-        return self.params.dt if self.realtime else self.params.h_c
+        """[s] of sim time per step k of the simulator's messages (``step_time``)."""
+        return step_time(self.params, self.realtime)
 
     @property
     def input_bound(self) -> float:
