@@ -58,17 +58,47 @@ def scaled_into(
 
 
 @dataclass(frozen=True)
-class KeepOut:
-    """Rows A x <= b that keep a robot away from robots it has not heard this step, and
-    whether its own position obeys them (``clear``; if not, it holds still)."""
+class Guard:
+    """Over the network, with bodies: the rows A x <= b a robot keeps every predicted
+    position to at this update, in place of its neighbours' buffered rows, and whether it
+    may move at all (``clear``; if not it holds still, for the reason ``why``)."""
 
     rows: tuple[FloatArray, FloatArray]
-    clear: bool
+    clear: bool = True
+    why: str = ""
+
+
+def no_rows() -> tuple[FloatArray, FloatArray]:
+    """No rows: A (0,2), b (0,)."""
+    return np.zeros((0, 2)), np.zeros(0)
+
+
+def held(why: str) -> Guard:
+    """The robot holds still this update, for the reason ``why``."""
+    return Guard(no_rows(), False, why)
+
+
+def guard(
+    p0: FloatArray,
+    heard: FloatArray,
+    squares: Sequence[tuple[FloatArray, FloatArray]],
+    radius: float,
+    move: float,
+) -> Guard:
+    """The rows of an update whose view did not all come (docs/algorithm.md, "Bodies over
+    the network"): ``buffered_rows`` against every robot at ``heard`` (q,2) [m], the
+    positions of this step the robot's cell was cut from, and ``keep_out`` of the squares
+    of the rest of its view, 2 r + ``move`` [m] (the farthest a robot moves in one
+    update) from each."""
+    a, b = buffered_rows(p0, heard, radius)
+    out = keep_out(p0, squares, 2.0 * radius + move)
+    rows = (np.vstack([a, out.rows[0]]), np.concatenate([b, out.rows[1]]))
+    return Guard(rows, out.clear, out.why)
 
 
 def keep_out(
     p0: FloatArray, squares: Sequence[tuple[FloatArray, FloatArray]], distance: float
-) -> KeepOut:
+) -> Guard:
     """For robots known only by their tile (the step's roster says which; their position
     did not come: a partition, a lost sample): each may be anywhere in its square
     (lo, hi) [m], and move ``distance - 2 r`` before the next update. The robot at p0
@@ -87,7 +117,8 @@ def keep_out(
             n = (q - p0) / gap
             a.append(n)
             b.append(float(n @ q) - distance)
-    return KeepOut((np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float)), clear)
+    rows = (np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float))
+    return Guard(rows, clear, "" if clear else "an unheard robot is near")
 
 
 def buffered_cell(region: ConvexRegion, rows: tuple[FloatArray, FloatArray]) -> FloatArray:

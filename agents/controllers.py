@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.arrays import FloatArray
-from agents.bodies import KeepOut, buffered_rows, scaled_into
+from agents.bodies import Guard, buffered_rows, scaled_into
 from agents.params import ControllerParams
 from agents.problem import LocalProblem, rollout, shift_and_pad
 from agents.qp import QPSolver
@@ -66,7 +66,7 @@ def build_local_problem(
     neighbours: Sequence[RobotView],
     *,
     constrained: bool = True,
-    away: KeepOut | None = None,
+    guard: Guard | None = None,
 ) -> LocalProblem:
     """Problem 2's data for robot ``own`` (B5: estimated trajectories by shift-and-pad).
 
@@ -95,7 +95,7 @@ def build_local_problem(
     else:
         traj = np.zeros((0, n, 2))
         offsets = np.zeros((0, 2))
-    safe = _safe_rows(params, own, neighbours, away) if constrained else None
+    safe = _safe_rows(params, own, neighbours, guard) if constrained else None
     compat_lo = compat_hi = None
     delta = params.delta
     if constrained and not first and math.isfinite(delta):
@@ -138,10 +138,10 @@ class Controller:
         self.region = region
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], away: KeepOut | None = None
+        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
     ) -> StepResult:
-        """B5-B7 for ``own``; ``away``: robots it has not heard this step, by their tiles
-        (with bodies; ``agents.bodies.keep_out``)."""
+        """B5-B7 for ``own``; ``guard``: with bodies over the network, the rows it keeps
+        to instead of its neighbours' buffered rows (``agents.bodies.Guard``)."""
         raise NotImplementedError
 
     def _kept_safe(
@@ -149,17 +149,17 @@ class Controller:
         own: RobotView,
         neighbours: Sequence[RobotView],
         plan: FloatArray,
-        away: KeepOut | None = None,
+        guard: Guard | None = None,
     ) -> FloatArray:
         """``plan`` (N,2) [m/s] scaled down so that every position it predicts stays in the
-        robot's buffered cell and ``away`` from the robots not heard (``params.buffered``;
-        else the plan as it is); zero if the robot is not clear of them."""
+        robot's buffered cell, or in the ``guard``'s rows (``params.buffered``; else the
+        plan as it is); zero if the guard holds it still."""
         if not self.params.buffered:
             return plan
-        if away is not None and not away.clear:
+        if guard is not None and not guard.clear:
             return np.zeros_like(plan)
         p0 = np.asarray(own.position, dtype=float)
-        rows = _safe_rows(self.params, own, neighbours, away)
+        rows = _safe_rows(self.params, own, neighbours, guard)
         assert rows is not None  # buffered
         return scaled_into(p0, plan, self.params.dt, rows)
 
@@ -168,18 +168,17 @@ def _safe_rows(
     params: ControllerParams,
     own: RobotView,
     neighbours: Sequence[RobotView],
-    away: KeepOut | None,
+    guard: Guard | None,
 ) -> tuple[FloatArray, FloatArray] | None:
-    """The buffered cell's rows of ``own`` among ``neighbours`` and those keeping it
-    ``away`` from the robots not heard (None: no bodies to keep apart)."""
+    """The rows every predicted position of ``own`` keeps to: its buffered cell among
+    ``neighbours``, or the ``guard``'s rows when it has one (None: no bodies)."""
     if not params.buffered:
         return None
+    if guard is not None:
+        return guard.rows
     p0 = np.asarray(own.position, dtype=float)
     others = np.array([nb.position for nb in neighbours], dtype=float).reshape(-1, 2)
-    a, b = buffered_rows(p0, others, params.radius)
-    if away is not None:
-        a, b = np.vstack([a, away.rows[0]]), np.concatenate([b, away.rows[1]])
-    return a, b
+    return buffered_rows(p0, others, params.radius)
 
 
 class DRHCC(Controller):
@@ -190,13 +189,13 @@ class DRHCC(Controller):
         self.solver = QPSolver(params.qp_form)
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], away: KeepOut | None = None
+        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
     ) -> StepResult:
-        if away is not None and not away.clear:  # too near a robot it cannot hear
+        if guard is not None and not guard.clear:  # e.g. too near a robot it cannot hear
             plan = np.zeros((self.params.horizon, 2))
-            return StepResult(plan, True, "hold: an unheard robot is near", None)
+            return StepResult(plan, True, f"hold: {guard.why}", None)
         t0 = time.perf_counter()
-        problem = build_local_problem(self.params, self.region, own, neighbours, away=away)
+        problem = build_local_problem(self.params, self.region, own, neighbours, guard=guard)
         data = problem.staged() if self.params.qp_form == "sparse" else problem.condensed()
         t1 = time.perf_counter()
         result = self.solver.solve(data)
@@ -237,11 +236,11 @@ class LQR(Controller):
     """The same per-robot problem, unconstrained, in closed form (a linear feedback)."""
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], away: KeepOut | None = None
+        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
     ) -> StepResult:
         t0 = time.perf_counter()
         problem = build_local_problem(self.params, self.region, own, neighbours, constrained=False)
-        plan = self._kept_safe(own, neighbours, problem.unconstrained(), away)
+        plan = self._kept_safe(own, neighbours, problem.unconstrained(), guard)
         return StepResult(
             plan, False, "closed_form", problem.cost(plan), {"qp_solve": time.perf_counter() - t0}
         )
@@ -251,10 +250,10 @@ class Lloyd(Controller):
     """Cortes' gradient law u = -k_p (p - C), saturated at u_max; the plan repeats it."""
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], away: KeepOut | None = None
+        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
     ) -> StepResult:
         u = saturate(-self.params.lloyd_gain * (own.position - own.centroid), self.params.u_max)
-        plan = self._kept_safe(own, neighbours, np.tile(u, (self.params.horizon, 1)), away)
+        plan = self._kept_safe(own, neighbours, np.tile(u, (self.params.horizon, 1)), guard)
         return StepResult(plan, False, "gradient", None)
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 
 from agents.controllers import RobotView, make_controller
 from agents.node import protocol
@@ -16,7 +17,7 @@ from agents.node.receive import Receiver
 from agents.node.robot import Robots
 from agents.node.setup import setup_from_message
 from sim.local import measure
-from sim.scenario import load_scenario
+from sim.scenario import load_scenario, scenario_from_table
 from sim.simulator import scenario_message
 
 SWARM = "default"
@@ -90,3 +91,93 @@ def test_the_phases_publish_the_in_process_plans_from_what_came_alone() -> None:
         assert np.array_equal(np.array(msg["u"]), expected.plan)
     assert {w.rid for w in robots.wants} == set(HOSTED)  # their next steps' tiles
     assert dict(heard.dropped) == {}
+
+
+SIM = "1-abc-host"  # the simulator's nonce: only its closes are obeyed
+
+
+def _process(table: dict[str, Any], hosted: list[int]) -> tuple[Robots, Receiver, Any]:
+    """An agent process without I/O that hosts ``hosted``, with the scenario of ``table``
+    from the simulator SIM, whose token it has seen."""
+    sc = scenario_from_table(table, "two.toml")
+    message = scenario_message(sc, SWARM, 2.0, sim=SIM)
+    setup = setup_from_message(protocol.decode("scenario", message))
+    heard = Heard(stale_limit=setup.stale_limit)
+    robots = Robots(setup, heard, hosted, SWARM)
+    receiver = Receiver(SWARM, setup, heard, hosted, robots, lambda _: None)
+    receiver.handle(Event("alive", protocol.key(SWARM, "alive", "sim", SIM), b"", 0))
+    return robots, receiver, setup
+
+
+def _step_zero(receiver: Receiver, setup: Any, positions: np.ndarray, hosted: int) -> None:
+    """The roster of step 0 of robots 0 and 1 at ``positions`` and robot ``hosted``'s pose."""
+    world = {"ids": [0, 1], "tiles": setup.grid.indices(positions), "sim": SIM}
+    _put(receiver, ("sim", "world"), protocol.encode("world", 0, 0.0, **world))
+    pose = protocol.message("pose", 0, 0.0, id=hosted, p=positions[hosted].tolist(), sim=SIM)
+    for first, payload in protocol.batches([pose]):
+        _put(receiver, ("robot", first, "pose"), payload)
+
+
+def _plan_in(samples: list[tuple[str, bytes]], rid: int) -> np.ndarray | None:
+    """Robot rid's plan (N,2) [m/s] among a process's samples, if it is there."""
+    for key, payload in samples:
+        if key.endswith("/plan"):
+            return np.array(protocol.unpack_batch(payload, rid)[0]["u"])
+    return None
+
+
+def _deliver(receiver: Receiver, samples: list[tuple[str, bytes]], kinds: set[str]) -> None:
+    """The samples published in tiles whose kind is in ``kinds`` reach ``receiver``."""
+    for key, payload in samples:
+        if "/tile/" in key and key.rsplit("/", 1)[1] in kinds:
+            receiver.handle(Event("put", key, payload, 0))
+
+
+@pytest.mark.parametrize("missed", ["position", "centroid"])
+def test_a_robot_not_heard_in_time_is_kept_apart_from(missed: str) -> None:
+    """Two robots of 3 cm, 6.2 cm apart, both drawn to the point between them, each in
+    its own process. Robot 1 has robot 0's position and centroid in time; robot 0 misses
+    robot 1's ``missed``: its position comes only after robot 0's cut, the step closed in
+    part (a healed partition: robot 1 is in no robot 0's cell), or its centroid never
+    comes, the step closed for good (robot 1 is a neighbour without a centroid). The
+    moves they make in the update keep their centres 2 r apart at every dt step."""
+    radius = 0.03
+    positions = np.array([[0.5, 0.5], [0.562, 0.5]])
+    table = {
+        "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+        "density": {"kind": "gaussian", "center": [0.531, 0.5], "std": 0.02},
+        "robots": {"radius": radius, "positions": positions.tolist()},
+    }
+    robots_a, receiver_a, setup = _process(table, [0])
+    robots_b, receiver_b, _ = _process(table, [1])
+    _step_zero(receiver_a, setup, positions, 0)
+    _step_zero(receiver_b, setup, positions, 1)
+    robots_b.round(now=0.0)  # robot 1's position; it waits for robot 0's
+    sent_b = list(robots_b.outbox.drain())
+    if missed == "position":  # robot 0 waits for no position now
+        close = {"due": [0, 1]}
+    else:
+        _deliver(receiver_a, sent_b, {"position"})
+        close = {}  # nor for any centroid
+    _put(
+        receiver_a,
+        ("sim", "control"),
+        protocol.encode("control", 0, 0.0, cmd="close", sim=SIM, **close),
+    )
+    robots_a.round(now=0.0)  # robot 0: its position, its cell, its centroid
+    sent_a = list(robots_a.outbox.drain())
+    assert robots_a.robots[0].neighbours == (() if missed == "position" else (1,))
+    _deliver(receiver_b, sent_a, {"position", "centroid"})
+    while robots_b.round(now=0.0):  # robot 1: its cell with robot 0 in it, its plan
+        sent_b += list(robots_b.outbox.drain())
+    sent_b += list(robots_b.outbox.drain())
+    _deliver(receiver_a, sent_b, {"position"})  # late for robot 0's cut, or already in
+    while robots_a.round(now=0.0):
+        sent_a += list(robots_a.outbox.drain())
+    sent_a += list(robots_a.outbox.drain())
+    plans = [_plan_in(sent_a, 0), _plan_in(sent_b, 1)]
+    assert plans[0] is not None and plans[1] is not None
+    m, dt = setup.params.update_every, setup.params.dt
+    paths = [positions[i] + dt * np.cumsum(plan[:m], axis=0) for i, plan in enumerate(plans)]
+    gaps = np.hypot(*(paths[0] - paths[1]).T)
+    assert gaps.min() >= 2 * radius * (1 - 1e-9), gaps

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from agents.arrays import FloatArray
-from agents.bodies import KeepOut, keep_out
+from agents.bodies import Guard, buffered_rows, guard, held
 from agents.controllers import Controller, RobotView, make_controller
 from agents.node import protocol
 from agents.node.heard import Heard
@@ -89,6 +89,9 @@ class Robot:
     #: may stand for the true one); its metrics come with the others' of the round
     cell: Cell | None = None
     cell_exact: bool = False
+    #: the positions of this step its cell was cut from, by robot (its bodies' rows are
+    #: built from these alone: ``Robots._guard``)
+    fresh: dict[int, FloatArray] = field(default_factory=dict)
 
     def to_pose(self) -> None:
         """The robot leaves its step (done, given up or failed): it waits for its next
@@ -247,6 +250,7 @@ class Robots:
     def _look(self, robot: Robot, roster: Roster) -> None:
         """Hear the tiles within the robot's view (the process subscribes to new ones and
         asks for their latest samples) and expect the roster's robots in them."""
+        robot.view = max(robot.view, self.setup.contact_reach)  # bodies: see _guard
         tiles = self.setup.grid.within(robot.position, robot.view)
         self.wants.append(Want(robot.id, tiles, ask=True))  # replies come as samples do
         expected = [j for j in roster.in_tiles(tiles) if j != robot.id]
@@ -338,7 +342,9 @@ class Robots:
             self._wait_on(robot, missing)
             return False
         t0 = time.perf_counter()
-        known = {j: w.recent(w.latest_pos, j, robot.k) for j in robot.expected}
+        have = w.positions.get(robot.k, {})
+        robot.fresh = {j: have[j] for j in robot.expected if j in have}
+        known = {j: robot.fresh.get(j, w.recent(w.latest_pos, j, robot.k)) for j in robot.expected}
         others = [j for j, p in known.items() if p is not None]
         pts = np.array([known[j] for j in others]).reshape(-1, 2)
         cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
@@ -490,24 +496,29 @@ class Robots:
         arrivals = self.heard.arrivals
         return any(arrivals[j] != seen for j, seen in waiting.items())
 
-    def _away(self, robot: Robot) -> KeepOut | None:
-        """With bodies: the robots of the robot's view whose position of this step did not
-        come (a partition, a lost sample) are kept away from by their tiles, which the
-        step's roster gives (``agents.bodies.keep_out``: 2 r plus the farthest they can
-        move in one update). None when every one came, as in every exact step."""
-        setup, w = self.setup, self.heard
+    def _guard(self, robot: Robot) -> Guard | None:
+        """With bodies: the rows the robot keeps every predicted position to at this
+        update (docs/algorithm.md, "Bodies over the network"), from what its cell was cut
+        from (``Robot.fresh``), not from what came since. Every robot of its view cut in
+        with its position of this step: its buffered cell among its neighbours, whether
+        or not their centroids came. Else the buffered rows of every robot it cut in with
+        its position of this step, and the rows that keep it ``2 r + step_move`` from the
+        tiles of the rest, which the step's roster gives (``agents.bodies.guard``); it
+        holds still without that roster, or when it is nearer one of those tiles."""
+        setup = self.setup
         if not setup.params.buffered:
             return None
-        have = w.positions.get(robot.k, {})
-        roster = w.roster_at(robot.k)
-        unheard = [j for j in robot.expected if j not in have]
-        if not unheard or roster is None:
-            return None
-        squares = [
-            setup.grid.square(roster.tiles[roster.order[j]]) for j in unheard if j in roster.order
-        ]
-        distance = 2.0 * setup.params.radius + setup.step_move
-        return keep_out(robot.position, squares, distance)
+        roster = self.heard.rosters.get(robot.k) if robot.exact_view else None
+        if roster is None:  # a robot it does not know of may be near
+            return held("the step's roster did not come")
+        radius, fresh = setup.params.radius, robot.fresh
+        unheard = [j for j in robot.expected if j not in fresh]
+        if not unheard:
+            near = np.array([fresh[j] for j in robot.neighbours]).reshape(-1, 2)
+            return Guard(buffered_rows(robot.position, near, radius))
+        squares = [setup.grid.square(roster.tiles[roster.order[j]]) for j in unheard]
+        cut_in = np.array(list(fresh.values())).reshape(-1, 2)
+        return guard(robot.position, cut_in, squares, radius, setup.step_move)
 
     def _solve(self, robot: Robot, now: float) -> None:
         w = self.heard
@@ -519,7 +530,7 @@ class Robots:
             if p is not None and c is not None:
                 nbrs.append(RobotView(j, p, c, neighbour_plan(w, self.setup, j, robot.k)))
         t0 = time.perf_counter()
-        res = robot.controller.step(own, nbrs, self._away(robot))
+        res = robot.controller.step(own, nbrs, self._guard(robot))
         if self.link is not None and (extra := self.link.extra_compute(robot.id, robot.k)) > 0:
             time.sleep(extra)  # the injected "slow" fault: this step takes longer
         compute = time.perf_counter() - t0

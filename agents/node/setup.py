@@ -73,6 +73,14 @@ class SwarmSetup:
         return math.sqrt(2.0) * p.u_max * p.update_every * p.dt
 
     @property
+    def contact_reach(self) -> float:
+        """[m] with bodies, the farthest apart two robots may be at an update and still
+        come within 2 r of each other before the next: 2 r + 2 step_move (each moves at
+        most step_move). Every robot's view reaches this far (0: points)."""
+        p = self.params
+        return 2.0 * p.radius + 2.0 * self.step_move if p.buffered else 0.0
+
+    @property
     def view_margin(self) -> float:
         """[m] added to a cell's reach: VIEW_MARGIN_MOVES step moves."""
         return VIEW_MARGIN_MOVES * self.step_move
