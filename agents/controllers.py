@@ -151,9 +151,11 @@ class Controller:
         plan: FloatArray,
         guard: Guard | None = None,
     ) -> FloatArray:
-        """``plan`` (N,2) [m/s] scaled down so that every position it predicts stays in the
-        robot's buffered cell, or in the ``guard``'s rows (``params.buffered``; else the
-        plan as it is); zero if the guard holds it still."""
+        """``plan`` (N,2) [m/s] with bodies (``params.buffered``; else the plan as it is):
+        each input saturated into the box |u|_inf <= u_max (a body's move per update must
+        be bounded: the rows over the network count on it), then scaled down so that every
+        position it predicts stays in S and in the robot's buffered cell, or the
+        ``guard``'s rows; zero if the guard holds it still."""
         if not self.params.buffered:
             return plan
         if guard is not None and not guard.clear:
@@ -161,7 +163,8 @@ class Controller:
         p0 = np.asarray(own.position, dtype=float)
         rows = _safe_rows(self.params, own, neighbours, guard)
         assert rows is not None  # buffered
-        return scaled_into(p0, plan, self.params.dt, rows)
+        in_s = (np.vstack([rows[0], self.region.A]), np.concatenate([rows[1], self.region.b]))
+        return scaled_into(p0, saturate(plan, self.params.u_max), self.params.dt, in_s)
 
 
 def _safe_rows(

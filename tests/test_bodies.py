@@ -98,8 +98,9 @@ def test_a_scaled_plan_stays_in_the_cell_and_a_projection_is_the_nearest_point()
 @pytest.mark.parametrize("kind", ["drhcc", "lqr", "lloyd"])
 def test_every_controller_keeps_its_plan_in_the_buffered_cell(kind: str) -> None:
     """One step of each per-robot controller, robots packed at 2.2 r and pulled towards a
-    density past them: every position the plan predicts is in the robot's buffered cell
-    (with safety none, some of lloyd's are not)."""
+    density past them: every input is in the box |u|_inf <= u_max (LQR's too, which is
+    unconstrained without bodies) and every position the plan predicts is in S and in the
+    robot's buffered cell (with safety none, some of lloyd's are not)."""
     region = ConvexRegion.box(0.0, 0.0, 1.0, 1.0)
     grid = np.array([[0.3 + 0.066 * i, 0.3 + 0.066 * j] for i in range(4) for j in range(4)])
     cells = all_cells(region, list(range(16)), grid)
@@ -110,7 +111,10 @@ def test_every_controller_keeps_its_plan_in_the_buffered_cell(kind: str) -> None
         nbrs = [views[j] for j in cell.neighbours]
         plan = make_controller(params, region).step(views[i], nbrs).plan
         a, b = buffered_rows(grid[i], grid[list(cell.neighbours)], RADIUS)
-        assert np.all(rollout(grid[i], plan, params.dt) @ a.T <= b + 1e-7), (kind, i)
+        predicted = rollout(grid[i], plan, params.dt)
+        assert np.all(predicted @ a.T <= b + 1e-7), (kind, i)
+        assert np.all(region.contains(predicted, tol=1e-9)), (kind, i)
+        assert np.max(np.abs(plan)) <= params.u_max * (1 + 1e-6), (kind, i)
     unsafe = replace(params, kind="lloyd", safety="none")
     moves = [
         rollout(grid[i], make_controller(unsafe, region).step(views[i], []).plan, unsafe.dt)

@@ -540,7 +540,7 @@ class Robots:
         # cover the view from wherever the robot is next (one step move away): a tile
         # first wanted at the next pose would be asked for with a get, which a busy
         # process may not answer in time
-        reach = robot.view + self.setup.step_move
+        reach = max(robot.view, self.setup.contact_reach) + self.setup.step_move
         self.wants.append(Want(robot.id, self.setup.grid.within(robot.position, reach), False))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan

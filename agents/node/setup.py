@@ -76,7 +76,8 @@ class SwarmSetup:
     def contact_reach(self) -> float:
         """[m] with bodies, the farthest apart two robots may be at an update and still
         come within 2 r of each other before the next: 2 r + 2 step_move (each moves at
-        most step_move). Every robot's view reaches this far (0: points)."""
+        most step_move). Every robot's view reaches this far (0 without the buffered
+        cells' safety)."""
         p = self.params
         return 2.0 * p.radius + 2.0 * self.step_move if p.buffered else 0.0
 
