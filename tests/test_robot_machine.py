@@ -15,7 +15,7 @@ from agents.node.bus import Event
 from agents.node.heard import Heard
 from agents.node.receive import Receiver
 from agents.node.robot import Robots
-from agents.node.setup import setup_from_message
+from agents.node.setup import SwarmSetup, setup_from_message
 from sim.local import measure
 from sim.scenario import load_scenario, scenario_from_table
 from sim.simulator import scenario_message
@@ -96,7 +96,7 @@ def test_the_phases_publish_the_in_process_plans_from_what_came_alone() -> None:
 SIM = "1-abc-host"  # the simulator's nonce: only its closes are obeyed
 
 
-def _process(table: dict[str, Any], hosted: list[int]) -> tuple[Robots, Receiver, Any]:
+def _process(table: dict[str, Any], hosted: list[int]) -> tuple[Robots, Receiver, SwarmSetup]:
     """An agent process without I/O that hosts ``hosted``, with the scenario of ``table``
     from the simulator SIM, whose token it has seen."""
     sc = scenario_from_table(table, "two.toml")
@@ -109,7 +109,7 @@ def _process(table: dict[str, Any], hosted: list[int]) -> tuple[Robots, Receiver
     return robots, receiver, setup
 
 
-def _step_zero(receiver: Receiver, setup: Any, positions: np.ndarray, hosted: int) -> None:
+def _step_zero(receiver: Receiver, setup: SwarmSetup, positions: np.ndarray, hosted: int) -> None:
     """The roster of step 0 of robots 0 and 1 at ``positions`` and robot ``hosted``'s pose."""
     world = {"ids": [0, 1], "tiles": setup.grid.indices(positions), "sim": SIM}
     _put(receiver, ("sim", "world"), protocol.encode("world", 0, 0.0, **world))

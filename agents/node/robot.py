@@ -167,11 +167,11 @@ def first_view(setup: SwarmSetup, rid: int) -> tuple[float, Want | None]:
     cell is cut (no tiles wanted before: it has no position yet)."""
     starts = dict(zip(setup.ids, setup.positions, strict=False))
     if rid not in starts:
-        return FIRST_VIEW_TILES * setup.grid.side, None
+        return setup.view_at_least(FIRST_VIEW_TILES * setup.grid.side), None
     others = [j for j in starts if j != rid]
     pts = np.array([starts[j] for j in others]).reshape(-1, 2)
     cell = voronoi_cell(setup.region, rid, starts[rid], others, pts)
-    view = cell.reach + setup.view_margin
+    view = setup.view_at_least(cell.reach + setup.view_margin)
     return view, Want(rid, setup.grid.within(starts[rid], view), False)
 
 
@@ -250,7 +250,6 @@ class Robots:
     def _look(self, robot: Robot, roster: Roster) -> None:
         """Hear the tiles within the robot's view (the process subscribes to new ones and
         asks for their latest samples) and expect the roster's robots in them."""
-        robot.view = max(robot.view, self.setup.contact_reach)  # bodies: see _guard
         tiles = self.setup.grid.within(robot.position, robot.view)
         self.wants.append(Want(robot.id, tiles, ask=True))  # replies come as samples do
         expected = [j for j in roster.in_tiles(tiles) if j != robot.id]
@@ -344,14 +343,16 @@ class Robots:
         t0 = time.perf_counter()
         have = w.positions.get(robot.k, {})
         robot.fresh = {j: have[j] for j in robot.expected if j in have}
-        known = {j: robot.fresh.get(j, w.recent(w.latest_pos, j, robot.k)) for j in robot.expected}
+        known = {
+            j: have[j] if j in have else w.recent(w.latest_pos, j, robot.k) for j in robot.expected
+        }
         others = [j for j, p in known.items() if p is not None]
         pts = np.array([known[j] for j in others]).reshape(-1, 2)
         cell = voronoi_cell(self.setup.region, robot.id, robot.position, others, pts)
         certified = cell.reach <= robot.view
         if not certified and not over:
             # the cell may depend on robots in tiles not heard: widen, ask, cut again
-            robot.view = cell.reach + self.setup.view_margin
+            robot.view = self.setup.view_at_least(cell.reach + self.setup.view_margin)
             roster = w.roster_at(robot.k)
             self._look(robot, roster or Roster.of(robot.k, [], []))
             return True
@@ -465,7 +466,7 @@ class Robots:
             cost=met.cost,
             exact=robot.cell_exact,
         )
-        robot.view = cell.reach + self.setup.view_margin  # for the next step
+        robot.view = self.setup.view_at_least(cell.reach + self.setup.view_margin)  # next step
         robot.cell = None
         self._enter(robot, "centroids", now)
         return True
@@ -540,7 +541,7 @@ class Robots:
         # cover the view from wherever the robot is next (one step move away): a tile
         # first wanted at the next pose would be asked for with a get, which a busy
         # process may not answer in time
-        reach = max(robot.view, self.setup.contact_reach) + self.setup.step_move
+        reach = robot.view + self.setup.step_move
         self.wants.append(Want(robot.id, self.setup.grid.within(robot.position, reach), False))
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan

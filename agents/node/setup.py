@@ -86,6 +86,11 @@ class SwarmSetup:
         """[m] added to a cell's reach: VIEW_MARGIN_MOVES step moves."""
         return VIEW_MARGIN_MOVES * self.step_move
 
+    def view_at_least(self, view: float) -> float:
+        """[m] a robot's view: ``view`` [m], and with bodies at least ``contact_reach``
+        (the rows of agents.node.robot.Robots._guard need every robot that near)."""
+        return max(view, self.contact_reach)
+
 
 def setup_from_message(msg: dict[str, Any]) -> SwarmSetup:
     """Build region, density and params from a decoded ``sim/scenario`` message; every
