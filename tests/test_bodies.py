@@ -129,6 +129,22 @@ def test_every_controller_keeps_its_plan_in_the_buffered_cell(kind: str) -> None
     )
 
 
+def test_a_scaled_plan_stays_in_s() -> None:
+    """With bodies, a robot 0.1 m from S's edge pulled to a density at the edge: every
+    position Lloyd's scaled plan predicts is in S (the plan repeats its saturated input
+    over the horizon, which would carry it 0.1 m past the edge)."""
+    region = ConvexRegion.box(0.0, 0.0, 1.0, 1.0)
+    starts = np.array([[0.9, 0.5], [0.5, 0.5]])
+    edge = {"kind": "gaussian", "center": [0.99, 0.5], "std": 0.02}
+    cells = all_cells(region, [0, 1], starts)
+    centroids = [m.centroid for m in all_cell_metrics(cells, density_from_table(edge))]
+    params = ControllerParams(kind="lloyd", radius=RADIUS, u_max=2.0, lloyd_gain=50.0)
+    views = [RobotView(i, starts[i], centroids[i], None) for i in range(2)]
+    plan = make_controller(params, region).step(views[0], [views[1]]).plan
+    assert np.any(plan != 0.0)  # it moves towards the edge
+    assert np.all(region.contains(rollout(starts[0], plan, params.dt), tol=1e-9))
+
+
 def _pairs_closer(positions: np.ndarray, distance: float) -> int:
     """Every pair, the plain way: how many are closer than ``distance`` [m]."""
     d = np.linalg.norm(positions[:, None] - positions[None], axis=2)

@@ -90,7 +90,7 @@ class Robot:
     cell: Cell | None = None
     cell_exact: bool = False
     #: the positions of this step its cell was cut from, by robot (its bodies' rows are
-    #: built from these alone: ``Robots._guard``)
+    #: built from these alone: ``guard_of``)
     fresh: dict[int, FloatArray] = field(default_factory=dict)
 
     def to_pose(self) -> None:
@@ -173,6 +173,30 @@ def first_view(setup: SwarmSetup, rid: int) -> tuple[float, Want | None]:
     cell = voronoi_cell(setup.region, rid, starts[rid], others, pts)
     view = setup.view_at_least(cell.reach + setup.view_margin)
     return view, Want(rid, setup.grid.within(starts[rid], view), False)
+
+
+def guard_of(setup: SwarmSetup, heard: Heard, robot: Robot) -> Guard | None:
+    """With bodies: the rows the robot keeps every predicted position to at this
+    update (docs/algorithm.md, "Bodies over the network"), from what its cell was cut
+    from (``Robot.fresh``), not from what came since. Every robot of its view cut in
+    with its position of this step: its buffered cell among its neighbours, whether
+    or not their centroids came. Else the buffered rows of every robot it cut in with
+    its position of this step, and the rows that keep it ``2 r + step_move`` from the
+    tiles of the rest, which the step's roster gives (``agents.bodies.guard``); it
+    holds still without that roster, or when it is nearer one of those tiles."""
+    if not setup.params.buffered:
+        return None
+    roster = heard.rosters.get(robot.k) if robot.exact_view else None
+    if roster is None:  # a robot it does not know of may be near
+        return held("the step's roster did not come")
+    radius, fresh = setup.params.radius, robot.fresh
+    unheard = [j for j in robot.expected if j not in fresh]
+    if not unheard:
+        near = np.array([fresh[j] for j in robot.neighbours]).reshape(-1, 2)
+        return Guard(buffered_rows(robot.position, near, radius))
+    squares = [setup.grid.square(roster.tiles[roster.order[j]]) for j in unheard]
+    cut_in = np.array(list(fresh.values())).reshape(-1, 2)
+    return guard(robot.position, cut_in, squares, radius, setup.step_move)
 
 
 class Robots:
@@ -497,30 +521,6 @@ class Robots:
         arrivals = self.heard.arrivals
         return any(arrivals[j] != seen for j, seen in waiting.items())
 
-    def _guard(self, robot: Robot) -> Guard | None:
-        """With bodies: the rows the robot keeps every predicted position to at this
-        update (docs/algorithm.md, "Bodies over the network"), from what its cell was cut
-        from (``Robot.fresh``), not from what came since. Every robot of its view cut in
-        with its position of this step: its buffered cell among its neighbours, whether
-        or not their centroids came. Else the buffered rows of every robot it cut in with
-        its position of this step, and the rows that keep it ``2 r + step_move`` from the
-        tiles of the rest, which the step's roster gives (``agents.bodies.guard``); it
-        holds still without that roster, or when it is nearer one of those tiles."""
-        setup = self.setup
-        if not setup.params.buffered:
-            return None
-        roster = self.heard.rosters.get(robot.k) if robot.exact_view else None
-        if roster is None:  # a robot it does not know of may be near
-            return held("the step's roster did not come")
-        radius, fresh = setup.params.radius, robot.fresh
-        unheard = [j for j in robot.expected if j not in fresh]
-        if not unheard:
-            near = np.array([fresh[j] for j in robot.neighbours]).reshape(-1, 2)
-            return Guard(buffered_rows(robot.position, near, radius))
-        squares = [setup.grid.square(roster.tiles[roster.order[j]]) for j in unheard]
-        cut_in = np.array(list(fresh.values())).reshape(-1, 2)
-        return guard(robot.position, cut_in, squares, radius, setup.step_move)
-
     def _solve(self, robot: Robot, now: float) -> None:
         w = self.heard
         own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
@@ -531,7 +531,7 @@ class Robots:
             if p is not None and c is not None:
                 nbrs.append(RobotView(j, p, c, neighbour_plan(w, self.setup, j, robot.k)))
         t0 = time.perf_counter()
-        res = robot.controller.step(own, nbrs, self._guard(robot))
+        res = robot.controller.step(own, nbrs, guard_of(self.setup, w, robot))
         if self.link is not None and (extra := self.link.extra_compute(robot.id, robot.k)) > 0:
             time.sleep(extra)  # the injected "slow" fault: this step takes longer
         compute = time.perf_counter() - t0

@@ -88,7 +88,7 @@ class SwarmSetup:
 
     def view_at_least(self, view: float) -> float:
         """[m] a robot's view: ``view`` [m], and with bodies at least ``contact_reach``
-        (the rows of agents.node.robot.Robots._guard need every robot that near)."""
+        (the rows of agents.node.robot.guard_of need every robot that near)."""
         return max(view, self.contact_reach)
 
 
