@@ -23,6 +23,7 @@ import pytest
 
 from agents.node import protocol
 from sim.record.recording import read_messages
+from sim.record.replay import load_recording
 from tests.foxglove_log import log_text
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
 from tests.processes import ROOT, project_env
@@ -173,7 +174,6 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
         assert summary["final_residual"] < summary["residual_tol"]
     else:  # lockstep over the bridge equals the in-process run, update for update
         from sim.local import run_local
-        from sim.record.replay import load_recording
         from sim.scenario import load_scenario
 
         res, _ = load_recording(out / "run.mcap")
@@ -295,12 +295,14 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     assert set(removed) == host_b and all(r["cause"] == "lost" for r in removed.values())
     assert set(returned) == host_b and all(a["cause"] == "returned" for a in returned.values())
     assert summary["ids"] == list(range(20))
-    assert summary["final_residual"] < summary["residual_tol"]
-    assert summary["left_region"] == 0
-
-    from sim.record.replay import load_recording
-
+    # the 20 converged again: the recording has the update the watcher saw under the
+    # tolerance (not necessarily the last one: the held run ends a step or two after the
+    # watcher's Ctrl-C, and the largest distance to a centroid need not fall every update)
     res, _ = load_recording(out / "run.mcap")
+    back = max(a["t"] for a in returned.values())
+    after = [s.residual for s in res.steps if s.t >= back and len(s.ids) == 20]
+    assert min(after) < summary["residual_tol"]
+    assert summary["left_region"] == 0
     for step in res.steps:
         gone = {r for r in host_b if removed[r]["t"] <= step.t < returned[r]["t"]}
         assert not gone & set(res.step_ids(step))
