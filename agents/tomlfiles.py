@@ -1,5 +1,5 @@
 """TOML files given as a bundled name or a path: the one loader scenarios and fault
-plans share (``sim.scenario``, ``faults.plan``)."""
+plans share (``sim.world.scenario``, ``faults.plan``)."""
 
 from __future__ import annotations
 

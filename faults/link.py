@@ -30,8 +30,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.node import protocol
-from agents.node.bus import Event
+from agents.net import protocol
+from agents.net.bus import Event
 from faults.plan import LOSING_KINDS, FaultEvent, FaultPlan, plan_from_table
 
 Delivery = tuple[float, Event]  # (delay [s] wall time, the sample to deliver)

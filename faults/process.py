@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.arrays import FloatArray
-from agents.region import ConvexRegion
+from agents.geometry.region import ConvexRegion
 from faults.plan import FaultEvent
 
 SIGNALS = {

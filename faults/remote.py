@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from agents.errors import DrhccError
-from agents.node import protocol
-from agents.node.bus import AGENT_RUNTIME, Bus, host_name, make_config
-from agents.node.tls import OPERATOR, SecureDir
+from agents.net import protocol
+from agents.net.bus import AGENT_RUNTIME, Bus, host_name, make_config
+from agents.net.tls import OPERATOR, SecureDir
 from faults.process import send
 
 REPLY_TIMEOUT = 5.0  # [s] for the simulator to answer a request

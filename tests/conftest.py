@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from sim.local import run_local
-from sim.records import RunResult
-from sim.scenario import load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import load_scenario
 
 
 @pytest.fixture(scope="session")

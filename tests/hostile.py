@@ -16,7 +16,7 @@ from typing import Any
 
 import msgpack
 
-from agents.node import protocol
+from agents.net import protocol
 
 #: the message kinds a stranger forges, by key (``{id}``, ``{tx}``, ``{ty}`` filled in)
 KEYS = {

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.region import ConvexRegion
+from agents.geometry.region import ConvexRegion
 
 
 def unit_square() -> ConvexRegion:

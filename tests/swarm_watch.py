@@ -10,8 +10,8 @@ from __future__ import annotations
 import select
 import sys
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
 
 
 def main(endpoint: str, swarm: str) -> int:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import msgpack
 import pytest
 
-from agents.node import protocol, trust
+from agents.net import protocol, trust
 
 
 def _position(rid: int, k: int = 3) -> dict:

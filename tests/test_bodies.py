@@ -1,5 +1,5 @@
 """Robots with bodies: the buffered Voronoi cell keeps robots of radius r at least 2 r
-apart (agents/bodies.py), every controller keeps to it, the simulator counts collisions
+apart (agents/control/bodies.py), every controller keeps to it, the simulator counts collisions
 independently, and a scenario with bodies is checked before it runs."""
 
 from __future__ import annotations
@@ -14,23 +14,23 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.bodies import buffered_cell, buffered_rows, project, scaled_into
-from agents.controllers import RobotView, make_controller
-from agents.density import density_from_table
-from agents.params import ControllerParams
-from agents.problem import rollout
-from agents.region import ConvexRegion
-from agents.voronoi import all_cell_metrics, all_cells
+from agents.control.bodies import buffered_cell, buffered_rows, project, scaled_into
+from agents.control.controllers import RobotView, make_controller
+from agents.control.params import ControllerParams
+from agents.control.problem import rollout
+from agents.geometry.density import density_from_table
+from agents.geometry.region import ConvexRegion
+from agents.geometry.voronoi import all_cell_metrics, all_cells
 from faults.plan import plan_from_table
 from sim.cli.main import main
-from sim.config import SimConfig
-from sim.launcher import Launch, run_zenoh
-from sim.local import run_local
-from sim.membership import Membership
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.outputs import summary_dict, summary_table
 from sim.record.recording import read_messages
-from sim.records import RunResult
-from sim.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
+from sim.world.local import run_local
+from sim.world.membership import Membership
+from sim.world.records import RunResult
+from sim.world.scenario import ScenarioError, load_scenario, random_positions, scenario_from_table
 
 RADIUS = 0.03  # [m]
 PACKED = "packed-corner-30"

@@ -34,7 +34,7 @@ import pytest
 
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
-from sim.scenario import load_scenario
+from sim.world.scenario import load_scenario
 from tests.containers import ContainersUnavailable, Engine, base_image
 from tests.foxglove_log import log_text
 

@@ -7,12 +7,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.centralised import centralised_cost, solve_centralised
-from agents.controllers import DRHCC, LQR, Lloyd, RobotView, build_local_problem
-from agents.density import Uniform
-from agents.params import ControllerParams
-from agents.problem import rollout, shift_and_pad
-from agents.voronoi import all_cells, cell_metrics
+from agents.control.centralised import centralised_cost, solve_centralised
+from agents.control.controllers import DRHCC, LQR, Lloyd, RobotView, build_local_problem
+from agents.control.params import ControllerParams
+from agents.control.problem import rollout, shift_and_pad
+from agents.geometry.density import Uniform
+from agents.geometry.voronoi import all_cells, cell_metrics
 from tests.problems import random_positions, unit_square
 
 BASE: dict[str, Any] = dict(xi=10.0, eta=0.01, sigma=1.0, u_max=2.0, dt=0.01, horizon=10)

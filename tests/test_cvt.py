@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.spatial import Voronoi
 
-from sim.records import RunResult
+from sim.world.records import RunResult
 from tests.test_integrate import _reference
 from tests.test_runs import _run
 

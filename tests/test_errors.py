@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import pytest
 
-from agents.density import DensityError
+from agents.control.params import ParamsError
 from agents.errors import DrhccError
-from agents.node.protocol import ProtocolError
-from agents.params import ParamsError
-from agents.region import RegionError
+from agents.geometry.density import DensityError
+from agents.geometry.region import RegionError
+from agents.net.protocol import ProtocolError
 from faults.plan import FaultPlanError
 from faults.remote import RemoteError
-from sim.scenario import ScenarioError
-from sim.waits import StartupError
+from sim.node.waits import StartupError
+from sim.world.scenario import ScenarioError
 
 
 @pytest.mark.parametrize(

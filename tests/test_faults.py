@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from faults.plan import load_plan
-from sim.config import SimConfig
-from sim.launcher import Launch, run_zenoh
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.replay import load_recording
-from sim.records import RunResult
-from sim.scenario import Scenario, load_scenario
+from sim.world.records import RunResult
+from sim.world.scenario import Scenario, load_scenario
 from tests.processes import drhcc, reap, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +102,7 @@ def test_faults_kill_from_another_terminal(tmp_path: Path) -> None:
     import json
     import signal
 
-    from sim.launcher import free_port
+    from sim.launch.launcher import free_port
 
     port = free_port()
     # held open (no early stop, 60 s at most) until its Ctrl-C, however slow the machine

@@ -22,7 +22,7 @@ from sim.record.foxglove import METRICS_SCHEMA, log_message, write_foxglove
 from sim.record.outputs import scene_due, write_mcap
 from sim.record.recording import Recorder
 from sim.record.replay import inspect_text, load_recording
-from sim.records import RunResult
+from sim.world.records import RunResult
 
 SWARM = "local"
 SCENE_HZ = 20.0  # every 5th update at h_c = 0.01 s, plus the last

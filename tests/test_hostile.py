@@ -27,17 +27,17 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
-from agents.node.tls import SecureDir
-from sim.config import SimConfig
-from sim.keys import make_keys
-from sim.launcher import Launch, free_port, run_zenoh
-from sim.local import run_local
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
+from agents.net.tls import SecureDir
+from sim.launch.keys import make_keys
+from sim.launch.launcher import Launch, free_port, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.outputs import write_report
 from sim.record.recording import read_messages
-from sim.records import RunResult, StepRecord
-from sim.scenario import load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult, StepRecord
+from sim.world.scenario import load_scenario
 from tests.hostile import Barrage, Hostile
 
 SWARM = "hostile"

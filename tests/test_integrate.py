@@ -1,12 +1,13 @@
 """Mass, centroid and cost per density kind against an independent reference
 (docs/algorithm.md, sections 1 and 2).
 
-The reference shares no code with agents/integrate.py (nor agents/density.py): the density
-formula is written out here from the table, the polygon is cut into vertical trapezoids
-(not fanned into triangles), and each trapezoid, mapped onto the unit square, is
-integrated by scipy's adaptive cubature (a product Gauss-Kronrod rule). Its error is
-scipy's own estimate (Kronrod minus Gauss, summed over its subregions), requested below
-a relative 1e-10 of every integral; the assertions add it to what the product promises.
+The reference shares no code with agents/geometry/integrate.py (nor
+agents/geometry/density.py): the density formula is written out here from the table, the
+polygon is cut into vertical trapezoids (not fanned into triangles), and each trapezoid,
+mapped onto the unit square, is integrated by scipy's adaptive cubature (a product
+Gauss-Kronrod rule). Its error is scipy's own estimate (Kronrod minus Gauss, summed over
+its subregions), requested below a relative 1e-10 of every integral; the assertions add
+it to what the product promises.
 """
 
 from typing import Any
@@ -18,9 +19,9 @@ import scipy.integrate
 from scipy.interpolate import RegularGridInterpolator
 from shapely.geometry import Polygon, box
 
-from agents import integrate
-from agents.density import density_from_table
-from agents.voronoi import Cell, all_cells, cell_metrics
+from agents.geometry import integrate
+from agents.geometry.density import density_from_table
+from agents.geometry.voronoi import Cell, all_cells, cell_metrics
 from tests.problems import random_positions, unit_square
 
 GRID = np.array([[0.1, 0.5, 1.0, 0.2], [0.3, 2.0, 0.1, 0.0], [1.0, 0.4, 0.6, 3.0]])

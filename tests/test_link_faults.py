@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import Event
-from agents.node.protocol import key_matches
+from agents.net import protocol
+from agents.net.bus import Event
+from agents.net.protocol import key_matches
 from faults.link import LinkFaults
 from faults.plan import load_plan, plan_from_table
-from sim.config import SimConfig
-from sim.launcher import Launch, run_zenoh
-from sim.scenario import load_scenario, scenario_from_table
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
+from sim.world.scenario import load_scenario, scenario_from_table
 
 H_C = 0.01  # [s]
 
@@ -140,7 +140,7 @@ def _check_halves(res) -> None:
     """While split, each half converges to the CVT of its own robots over all of S (its
     own residual falls below the tolerance), so the halves overlap and the true residual
     grows; after the heal the whole swarm converges (checked by the caller)."""
-    from sim.groups import group_course
+    from sim.world.groups import group_course
 
     plan = load_plan("partition-halves")
     split = next(e for e in plan.events if e.kind == "partition")
@@ -161,8 +161,8 @@ def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None
     their own residual (cells of the 19) falls below the tolerance. Nobody misses a
     deadline or leaves S. (Robot 2 itself hears everyone, so the true configuration is
     not a CVT.)"""
-    from agents.node.heard import STALE_LIMIT
-    from sim.groups import group_course
+    from agents.machine.heard import STALE_LIMIT
+    from sim.world.groups import group_course
 
     sc = load_scenario("paper-uniform-20", duration=2.0)
     res = run_zenoh(

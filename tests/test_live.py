@@ -20,7 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from sim.launcher import free_port
+from sim.launch.launcher import free_port
 from sim.record.foxglove import foxglove_channels
 from sim.record.live import LiveView, parse_address
 from sim.record.recording import read_messages

@@ -17,7 +17,7 @@ from sim.record.movie import Movie, frame_steps, step_cells, write_movie
 from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder
 from sim.record.replay import WORLD_KINDS, load_recording
-from sim.records import RunResult, StepRecord
+from sim.world.records import RunResult, StepRecord
 from tests.processes import drhcc
 
 GONE = 7  # the robot removed in the zenoh-shaped recording

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.node import protocol
+from agents.net import protocol
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from tests.foxglove_log import log_text
@@ -104,7 +104,7 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     secure: list[str] = []
     clock = ["--realtime", "--speed", "0.25"] if size.endswith("realtime") else []
     if size.endswith("secure"):
-        from sim.keys import make_keys
+        from sim.launch.keys import make_keys
 
         hosts_ids = [f"host-a={ids_a}", f"host-b={ids_b}"]
         ids = list(range(int(size.split("-")[0])))
@@ -173,8 +173,8 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
         assert summary["converged"] is True
         assert summary["final_residual"] < summary["residual_tol"]
     else:  # lockstep over the bridge equals the in-process run, update for update
-        from sim.local import run_local
-        from sim.scenario import load_scenario
+        from sim.world.local import run_local
+        from sim.world.scenario import load_scenario
 
         res, _ = load_recording(out / "run.mcap")
         local = run_local(load_scenario(scenario, duration=duration))

@@ -14,15 +14,15 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
-from sim.config import SimConfig
-from sim.launcher import Launch, free_port, run_zenoh
-from sim.local import run_local
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
+from sim.launch.launcher import Launch, free_port, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
-from sim.records import RunResult
-from sim.scenario import load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import load_scenario
 from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -235,9 +235,9 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     """--stale-limit reaches every agent in the scenario message; with a limit of L a
     neighbour's data is used for L steps after its last message and then dropped (and
     not waited for); a scenario message with a negative limit is refused."""
-    from agents.node.heard import Heard
-    from agents.node.setup import setup_from_message
-    from sim.simulator import scenario_message
+    from agents.machine.heard import Heard
+    from agents.machine.setup import setup_from_message
+    from sim.node.simulator import scenario_message
 
     sc = load_scenario("paper-uniform-20")
     raw = scenario_message(sc, "default", 0.3, stale_limit=5)

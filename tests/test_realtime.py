@@ -1,6 +1,6 @@
 """Robots on their own clocks: the simulator on the wall clock applies time-indexed plans,
-every robot plans on its own timer from the newest data (agents/node/timed.py,
-sim/realtime.py), and a delay is what a network delay is to a robot; in lockstep a
+every robot plans on its own timer from the newest data (agents/machine/timed.py,
+sim/node/realtime.py), and a delay is what a network delay is to a robot; in lockstep a
 delay only makes the waits longer."""
 
 from __future__ import annotations
@@ -12,17 +12,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.node import protocol
-from agents.node.timed import as_of, input_at, phase_of, predicted
-from agents.problem import rollout, shift_and_pad
+from agents.control.problem import rollout, shift_and_pad
+from agents.machine.timed import as_of, input_at, phase_of, predicted
+from agents.net import protocol
 from faults.plan import load_plan, plan_from_table
-from sim.config import SimConfig
-from sim.launcher import Launch, run_zenoh
-from sim.local import run_local
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
-from sim.records import RunResult
-from sim.scenario import load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import load_scenario
 from tests.processes import drhcc
 
 SPEED = 0.25  # [sim s / wall s]

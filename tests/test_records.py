@@ -6,9 +6,9 @@ import dataclasses
 
 import numpy as np
 
-from sim.local import run_local
-from sim.records import StepRecord
-from sim.scenario import load_scenario
+from sim.world.local import run_local
+from sim.world.records import StepRecord
+from sim.world.scenario import load_scenario
 
 
 def test_a_step_with_no_robots_has_no_ids() -> None:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from agents.region import ConvexRegion, RegionError
+from agents.geometry.region import ConvexRegion, RegionError
 
 
 def test_half_planes_contain_exactly_the_polygon() -> None:

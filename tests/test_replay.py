@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from agents.node.args import format_ids, parse_ids
-from sim.local import run_local
 from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
@@ -22,8 +21,9 @@ from sim.record.replay import (
     replay,
     republish,
 )
-from sim.records import RunResult
-from sim.scenario import scenario_from_table
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import scenario_from_table
 from tests.processes import drhcc
 
 SAME_KEYS = (
@@ -295,7 +295,7 @@ def test_not_a_drhcc_recording_is_refused(tmp_path: Path) -> None:
 
 
 class _FakeBus:
-    """Stands in for agents.node.bus.Bus: records what is put, and whether it was closed."""
+    """Stands in for agents.net.bus.Bus: records what is put, and whether it was closed."""
 
     instances: list[_FakeBus] = []
 
@@ -324,8 +324,8 @@ def test_republish_sends_raw_samples_paced_by_log_time(
     with their bytes unchanged, spaced by dt / speed (a fake clock, so the test does not
     wait); the recorded fault request does not go out (that would inject it again)."""
     import sim.record.replay
-    from agents.node.bus import Bus, make_config
-    from sim.launcher import free_port
+    from agents.net.bus import Bus, make_config
+    from sim.launch.launcher import free_port
 
     path = tmp_path / "zenoh.mcap"
     _zenoh_recording(path, uniform_run)
@@ -358,13 +358,13 @@ def test_republish_sends_raw_samples_paced_by_log_time(
 
 def test_republish_closes_the_bus_on_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A failing publish propagates and the bus is still closed."""
-    import agents.node.bus
+    import agents.net.bus
 
     path = tmp_path / "boom.mcap"
     with Recorder(path) as rec:
         rec.write("drhcc/s/agent/1/boom", {"a": 1}, log_time_ns=0, publish_time_ns=0)
     _FakeBus.instances.clear()
-    monkeypatch.setattr(agents.node.bus, "Bus", _FakeBus)
+    monkeypatch.setattr(agents.net.bus, "Bus", _FakeBus)
     with pytest.raises(RuntimeError, match="publish failed"):
         republish(path, [], speed=1000.0)
     assert _FakeBus.instances[0].closed

@@ -1,4 +1,4 @@
-"""The robots' phases without I/O (agents/node/robot.py): fed the samples an agent
+"""The robots' phases without I/O (agents/machine/robot.py): fed the samples an agent
 process would receive, through its real receiver, and the time, they publish what the
 in-process runner computes, to the bit, and never touch a bus."""
 
@@ -9,16 +9,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.controllers import RobotView, make_controller
-from agents.node import protocol
-from agents.node.bus import Event
-from agents.node.heard import Heard
-from agents.node.receive import Receiver
-from agents.node.robot import Robots
-from agents.node.setup import SwarmSetup, setup_from_message
-from sim.local import measure
-from sim.scenario import load_scenario, scenario_from_table
-from sim.simulator import scenario_message
+from agents.control.controllers import RobotView, make_controller
+from agents.machine.heard import Heard
+from agents.machine.receive import Receiver
+from agents.machine.robot import Robots
+from agents.machine.setup import SwarmSetup, setup_from_message
+from agents.net import protocol
+from agents.net.bus import Event
+from sim.node.simulator import scenario_message
+from sim.world.local import measure
+from sim.world.scenario import load_scenario, scenario_from_table
 
 SWARM = "default"
 HOSTED = [0, 1, 2]  # one process hosting three robots: alone in the world

@@ -9,9 +9,9 @@ from functools import cache
 import numpy as np
 import pytest
 
-from sim.local import run_local
-from sim.records import RunResult
-from sim.scenario import bundled_scenarios, load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import bundled_scenarios, load_scenario
 
 
 @cache

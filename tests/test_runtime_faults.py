@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
 from faults.plan import FaultPlanError
 from faults.runtime import describe, stamp
-from sim.launcher import free_port
+from sim.launch.launcher import free_port
 from sim.record.replay import load_recording
 from tests.processes import drhcc, pid_gone, reap, start_run
 

@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import LEASE_MS
-from agents.voronoi import all_cells, cell_metrics
-from sim.config import SimConfig, tile_grid
-from sim.launcher import Launch, run_zenoh
-from sim.local import run_local
+from agents.geometry.voronoi import all_cells, cell_metrics
+from agents.net import protocol
+from agents.net.bus import LEASE_MS
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig, tile_grid
 from sim.record.recording import read_messages
-from sim.records import RunResult
-from sim.scenario import Scenario, load_scenario, scenario_from_table
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import Scenario, load_scenario, scenario_from_table
 
 
 def _steps(sc: Scenario, updates: int) -> Scenario:

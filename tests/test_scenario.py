@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.params import ControllerParams
-from sim.scenario import (
+from agents.control.params import ControllerParams
+from sim.world.scenario import (
     ScenarioError,
     bundled_scenarios,
     load_scenario,

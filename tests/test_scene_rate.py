@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from sim.config import SimConfig
-from sim.launcher import Launch, run_zenoh
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.outputs import SceneRateError, check_scene_hz, scene_due
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
-from sim.records import RunResult
-from sim.scenario import load_scenario
+from sim.world.records import RunResult
+from sim.world.scenario import load_scenario
 from tests.processes import drhcc
 
 H_C = 0.01  # [s] the bundled scenarios' update period (100 Hz)

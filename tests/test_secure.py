@@ -1,6 +1,6 @@
 """Secure mode: certificates (``drhcc keys``), mutual TLS, and the router's access control.
 
-The router here is the product's: a router-mode session with ``sim.access``'s rules,
+The router here is the product's: a router-mode session with ``sim.launch.access``'s rules,
 on loopback; the clients hold the certificates ``drhcc keys`` made. A message that the
 router should drop is followed by a legitimate one from the same session on the same
 link (a sentinel): links deliver in order, so once the sentinel is in, the forged one
@@ -20,15 +20,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
-from agents.node.tls import SecureDir, SecureDirError, common_name
-from sim.access import access_control
-from sim.config import SimConfig
-from sim.keys import make_keys, plan_identities
-from sim.launcher import Launch, free_port, run_zenoh
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
+from agents.net.tls import SecureDir, SecureDirError, common_name
+from sim.launch.access import access_control
+from sim.launch.keys import make_keys, plan_identities
+from sim.launch.launcher import Launch, free_port, run_zenoh
+from sim.node.config import SimConfig
 from sim.record.replay import republish
-from sim.scenario import load_scenario
+from sim.world.scenario import load_scenario
 from tests.processes import drhcc, pid_gone, reap, start_run
 
 SWARM = "drhcc/s"

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from agents import integrate, voronoi
-from agents.controllers import RobotView, build_local_problem
-from agents.density import density_from_table
-from agents.params import ControllerParams
-from agents.problem import LocalProblem, rollout, shift_and_pad
-from agents.qp import QPData, QPSolver
-from agents.region import ConvexRegion
-from agents.voronoi import (
+from agents.control.controllers import RobotView, build_local_problem
+from agents.control.params import ControllerParams
+from agents.control.problem import LocalProblem, rollout, shift_and_pad
+from agents.control.qp import QPData, QPSolver
+from agents.geometry import integrate, voronoi
+from agents.geometry.density import density_from_table
+from agents.geometry.region import ConvexRegion
+from agents.geometry.voronoi import (
     Cell,
     CellMetrics,
     all_cell_metrics,

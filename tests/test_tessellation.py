@@ -1,4 +1,4 @@
-"""The vectorised tessellation (agents.tessellation) against the reference voronoi_cell."""
+"""The vectorised tessellation (agents.geometry.tessellation) against the reference voronoi_cell."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from functools import cache
 import numpy as np
 import pytest
 
-from agents.region import ConvexRegion, polygon_area
-from agents.tessellation import tessellate
-from agents.voronoi import Cell, all_cells
+from agents.geometry.region import ConvexRegion, polygon_area
+from agents.geometry.tessellation import tessellate
+from agents.geometry.voronoi import Cell, all_cells
 from tests.problems import hexagon, random_positions, unit_square
 
 REGIONS = {"square": unit_square, "hexagon": hexagon}

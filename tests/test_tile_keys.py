@@ -1,9 +1,9 @@
-"""Tile keys and selectors (agents.node.protocol): a process answers a get for a tile by
+"""Tile keys and selectors (agents.net.protocol): a process answers a get for a tile by
 the tile its selector names, so that name must be exactly the tile's keys."""
 
 from __future__ import annotations
 
-from agents.node import protocol
+from agents.net import protocol
 
 SWARM = "tiles"
 

@@ -1,5 +1,5 @@
 """A stranger on the router: what the simulator and the agents check against what they
-know (agents/node/trust.py, sim/truth.py), and degenerate geometry without warnings."""
+know (agents/net/trust.py, sim/world/truth.py), and degenerate geometry without warnings."""
 
 from __future__ import annotations
 
@@ -12,27 +12,27 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents.density import density_from_table
-from agents.node import protocol, trust
-from agents.node.bus import Bus, Event, make_config
-from agents.node.heard import Heard
-from agents.node.receive import Receiver, decode_pending
-from agents.node.robot import Robots
-from agents.node.setup import setup_from_message
-from agents.params import ControllerParams
-from agents.tessellation import tessellate
-from agents.tiles import TileGrid
-from agents.voronoi import all_cell_metrics, all_cells, cell_metrics, voronoi_cell
-from sim.config import SimConfig
-from sim.launcher import STOP_GRACE, free_port, make_simulator
-from sim.local import run_local
-from sim.lockstep import Lockstep
+from agents.control.params import ControllerParams
+from agents.geometry.density import density_from_table
+from agents.geometry.tessellation import tessellate
+from agents.geometry.tiles import TileGrid
+from agents.geometry.voronoi import all_cell_metrics, all_cells, cell_metrics, voronoi_cell
+from agents.machine.heard import Heard
+from agents.machine.receive import Receiver, decode_pending
+from agents.machine.robot import Robots
+from agents.machine.setup import setup_from_message
+from agents.net import protocol, trust
+from agents.net.bus import Bus, Event, make_config
+from sim.launch.launcher import STOP_GRACE, free_port, make_simulator
+from sim.node.config import SimConfig
+from sim.node.simulator import open_recorder, scenario_message, stop_message
 from sim.record.outputs import write_report
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
-from sim.scenario import load_scenario
-from sim.simulator import open_recorder, scenario_message, stop_message
-from sim.truth import Truth
+from sim.world.local import run_local
+from sim.world.lockstep import Lockstep
+from sim.world.scenario import load_scenario
+from sim.world.truth import Truth
 from tests.problems import unit_square
 from tests.processes import pid_gone, start_run
 

@@ -8,11 +8,11 @@ from typing import Any
 import msgpack
 import pytest
 
-from agents.density import DensityError
-from agents.node import protocol
+from agents.geometry.density import DensityError
+from agents.net import protocol
 from agents.values import boolean, choice, integer, number, one_line, pair, positive, string
 from faults.plan import FaultPlanError
-from sim.scenario import ScenarioError
+from sim.world.scenario import ScenarioError
 
 
 @pytest.mark.parametrize("error", [ScenarioError, FaultPlanError, DensityError])

@@ -6,9 +6,9 @@ import shapely
 from scipy.spatial import Delaunay
 from shapely.geometry import Polygon, box
 
-from agents.density import Uniform
-from agents.region import ConvexRegion
-from agents.voronoi import all_cells, cell_metrics, voronoi_cell
+from agents.geometry.density import Uniform
+from agents.geometry.region import ConvexRegion
+from agents.geometry.voronoi import all_cells, cell_metrics, voronoi_cell
 from tests.problems import hexagon, random_positions, unit_square
 
 

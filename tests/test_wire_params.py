@@ -14,14 +14,14 @@ from typing import Any
 
 import pytest
 
-from agents.node import protocol
-from agents.node.bus import Bus, make_config
-from agents.params import ControllerParams, ParamsError
-from sim.config import SimConfig
-from sim.launcher import Launch, free_port, run_zenoh
-from sim.scenario import Scenario, load_scenario
-from sim.simulator import scenario_message
-from sim.waits import StartupError
+from agents.control.params import ControllerParams, ParamsError
+from agents.net import protocol
+from agents.net.bus import Bus, make_config
+from sim.launch.launcher import Launch, free_port, run_zenoh
+from sim.node.config import SimConfig
+from sim.node.simulator import scenario_message
+from sim.node.waits import StartupError
+from sim.world.scenario import Scenario, load_scenario
 from tests.processes import pid_gone
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,7 +99,7 @@ def test_from_mapping_names_each_key_by_its_own_prefix() -> None:
 def test_stale_limit_and_step_timeout_are_checked_where_received() -> None:
     """A scenario message with a step timeout <= 0 or a negative staleness limit is
     refused by the agent's setup, naming the field."""
-    from agents.node.setup import setup_from_message
+    from agents.machine.setup import setup_from_message
 
     sc = load_scenario(SCENARIO)
     setup = setup_from_message(protocol.decode("scenario", scenario_message(sc, "w", 0.5)))

@@ -2,19 +2,19 @@
 
 A thin loop (``AgentProcess.run``): receive, feed the robots' phases, send.
 - **receive**: every sample, through the link faults if any (a held one comes later),
-  goes to ``agents.node.receive``, which vets it into the tables of what was heard
-  (``agents.node.heard``) and tells the phases what came;
-- **feed**: ``agents.node.robot.Robots.round`` moves each due robot through as many of
+  goes to ``agents.machine.receive``, which vets it into the tables of what was heard
+  (``agents.machine.heard``) and tells the phases what came;
+- **feed**: ``agents.machine.robot.Robots.round`` moves each due robot through as many of
   its phases as its data allows (lockstep with the simulator: its ``sim/world`` says who
   is in which tile, ``robot/<id>/pose`` gives p_i(t_k); positions and centroids come by
   tile, a neighbour's plan rides on its position); in real time
-  ``agents.node.timed.TimedRobots.round`` ticks each robot whose timer is due instead;
+  ``agents.machine.timed.TimedRobots.round`` ticks each robot whose timer is due instead;
 - **send**: the tiles the robots want are subscribed to (and asked for) first, then the
-  round's messages go out, one sample per kind and tile (``agents.node.view``).
+  round's messages go out, one sample per kind and tile (``agents.machine.view``).
 
 A robot whose message misses the deadline is used with its last known data (a plan is
-shifted by its age); payloads that fail ``agents.node.protocol.decode``, or contradict
-the step's roster (``agents.node.trust``), are dropped and counted, and the count travels
+shifted by its age); payloads that fail ``agents.net.protocol.decode``, or contradict
+the step's roster (``agents.net.trust``), are dropped and counted, and the count travels
 in every plan. The process holds one liveliness token per robot, exits on its
 simulator's ``stop`` (the one the scenario names, no one else's) or when that
 simulator's token disappears, and closes its session in ``finally`` on SIGINT / SIGTERM
@@ -29,15 +29,15 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from agents.node import protocol
-from agents.node.bus import Bus, Event
-from agents.node.heard import Heard
-from agents.node.hooks import LinkFactory, LinkHook
-from agents.node.receive import Receiver
-from agents.node.robot import Robots
-from agents.node.setup import SwarmSetup
-from agents.node.timed import TimedRobots
-from agents.node.view import TileView
+from agents.machine.heard import Heard
+from agents.machine.hooks import LinkFactory, LinkHook
+from agents.machine.receive import Receiver
+from agents.machine.robot import Robots
+from agents.machine.setup import SwarmSetup
+from agents.machine.timed import TimedRobots
+from agents.machine.view import TileView
+from agents.net import protocol
+from agents.net.bus import Bus, Event
 
 STARTUP_TIMEOUT = 120.0  # [s] to find the simulator
 #: [s] how long the simulator's token may be missing (an outage of the simulator, the

@@ -8,7 +8,7 @@ import argparse
 import math
 from collections.abc import Sequence
 
-from agents.node.bus import MAX_LEASE_MS, MIN_LEASE_MS
+from agents.net.bus import MAX_LEASE_MS, MIN_LEASE_MS
 
 
 def positive_seconds(text: str) -> float:

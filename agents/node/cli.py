@@ -12,14 +12,14 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from agents.node import protocol
+from agents.machine.hooks import LinkFactory
+from agents.machine.setup import SwarmSetup, setup_from_message
+from agents.net import protocol
+from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
+from agents.net.tls import SecureDir, SecureDirError
 from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
 from agents.node.agent import __doc__ as agent_doc
 from agents.node.args import format_ids, lease_ms, parse_ids, positive_seconds
-from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
-from agents.node.hooks import LinkFactory
-from agents.node.setup import SwarmSetup, setup_from_message
-from agents.node.tls import SecureDir, SecureDirError
 
 
 def _raise_stop(signum: int, _frame: object) -> None:
@@ -96,7 +96,7 @@ def _join(
     """Subscribe to what the robots ``ids`` hear besides their tiles, and fetch the
     simulator's scenario: its message and the setup built from it."""
     prefix = protocol.key(swarm)
-    # positions and centroids come by tile (agents.node.view); neighbours' plans ride
+    # positions and centroids come by tile (agents.machine.view); neighbours' plans ride
     # on their positions: agents never subscribe to plans
     bus.subscribe(f"{prefix}/sim/world")
     bus.subscribe(f"{prefix}/sim/control")

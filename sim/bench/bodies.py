@@ -15,12 +15,12 @@ import math
 
 import numpy as np
 
-from agents.controllers import DRHCC, RobotView
-from agents.params import ControllerParams
-from agents.region import ConvexRegion
+from agents.control.controllers import DRHCC, RobotView
+from agents.control.params import ControllerParams
+from agents.geometry.region import ConvexRegion
 from sim.bench.common import table
-from sim.local import run_local
-from sim.scenario import load_scenario, scenario_from_table
+from sim.world.local import run_local
+from sim.world.scenario import load_scenario, scenario_from_table
 
 RADIUS = 0.03  # [m] in table 1
 RING = 0.2  # [m] the neighbours' distance in table 1

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.records import RunResult, StepRecord
-from sim.scenario import Scenario, load_scenario, scenario_from_table
+from sim.world.records import RunResult, StepRecord
+from sim.world.scenario import Scenario, load_scenario, scenario_from_table
 
 PAPER = (
     "paper-uniform-20",

@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.controllers import RobotView, build_local_problem
-from agents.qp import QPSolver
-from agents.voronoi import all_cells, cell_metrics, voronoi_cell
+from agents.control.controllers import RobotView, build_local_problem
+from agents.control.qp import QPSolver
+from agents.geometry.voronoi import all_cells, cell_metrics, voronoi_cell
 from sim.bench.common import PAPER, stats_us, swarm_scenario, table
-from sim.local import run_local
-from sim.records import RunResult
-from sim.scenario import Scenario, load_scenario
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import Scenario, load_scenario
 
 
 def bench_step_split(horizons: Sequence[int] = (10, 20, 50), reps: int = 200) -> str:

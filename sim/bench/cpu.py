@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim.records import StepRecord
+from sim.world.records import StepRecord
 
 #: updates left out at the start: the first ones pay for warm-up (first solves, tiles)
 WARM_UP = 2

@@ -10,16 +10,16 @@ from typing import Any
 import numpy as np
 
 from sim.bench.common import scratch, table
-from sim.records import RunResult
-from sim.scenario import load_scenario
+from sim.world.records import RunResult
+from sim.world.scenario import load_scenario
 
 
 def _fault_run(
     plan_table: dict[str, Any] | None, plan_name: str | None, duration: float, step_timeout: float
 ) -> RunResult:
     from faults.plan import load_plan, plan_from_table
-    from sim.config import SimConfig
-    from sim.launcher import Launch, run_zenoh
+    from sim.launch.launcher import Launch, run_zenoh
+    from sim.node.config import SimConfig
 
     sc = load_scenario("paper-uniform-20", duration=duration)
     plan = None
@@ -121,7 +121,7 @@ def _halves_table(res: RunResult, plan_name: str) -> str:
     only) at the split and at the heal, and when its own residual fell under tolerance;
     then the whole swarm's true residual at the same moments."""
     from faults.plan import load_plan
-    from sim.groups import group_course
+    from sim.world.groups import group_course
 
     plan = load_plan(plan_name)
     split = next(e for e in plan.events if e.kind == "partition")
@@ -167,8 +167,8 @@ def _halves_table(res: RunResult, plan_name: str) -> str:
 def bench_soak(minutes: float = 10.0) -> str:
     """A fault-free 20-robot swarm over Zenoh for ``minutes`` of wall time: any removal
     is a false one (the lease or the staleness rule fired on a healthy robot)."""
-    from sim.config import SimConfig
-    from sim.launcher import Launch, run_zenoh
+    from sim.launch.launcher import Launch, run_zenoh
+    from sim.node.config import SimConfig
 
     sc = load_scenario("paper-uniform-20")
     sc = replace(sc, duration=1e6 * sc.params.h_c, residual_tol=1e-12)

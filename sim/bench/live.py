@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from sim.bench.common import fixed_steps, median_period, scratch, table
-from sim.scenario import load_scenario
+from sim.world.scenario import load_scenario
 
 
 def watch(url: str) -> None:
@@ -49,8 +49,8 @@ def bench_live(quick: bool = False, out_root: Path | None = None) -> str:
     import subprocess
     import sys
 
-    from sim.config import SimConfig
-    from sim.launcher import Launch, run_zenoh
+    from sim.launch.launcher import Launch, run_zenoh
+    from sim.node.config import SimConfig
     from sim.record.live import LiveView
 
     has_client = importlib.util.find_spec("websockets") is not None

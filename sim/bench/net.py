@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.node.tls import SecureDir
+from agents.net.tls import SecureDir
 from sim.bench.common import fixed_steps, median_period, scratch, step_period, swarm_at_scale, table
 from sim.bench.cpu import CpuMeter
-from sim.config import DEFAULT_STEP_TIMEOUT
-from sim.local import run_local
-from sim.scenario import Scenario
+from sim.node.config import DEFAULT_STEP_TIMEOUT
+from sim.world.local import run_local
+from sim.world.scenario import Scenario
 
 #: (robots, agent processes, updates, step timeout [s]) of ``drhcc bench net``; --quick
 #: takes a fifth of the updates. Every size runs with the default step timeout: lockstep
@@ -30,8 +30,8 @@ NET_SIZES = (
 def _keys_for(sc: Scenario, procs: int, root: Path) -> SecureDir:
     """A secure directory with one agent identity per process of a plain run of sc with
     ``procs`` processes, so that both runs group the robots alike."""
-    from sim.keys import make_keys
-    from sim.launcher import agent_groups
+    from sim.launch.keys import make_keys
+    from sim.launch.launcher import agent_groups
 
     groups = agent_groups(sc.ids, sc.positions, procs)
     make_keys(root, sc.ids, [f"p{i}={','.join(map(str, g))}" for i, g in enumerate(groups)])
@@ -50,8 +50,8 @@ def bench_net(
     sizes: (robots, agent processes, updates, step deadline [s]). A step's period is its
     wall time plus the recording after it. Returns the tables as text.
     """
-    from sim.config import SimConfig
-    from sim.launcher import Launch, run_zenoh
+    from sim.launch.launcher import Launch, run_zenoh
+    from sim.node.config import SimConfig
 
     rate_rows, phase_rows, secure_rows = [], [], []
     for n, procs, updates, deadline in sizes:

@@ -23,9 +23,9 @@ from typing import Any
 
 from faults.plan import FaultPlan, plan_from_table
 from sim.bench.common import scratch, swarm_at_scale, table
-from sim.local import run_local
-from sim.records import RunResult
-from sim.scenario import Scenario, load_scenario, scenario_from_table
+from sim.world.local import run_local
+from sim.world.records import RunResult
+from sim.world.scenario import Scenario, load_scenario, scenario_from_table
 
 #: (robots, sim duration [s], speeds [sim s / wall s]) of table 1; --quick: the first
 #: speed of each and a third of the duration
@@ -49,8 +49,8 @@ def _scenario(n: int, duration: float) -> Scenario:
 
 
 def _run(sc: Scenario, speed: float, root: Path | None, plan: FaultPlan | None = None) -> RunResult:
-    from sim.config import SimConfig
-    from sim.launcher import Launch, run_zenoh
+    from sim.launch.launcher import Launch, run_zenoh
+    from sim.node.config import SimConfig
 
     config = SimConfig(sc, clock="realtime", speed=speed)
     with scratch("drhcc-bench-rt-", root) as out:

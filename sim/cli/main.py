@@ -23,21 +23,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agents.control.params import CONTROLLERS, SAFETY
 from agents.errors import DrhccError
+from agents.machine.heard import STALE_LIMIT
+from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, MIN_LEASE_MS
 from agents.node.args import lease_ms, positive_seconds, stale_limit
-from agents.node.bus import DEFAULT_ENDPOINT, LEASE_MS, MIN_LEASE_MS
-from agents.node.heard import STALE_LIMIT
-from agents.params import CONTROLLERS, SAFETY
 from faults.plan import EVENT_KINDS
-from sim.scenario import ScenarioError, bundled_scenarios, load_scenario
+from sim.world.scenario import ScenarioError, bundled_scenarios, load_scenario
 
 if TYPE_CHECKING:
-    from agents.node.bus import Bus
-    from agents.node.tls import SecureDir
+    from agents.net.bus import Bus
+    from agents.net.tls import SecureDir
     from faults.plan import FaultPlan
     from sim.record.live import LiveView
-    from sim.records import RunResult
-    from sim.scenario import Scenario
+    from sim.world.records import RunResult
+    from sim.world.scenario import Scenario
 
 EXIT_USAGE = 2
 
@@ -50,7 +50,7 @@ class UsageError(DrhccError):
 
 def _secure(args: argparse.Namespace) -> SecureDir | None:
     """The --secure directory, read and checked (a SecureDirError exits 2)."""
-    from agents.node.tls import SecureDir
+    from agents.net.tls import SecureDir
 
     return SecureDir.load(args.secure) if getattr(args, "secure", None) else None
 
@@ -92,7 +92,7 @@ def _live(args: argparse.Namespace, name: str) -> LiveView | None:
 
 def _cmd_keys(args: argparse.Namespace) -> int:
     from agents.node.args import parse_ids
-    from sim.keys import DEFAULT_ROUTER_NAMES, make_keys
+    from sim.launch.keys import DEFAULT_ROUTER_NAMES, make_keys
 
     try:
         robots = parse_ids(args.robots)
@@ -262,7 +262,7 @@ def _fault_entry(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _step_timeout(args: argparse.Namespace, plan: FaultPlan | None) -> float:
-    from sim.config import step_timeout_for
+    from sim.node.config import step_timeout_for
 
     return step_timeout_for(args.step_timeout, bool(plan and plan.loses()), args.hold)
 
@@ -340,7 +340,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     progress = Progress(scenario.duration)
     try:
         if args.transport == "local":
-            from sim.local import run_local
+            from sim.world.local import run_local
 
             result = run_local(scenario, on_step=lambda r: progress.update(r.t, r.residual))
         else:
@@ -349,8 +349,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "controller.kind: crhcc is centralised and has no agents; "
                     "use --transport local or another controller"
                 )
-            from sim.config import STARTUP_TIMEOUT, SimConfig
-            from sim.launcher import Launch, run_zenoh
+            from sim.launch.launcher import Launch, run_zenoh
+            from sim.node.config import STARTUP_TIMEOUT, SimConfig
 
             finish = _finish_on_ctrl_c() if args.hold else None
             clock, speed = _clock(args)
@@ -393,9 +393,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _sim_bus(args: argparse.Namespace, secure: SecureDir | None) -> Bus:
     """``drhcc sim``'s session: a client of ``--connect`` (it waits for that router,
     still obeying signals), else a router listening on ``--listen``."""
-    from agents.node.bus import Bus, make_config, open_client
-    from agents.node.tls import SIM
-    from sim.access import access_control
+    from agents.net.bus import Bus, make_config, open_client
+    from agents.net.tls import SIM
+    from sim.launch.access import access_control
 
     if args.connect:
         return open_client(args.connect, lease_ms=args.lease, secure=secure, identity=SIM)
@@ -416,10 +416,10 @@ def _sim_bus(args: argparse.Namespace, secure: SecureDir | None) -> Bus:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from sim.cli.progress import Progress
-    from sim.config import STARTUP_TIMEOUT, SimConfig
-    from sim.launcher import make_simulator
+    from sim.launch.launcher import make_simulator
+    from sim.node.config import STARTUP_TIMEOUT, SimConfig
+    from sim.node.simulator import open_recorder
     from sim.record.outputs import default_out_dir
-    from sim.simulator import open_recorder
 
     scenario = load_scenario(
         args.scenario, controller=args.controller, duration=args.duration, safety=args.safety
@@ -908,7 +908,7 @@ def _add_compare(sub: Any) -> None:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from sim.compare import compare
+    from sim.launch.compare import compare
     from sim.record.outputs import default_out_dir
 
     kinds = [k.strip() for k in args.controllers.split(",") if k.strip()]
@@ -925,11 +925,11 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     def run(sc: Scenario) -> RunResult:
         if args.transport == "local":
-            from sim.local import run_local
+            from sim.world.local import run_local
 
             return run_local(sc)
-        from sim.config import SimConfig
-        from sim.launcher import Launch, run_zenoh
+        from sim.launch.launcher import Launch, run_zenoh
+        from sim.node.config import SimConfig
 
         return run_zenoh(SimConfig(sc), Launch(out / sc.params.kind))
 

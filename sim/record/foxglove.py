@@ -57,7 +57,7 @@ from foxglove.messages import (
 )
 
 from sim.record.recording import JSON, PROTOBUF, Recorder, json_schema_data
-from sim.records import StepRecord
+from sim.world.records import StepRecord
 
 __all__ = [
     "FRAME_ID",

@@ -12,7 +12,7 @@ A run of more updates than ``max_frames`` is shown at ``max_frames`` updates eve
 spaced in the run (the first and the last always among them); the trails still go
 through every update. The cells of an update recorded without them (``world/cells`` is
 written at the scene rate, ``--scene-hz``) are cut again from its positions
-(agents.voronoi.all_cells, the reference), so every frame has cells.
+(agents.geometry.voronoi.all_cells, the reference), so every frame has cells.
 
 ``.gif`` is written with Pillow (it comes with matplotlib) through :class:`GifWriter`, a
 matplotlib movie writer like its PillowWriter but with one palette for every frame,
@@ -38,9 +38,9 @@ from PIL import Image
 
 from agents.arrays import FloatArray
 from agents.errors import DrhccError
-from agents.voronoi import all_cells
+from agents.geometry.voronoi import all_cells
 from sim.record.figures import draw_cells, draw_robots, map_bounds, map_figure, robot_colors
-from sim.records import RunResult, StepRecord
+from sim.world.records import RunResult, StepRecord
 
 __all__ = [
     "FPS",
@@ -118,7 +118,7 @@ def frame_steps(updates: int, max_frames: int = MAX_FRAMES) -> list[int]:
 def step_cells(result: RunResult, step: StepRecord) -> list[FloatArray]:
     """One update's cells [m], one vertex array per row of the update: the recorded
     ones, else (an update between two scene updates) cut again from the positions by
-    agents.voronoi.all_cells; a robot of unknown position gets an empty cell."""
+    agents.geometry.voronoi.all_cells; a robot of unknown position gets an empty cell."""
     cells = [np.asarray(c, dtype=float).reshape(-1, 2) for c in step.cells]
     if any(len(c) >= 3 for c in cells):
         return cells

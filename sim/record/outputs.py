@@ -14,7 +14,7 @@ from agents.errors import DrhccError
 from sim.record.figures import FigureRun, write_figures
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.recording import Recorder
-from sim.records import RunResult, StepRecord
+from sim.world.records import RunResult, StepRecord
 
 SCHEMA_VERSION = 1
 LOCAL_SWARM = "local"

@@ -28,7 +28,7 @@ What the replayed summary.json (sim/record/outputs.summary_dict) rebuilds, from 
   ``exact`` (each update's ``stale`` and ``inexact`` metrics, with ``missed`` and
   ``stale_waits``): the world channels, exactly;
 - ``left_region``: the recorded positions and plans of each update integrated again
-  (sim.lockstep.integrate, the run's own dynamics on the same numbers), exactly;
+  (sim.world.lockstep.integrate, the run's own dynamics on the same numbers), exactly;
 - ``dropped``: the last complete update's metrics (the simulator records its running
   totals, ``agents`` included);
 - ``removed``, ``added``, ``events``: the ``world/events`` channel (zenoh runs);
@@ -56,14 +56,14 @@ from typing import Any
 
 import numpy as np
 
-from agents.node import protocol
+from agents.net import protocol
+from agents.net.tls import SIM, SecureDir
 from agents.node.args import format_ids
-from agents.node.tls import SIM, SecureDir
-from sim.lockstep import Lockstep, covered, max_updates
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
-from sim.records import RunResult, RxMeter, StepRecord
-from sim.scenario import Scenario, ScenarioError, scenario_from_table
+from sim.world.lockstep import Lockstep, covered, max_updates
+from sim.world.records import RunResult, RxMeter, StepRecord
+from sim.world.scenario import Scenario, ScenarioError, scenario_from_table
 
 __all__ = [
     "WORLD_KINDS",
@@ -468,7 +468,7 @@ def republish(
     if not samples:
         _log.info("%s: no network samples to re-publish", path)
         return 0
-    from agents.node.bus import open_client  # the only module importing zenoh
+    from agents.net.bus import open_client  # the only module importing zenoh
 
     # lossless: a replay sheds no sample to a router that reads late (the swarm's DROP
     # would, after WAIT_BEFORE_DROP); and the first goes out once a subscriber is known
