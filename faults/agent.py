@@ -1,6 +1,6 @@
 """``python -m faults.agent``: an agent process that feels the plan's link faults.
 
-The same agent as ``python -m agents.node.agent`` (which knows nothing of faults), with the
+The same agent as ``python -m agents.node`` (which knows nothing of faults), with the
 link and compute faults of the simulator's plan acting on its incoming samples.
 """
 

@@ -119,9 +119,9 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
                 "--out", str(out), "--startup-timeout", "120", *extra, *secure, *clock,
             ],
         ),
-        "agent-a": ("a", ["-m", "agents.node.agent", "--ids", ids_a, "--connect", endpoint,
+        "agent-a": ("a", ["-m", "agents.node", "--ids", ids_a, "--connect", endpoint,
                           "--swarm", SWARM, *secure]),
-        "agent-b": ("b", ["-m", "agents.node.agent", "--ids", ids_b, "--connect", endpoint,
+        "agent-b": ("b", ["-m", "agents.node", "--ids", ids_b, "--connect", endpoint,
                           "--swarm", SWARM, *secure]),
     }  # fmt: skip
     procs: dict[str, subprocess.Popen[str]] = {}
@@ -246,7 +246,7 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
         for name, host, ids in (("agent-a", "a", "0-9"), ("agent-b", "b", "10-19")):
             stderr = (logs / f"{name}.err").open("w")
             files.append(stderr)
-            argv = ["-m", "agents.node.agent", "--ids", ids, "--connect", endpoint]
+            argv = ["-m", "agents.node", "--ids", ids, "--connect", endpoint]
             procs[name] = _start(hosts, host, [*argv, "--swarm", SWARM], stderr=stderr)
         until = time.monotonic() + SIM_WAIT
         while not (words := _next_line(procs["watch"], until, "step 20").split()) or not (

@@ -157,7 +157,7 @@ def test_an_agent_still_waiting_for_its_router_obeys_a_signal(sig: signal.Signal
         port = listener.getsockname()[1]
         listener.settimeout(60)
         proc = subprocess.Popen(
-            [sys.executable, "-m", "agents.node.agent", "--ids", "0"]
+            [sys.executable, "-m", "agents.node", "--ids", "0"]
             + ["--connect", f"tcp/127.0.0.1:{port}"],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
@@ -212,7 +212,7 @@ def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str)
     """`drhcc agent --ids 5-2`, or a lease too short to be safe, is refused before
     connecting."""
     out = subprocess.run(
-        [sys.executable, "-m", "agents.node.agent", *args],
+        [sys.executable, "-m", "agents.node", *args],
         cwd=ROOT,
         capture_output=True,
         text=True,

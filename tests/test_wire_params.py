@@ -128,7 +128,7 @@ def test_an_agent_refuses_bad_params_from_the_simulator(field: str, value: Any, 
             scenario_message(_bad(field, value), swarm, 0.5),
         )
         out = subprocess.run(
-            [sys.executable, "-m", "agents.node.agent", "--id", "0"]
+            [sys.executable, "-m", "agents.node", "--id", "0"]
             + ["--connect", endpoint, "--swarm", swarm],
             cwd=ROOT,
             capture_output=True,

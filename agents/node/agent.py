@@ -24,7 +24,6 @@ simulator's token disappears, and closes its session in ``finally`` on SIGINT / 
 from __future__ import annotations
 
 import heapq
-import sys
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -86,7 +85,7 @@ class AgentProcess:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
         keeping its counts and unreported decisions."""
         if self.link_factory is None:
-            self.heard.dropped.drop("no_fault_support")  # a plain agents.node.agent process
+            self.heard.dropped.drop("no_fault_support")  # a plain agents.node process
             return
         try:
             link = self.link_factory(table, list(self.robots.robots), self.setup.tick)
@@ -164,9 +163,3 @@ class AgentProcess:
                 self._pruned_at = lowest
                 self.heard.forget_before(lowest - 1)
                 self.view.prune()
-
-
-if __name__ == "__main__":  # python -m agents.node.agent, the same as drhcc agent
-    from agents.node.cli import main
-
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""``drhcc agent`` (also ``python -m agents.node.agent``): the command line of an agent
+"""``drhcc agent`` (also ``python -m agents.node``): the command line of an agent
 process. Parsing, checking and the process's life (its session, signals, the exit
 codes: 0 a normal end, 1 the simulator lost or malformed, 2 bad options); what the process
 does is ``agents.node.agent.AgentProcess``.
