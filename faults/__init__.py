@@ -1,0 +1,2 @@
+"""Fault plans and their injectors; imports ``agents``, never ``sim``.
+"""

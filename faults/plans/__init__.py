@@ -1,0 +1,2 @@
+"""The bundled fault plans (``*.toml``); ``drhcc faults plans`` lists them.
+"""

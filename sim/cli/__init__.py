@@ -1,0 +1,2 @@
+"""The ``drhcc`` command line (also ``python -m sim.cli``).
+"""

@@ -1,0 +1,2 @@
+"""The bundled scenarios (``*.toml``); ``drhcc scenarios`` lists them.
+"""
