@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import json
+import queue
 import shutil
+import time
 import types
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
+from agents.net.bus import Bus, make_config, open_client
 from agents.node.args import format_ids, parse_ids
+from sim.launch.launcher import free_port
 from sim.record.outputs import step_messages, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
@@ -293,39 +299,114 @@ def test_not_a_drhcc_recording_is_refused(tmp_path: Path) -> None:
 
 # -- republish -----------------------------------------------------------------------------
 
+WIRE_WAIT = 10.0
+"""[s] at most, for each thing the wire must bring (a route, a sample, a closed session)."""
 
-class _FakeBus:
-    """Stands in for agents.net.bus.Bus: records what is put, and whether it was closed."""
 
-    instances: list[_FakeBus] = []
+class _LiveSwarm:
+    """A Zenoh router on loopback and a listener: a client session subscribed to a swarm's
+    keys through the router, as the swarm's processes are. The router reports every
+    session's transport as it opens and closes."""
 
-    def __init__(self, config: Any, inline_callbacks: bool = False, lossless: bool = False) -> None:
-        self.config = config
-        self.put_calls: list[tuple[str, bytes]] = []
-        self.closed = False
-        _FakeBus.instances.append(self)
+    def __init__(self, swarm: str) -> None:
+        self.prefix = f"drhcc/{swarm}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.transports: queue.SimpleQueue[tuple[zenoh.SampleKind, str]] = queue.SimpleQueue()
+        self.router = Bus(make_config("router", listen=[self.endpoint]))
+        self.listener: Bus | None = None
+        try:
+            self._transport_events = self.router.session.info.declare_transport_events_listener(
+                lambda ev: self.transports.put((ev.kind, str(ev.transport.zid)))
+            )
+            self.listener = open_client([self.endpoint])
+            self.listener.subscribe(f"{self.prefix}/**")
+            # the listener's subscription has reached the router: a republisher connecting
+            # now hears of it
+            assert self.router.heard_of_subscriber(f"{self.prefix}/route", WIRE_WAIT)
+        except BaseException:
+            self.close()
+            raise
 
-    def heard_of_subscriber(self, key: str, timeout: float) -> bool:
-        return True
+    def closed(self, zid: str) -> bool:
+        """Wait at most WIRE_WAIT [s] for the router to see session ``zid``'s transport
+        close; False if it does not."""
+        until = time.monotonic() + WIRE_WAIT
+        while (left := until - time.monotonic()) > 0:
+            try:
+                kind, seen = self.transports.get(timeout=left)
+            except queue.Empty:
+                return False
+            if seen == zid and kind == zenoh.SampleKind.DELETE:
+                return True
+        return False
 
-    def put(self, key: str, payload: bytes) -> None:
-        if key.endswith("/boom"):
-            raise RuntimeError("publish failed")
-        self.put_calls.append((key, payload))
+    def heard(self) -> list[tuple[str, bytes]]:
+        """Every sample the listener has received, (key, payload) in order of arrival: an
+        end marker put by the router is drained up to. Call it once a publisher's session
+        is closed: its samples reached the router before its close did, and are ahead of
+        the marker on the router's link to the listener."""
+        assert self.listener is not None
+        end = f"{self.prefix}/end"
+        self.router.put(end, b"")
+        got: list[tuple[str, bytes]] = []
+        while (ev := self.listener.next_event(WIRE_WAIT)) is not None and ev.key != end:
+            got.append((ev.key, ev.payload))
+        assert ev is not None, f"no end marker within {WIRE_WAIT} s after {len(got)} samples"
+        return got
 
     def close(self) -> None:
-        self.closed = True
+        if self.listener is not None:
+            self.listener.close()
+        self.router.close()
+
+
+@pytest.fixture
+def live_swarm() -> Iterator[Callable[[str], _LiveSwarm]]:
+    """Starts a _LiveSwarm of a swarm name; closes each at the end of the test."""
+    started: list[_LiveSwarm] = []
+
+    def start(swarm: str) -> _LiveSwarm:
+        started.append(_LiveSwarm(swarm))
+        return started[-1]
+
+    yield start
+    for swarm in started:
+        swarm.close()
+
+
+@pytest.fixture
+def opened_buses(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[Bus]]:
+    """The real buses republish opens (agents.net.bus.open_client's), kept until the end
+    of the test, then closed: zenoh closes a session dropped unclosed, which would hide a
+    republish that does not close its bus."""
+    import agents.net.bus
+
+    opened: list[Bus] = []
+    real_open_client = agents.net.bus.open_client
+
+    def keep(*args: Any, **kwargs: Any) -> Bus:
+        opened.append(real_open_client(*args, **kwargs))
+        return opened[-1]
+
+    monkeypatch.setattr(agents.net.bus, "open_client", keep)
+    yield opened
+    for bus in opened:
+        bus.close()
 
 
 def test_republish_sends_raw_samples_paced_by_log_time(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, uniform_run: RunResult
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    uniform_run: RunResult,
+    live_swarm: Callable[[str], _LiveSwarm],
+    opened_buses: list[Bus],
 ) -> None:
-    """Through a real Zenoh router on loopback: the raw samples arrive in log-time order
-    with their bytes unchanged, spaced by dt / speed (a fake clock, so the test does not
-    wait); the recorded fault request does not go out (that would inject it again)."""
+    """Through a real Zenoh router on loopback, to a client subscribed to the swarm's
+    keys: every raw sample arrives, in log-time order, with its recorded bytes, and
+    nothing else (the recorded fault request does not go out: that would inject it
+    again); the samples are spaced by dt / speed (a fake clock, so the test does not
+    wait); the republisher's session is closed afterwards."""
     import sim.record.replay
-    from agents.net.bus import Bus, make_config
-    from sim.launch.launcher import free_port
 
     path = tmp_path / "zenoh.mcap"
     _zenoh_recording(path, uniform_run)
@@ -341,33 +422,36 @@ def test_republish_sends_raw_samples_paced_by_log_time(
 
     fake_time = types.SimpleNamespace(monotonic=lambda: clock[0], sleep=sleep)
     monkeypatch.setattr(sim.record.replay, "time", fake_time)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with Bus(make_config("router", listen=[endpoint])) as router:
-        router.subscribe("drhcc/**")
-        sent = republish(path, [endpoint], speed=2.0)
-        got: list[tuple[str, bytes]] = []
-        while len(got) < sent and (ev := router.next_event(10.0)) is not None:
-            got.append((ev.key, ev.payload))
+    swarm = live_swarm("s1")
+    sent = republish(path, [swarm.endpoint], speed=2.0)
+    (bus,) = opened_buses
+    assert swarm.closed(str(bus.session.zid()))
     assert sent == len(raw) == 15
-    assert got == [(m.topic, m.data) for m in raw]
+    assert swarm.heard() == [(m.topic, m.data) for m in raw]
     span = (raw[-1].log_time_ns - raw[0].log_time_ns) / 1e9
     assert sum(sleeps) == pytest.approx(span / 2.0)
     with pytest.raises(ValueError, match="speed"):
         republish(path, [], speed=0.0)
 
 
-def test_republish_closes_the_bus_on_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A failing publish propagates and the bus is still closed."""
-    import agents.net.bus
-
-    path = tmp_path / "boom.mcap"
+def test_republish_closes_the_bus_on_error(
+    tmp_path: Path, live_swarm: Callable[[str], _LiveSwarm], opened_buses: list[Bus]
+) -> None:
+    """A publish that fails (a recorded topic that is not a Zenoh key expression) raises
+    out of republish, after the samples before it reached the swarm's subscriber; the
+    republisher's session is closed all the same."""
+    path = tmp_path / "bad-key.mcap"
+    good = [("drhcc/s/agent/1/plan", b"\x01"), ("drhcc/s/agent/2/plan", b"\x02")]
     with Recorder(path) as rec:
-        rec.write("drhcc/s/agent/1/boom", {"a": 1}, log_time_ns=0, publish_time_ns=0)
-    _FakeBus.instances.clear()
-    monkeypatch.setattr(agents.net.bus, "Bus", _FakeBus)
-    with pytest.raises(RuntimeError, match="publish failed"):
-        republish(path, [], speed=1000.0)
-    assert _FakeBus.instances[0].closed
+        for n, (topic, data) in enumerate(good):
+            rec.write_raw(topic, data, log_time_ns=n, publish_time_ns=n)
+        rec.write_raw("drhcc/s/agent//plan", b"\x03", log_time_ns=2, publish_time_ns=2)
+    swarm = live_swarm("s")
+    with pytest.raises(zenoh.ZError, match="Invalid Key Expr"):
+        republish(path, [swarm.endpoint], speed=1000.0)
+    (bus,) = opened_buses
+    assert swarm.closed(str(bus.session.zid()))
+    assert swarm.heard() == good
 
 
 # -- replay of a networked run with faults -----------------------------------------------
