@@ -16,6 +16,10 @@ The phases read what came (``agents.machine.heard.Heard``, written by
 ``agents.machine.receive``) and the monotonic time they are given; they write what to send
 into an ``Outbox`` and which tiles each robot wants into ``Robots.wants``. The agent
 process (``agents.node.agent``) sends and subscribes: nothing here calls the bus.
+
+A robot's state is ``agents.machine.hosted.Robot``; whom it waits for, until when, and
+when it is looked at again, ``agents.machine.waits``; the messages it publishes,
+``agents.machine.outgoing``.
 """
 
 from __future__ import annotations
@@ -23,8 +27,8 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -32,71 +36,23 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.control.bodies import Guard, buffered_rows, guard, held
-from agents.control.controllers import Controller, RobotView, make_controller
+from agents.control.controllers import RobotView, make_controller
 from agents.geometry.tiles import TileGrid
-from agents.geometry.voronoi import Cell, CellMetrics, all_cell_metrics, cell_metrics, voronoi_cell
+from agents.geometry.voronoi import CellMetrics, all_cell_metrics, cell_metrics, voronoi_cell
 from agents.machine.heard import Heard
 from agents.machine.hooks import LinkHook
+from agents.machine.hosted import Robot
+from agents.machine.outgoing import centroid_message, plan_message, position_message
 from agents.machine.receive import decode_pending, neighbour_plan
 from agents.machine.roster import Roster
 from agents.machine.setup import SwarmSetup
+from agents.machine.waits import Wakeups, centroids_awaited, positions_awaited, wait_deadline
 from agents.net import protocol
 
-#: link-fault decisions per plan message at most (the rest ride on the next ones)
-FAULT_LOG_LIMIT = 1000
 #: [tile sides] the view of a robot whose first cell is not known (one added at run time)
 FIRST_VIEW_TILES = 3.0
-#: while a link fault may lose samples, each of a step's waits (the roster, positions,
-#: centroids) also ends after a third of the step timeout, the deadline the user chose
-#: for a lossy swarm, so that a robot that waited out all three still meets it
-LOSSY_WAITS = 3
 
 Tile = tuple[int, int]
-
-
-@dataclass
-class Robot:
-    """One hosted robot's state machine: waiting for its pose, positions, centroids."""
-
-    id: int
-    controller: Controller
-    phase: str = "pose"  # pose -> positions -> cut -> centroids
-    k: int = -1
-    t: float = 0.0
-    position: FloatArray = field(default_factory=lambda: np.zeros(2))
-    view: float = math.inf  # [m] it hears the tiles within this distance
-    expected: list[int] = field(default_factory=list)  # robots in those tiles, roster order
-    prev_expected: list[int] = field(default_factory=list)
-    in_view: dict[int, int] = field(default_factory=dict)  # id -> step it came into view
-    awaiting: set[int] = field(default_factory=set)  # expected, not heard yet this step
-    exact_view: bool = True  # the roster of this step was heard (not an older one)
-    pose_seen: int = -1  # a pose whose roster has not come yet
-    #: [s] monotonic: while a link fault may lose what it waits for, a wait ends then too
-    #: (the user's short deadline: a third of the step timeout), else never (inf)
-    deadline: float = math.inf
-    centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
-    neighbours: tuple[int, ...] = ()
-    own_plan: FloatArray | None = None
-    k_plan: int = -1  # the step own_plan was made at
-    t_phase: float = 0.0
-    timings: dict[str, float] = field(default_factory=dict)
-    stale: int = 0  # waits the step's close ended: the step went on with older data
-    #: the neighbours it waits for in the centroids phase, as Heard.arrivals counted them,
-    #: and how many closes had come when it began to (Heard.closes)
-    waiting: dict[int, int] = field(default_factory=dict)
-    closes_seen: int = 0
-    #: in the cut phase: its cell of this step, and whether it is exact (its centroid
-    #: may stand for the true one); its metrics come with the others' of the round
-    cell: Cell | None = None
-    cell_exact: bool = False
-    #: the positions of this step its cell was cut from, by robot (its bodies' rows are
-    #: built from these alone: ``guard_of``)
-    fresh: dict[int, FloatArray] = field(default_factory=dict)
-
-    def to_pose(self) -> None:
-        """The robot leaves its step (done, given up or failed): it waits for its next
-        pose, with no cell, no wait and no deadline."""
-        self.phase, self.cell, self.waiting, self.deadline = "pose", None, {}, math.inf
 
 
 @dataclass(frozen=True)
@@ -214,11 +170,8 @@ class Robots:
         self.wants: list[Want] = []
         #: link and compute faults acting in this process (set by the process)
         self.link: LinkHook | None = None
-        #: hosted robots to advance in the next round: those something came for since
-        #: (``heard_of``, a pose, a roster, a close) and those that moved in the last one
-        self._due: set[int] = set(self.robots)
-        #: robot -> the hosted robots waiting for something of it (``_wait_on``)
-        self._waiters: dict[int, set[int]] = {}
+        #: the hosted robots the next round advances
+        self.wakeups = Wakeups(heard, self.robots)
         self._first_views()
 
     def _first_views(self) -> None:
@@ -232,12 +185,12 @@ class Robots:
         """Advance every due robot as far as its data allows at monotonic time ``now``
         [s] (in the hosts' order, as always), then cut the centroids of those whose cells
         were cut; True if a robot is due again at once (it may move on further)."""
-        due, self._due = self._due, set()
+        due = self.wakeups.take()
         for robot in self.robots.values():
             if robot.id in due and self._safely(robot, partial(self.advance, robot, now)):
-                self._due.add(robot.id)
+                self.wakeups.wake(robot.id)
         self._measure(now)
-        return bool(self._due)
+        return bool(self.wakeups.due)
 
     def deadlines(self) -> list[float]:
         """[s] monotonic ends of the robots' waits (inf: none)."""
@@ -251,11 +204,11 @@ class Robots:
 
     def wake(self, rid: int) -> None:
         """Hosted robot rid is due (its pose came)."""
-        self._due.add(rid)
+        self.wakeups.wake(rid)
 
     def wake_all(self) -> None:
         """Every hosted robot is due (a roster or a close came, or a quiet spell)."""
-        self._due.update(self.robots)
+        self.wakeups.wake_all()
 
     def position_came(self, rid: int, k: int) -> None:
         """Robot rid's position of step k came: nobody in step k awaits it any more."""
@@ -279,15 +232,7 @@ class Robots:
         expected = [j for j in roster.in_tiles(tiles) if j != robot.id]
         robot.in_view = {j: robot.in_view.get(j, robot.k) for j in expected}
         robot.expected = expected
-        w = self.heard
-        have = w.positions.get(robot.k, {})
-        robot.awaiting = {
-            j
-            for j in expected
-            if j not in have
-            and j not in w.gone
-            and not w.written_off(w.latest_pos, j, robot.k, robot.in_view[j])
-        }
+        robot.awaiting = positions_awaited(self.heard, robot)
 
     def _enter(self, robot: Robot, phase: str, now: float) -> None:
         """The robot starts waiting in ``phase`` at monotonic time ``now`` [s]: until what
@@ -295,15 +240,7 @@ class Robots:
         fault may lose it (``LinkHook.lossy``), a third of the step timeout has passed."""
         robot.phase, robot.t_phase = phase, now
         robot.waiting = {}
-        robot.deadline = self._deadline(robot.k, now)
-
-    def _deadline(self, k: int, now: float) -> float:
-        """[s] monotonic end of a wait begun at ``now`` in step k: the user's short
-        deadline (``LOSSY_WAITS`` per step timeout) while this process's links may lose
-        samples, else none: lockstep waits for liveness."""
-        if self.link is not None and self.link.lossy(k):
-            return now + self.setup.step_timeout / LOSSY_WAITS
-        return math.inf
+        robot.deadline = wait_deadline(self.link, robot.k, now, self.setup.step_timeout)
 
     def advance(self, robot: Robot, now: float) -> bool:
         """Move one robot through as many phases as its data allows; True if it moved.
@@ -312,7 +249,7 @@ class Robots:
         from robots whose tokens are alive until it has come or the step is over
         (``Heard.over``: the simulator closed it, having heard nothing new for its step
         timeout, or moved on), or, while a link fault may lose it, its deadline passed
-        (``_deadline``). A robot still in a step the simulator has moved on from gives
+        (``wait_deadline``). A robot still in a step the simulator has moved on from gives
         that step up (the simulator held it still) and takes the new one."""
         if robot.phase != "pose" and self.heard.newest > robot.k:  # its plan is missed
             robot.to_pose()
@@ -335,7 +272,8 @@ class Robots:
         roster = w.rosters.get(k)
         if roster is None:  # the roster of step k is published just before its poses
             if robot.pose_seen != k:
-                robot.pose_seen, robot.deadline = k, self._deadline(k, now)
+                robot.pose_seen = k
+                robot.deadline = wait_deadline(self.link, k, now, self.setup.step_timeout)
             if not w.over(k, positions=True) and now < robot.deadline:
                 return False
             robot.deadline = math.inf
@@ -348,10 +286,7 @@ class Robots:
         w.positions.setdefault(robot.k, {})[robot.id] = robot.position
         w.remember(w.latest_pos, robot.id, robot.k, robot.position)
         self.heard_of(robot.id)  # for the robots hosted here too
-        plan: dict[str, Any] = {}
-        if robot.own_plan is not None:
-            plan = {"u": robot.own_plan.tolist(), "uk": robot.k_plan}
-        self._publish_in_tile("position", robot, p=robot.position.tolist(), **plan)
+        self.outbox.in_tile("position", robot.position, position_message(robot))
         self._enter(robot, "positions", now)
         return True
 
@@ -362,7 +297,7 @@ class Robots:
         missing = robot.awaiting  # emptied as their positions come (handle)
         over = w.over(robot.k, positions=True) or now >= robot.deadline
         if missing and not over:
-            self._wait_on(robot, missing)
+            self.wakeups.wait_on(robot.id, missing)
             return False
         t0 = time.perf_counter()
         have = w.positions.get(robot.k, {})
@@ -400,37 +335,17 @@ class Robots:
             robot.waiting
             and not over
             and robot.closes_seen == w.closes
-            and not self._heard_anew(robot.waiting)
+            and not self.wakeups.heard_anew(robot.waiting)
         ):
-            self._wait_on(robot, robot.waiting)
+            self.wakeups.wait_on(robot.id, robot.waiting)
             return False
         for j in robot.neighbours:
             decode_pending(w, self.setup, j)
-        cens = w.centroids.get(robot.k, {})
-        waiting = [
-            j
-            for j in robot.neighbours
-            if j not in cens
-            and j not in w.gone
-            and not w.written_off(w.latest_cen, j, robot.k, robot.in_view[j])
-        ]
-        # a plan of step k-1 rides on the position of step k: once that came without
-        # one, the neighbour has none (it missed step k-1), and nobody waits for it
-        have = w.positions.get(robot.k, {})
-        waiting += [
-            j
-            for j in robot.neighbours
-            if j in robot.prev_expected
-            and j not in w.gone
-            and j not in have
-            and robot.k > 0
-            and (robot.k - 1) not in w.plans.get(j, {})
-        ]
-        waiting = [j for j in waiting if not w.released(robot.k, j)]
+        waiting = centroids_awaited(w, robot)
         if waiting and not over:
             robot.waiting = {j: w.arrivals[j] for j in waiting}
             robot.closes_seen = w.closes
-            self._wait_on(robot, robot.waiting)
+            self.wakeups.wait_on(robot.id, robot.waiting)
             return False
         robot.stale += bool(waiting)
         self._solve(robot, now)
@@ -447,7 +362,7 @@ class Robots:
         cut = [r for r in self.robots.values() if r.phase == "cut"]
         if not cut:
             return
-        self._due.update(r.id for r in cut)  # on to the centroids phase (or given up)
+        self.wakeups.wake(*(r.id for r in cut))  # on to the centroids phase (or given up)
         t0 = time.perf_counter()
         cells = []
         for robot in cut:
@@ -481,47 +396,21 @@ class Robots:
         w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
         w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
         self.heard_of(robot.id)
-        self._publish_in_tile(
-            "centroid",
-            robot,
-            c=robot.centroid.tolist(),
-            neighbours=list(cell.neighbours),
-            mass=met.mass,
-            cost=met.cost,
-            exact=robot.cell_exact,
-        )
+        self.outbox.in_tile("centroid", robot.position, centroid_message(robot, met))
         robot.view = self.setup.view_at_least(cell.reach + self.setup.view_margin)  # next step
         robot.cell = None
         self._enter(robot, "centroids", now)
         return True
 
-    def _publish_in_tile(self, kind: str, robot: Robot, **fields: Any) -> None:
-        """A position or centroid of this round, under the tile of the robot's position."""
-        msg = protocol.message(kind, robot.k, robot.t, id=robot.id, **fields)
-        self.outbox.in_tile(kind, robot.position, msg)
-
     def heard_of(self, rid: int) -> None:
-        """Something of robot rid came (a sample's entry, its token gone, or a message
-        of a robot hosted here): counted in ``Heard.arrivals``, and the hosted robots that
-        wait for something of rid are due to be advanced."""
-        self.heard.arrivals[rid] += 1
-        waiters = self._waiters.pop(rid, None)
-        if waiters:
-            self._due |= waiters
-
-    def _wait_on(self, robot: Robot, ids: Iterable[int]) -> None:
-        """The robot waits for something of these robots: it is due again once anything
-        of one of them comes (``heard_of``), a roster or a close comes, or at the latest
-        after IDLE_WAIT with nothing at all."""
-        for j in ids:
-            self._waiters.setdefault(j, set()).add(robot.id)
-
-    def _heard_anew(self, waiting: dict[int, int]) -> bool:
-        """Whether anything came of a robot since ``waiting`` counted it (Heard.arrivals)."""
-        arrivals = self.heard.arrivals
-        return any(arrivals[j] != seen for j, seen in waiting.items())
+        """Something of robot rid came: counted, and the robots waiting for it are due
+        (``Wakeups.heard_of``)."""
+        self.wakeups.heard_of(rid)
 
     def _solve(self, robot: Robot, now: float) -> None:
+        """B5-B7 and C1-C3: the controller step from the robot's own view and its
+        neighbours' recent data, its bodies' rows (``guard_of``); the next step's tiles
+        are wanted, then the plan is kept and published."""
         w = self.heard
         own = RobotView(robot.id, robot.position, robot.centroid, robot.own_plan)
         nbrs = []
@@ -546,31 +435,8 @@ class Robots:
         timings = {**robot.timings, "wait_centroids": now - robot.t_phase, **res.timings}
         w.plans.setdefault(robot.id, {})[robot.k] = res.plan
         self.heard_of(robot.id)
-        msg = protocol.message(
-            "plan",
-            robot.k,
-            robot.t,
-            id=robot.id,
-            u=res.plan.tolist(),
-            fallback=res.fallback,
-            cost=res.cost,
-            status=res.status[:64],
-            dropped=w.dropped.total(),
-            stale=robot.stale,
-            **(
-                {
-                    "faults": dict(self.link.decisions),
-                    "fault_log": self.link.take_log(FAULT_LOG_LIMIT),
-                }
-                if self.link is not None
-                else {}
-            ),
-            compute=compute,
-            timings=timings,
-            rx=w.rx / len(self.robots),
-            rx_bytes=w.rx_bytes / len(self.robots),
-        )
-        self.outbox.plan(msg)
+        hosted = len(self.robots)
+        self.outbox.plan(plan_message(robot, res, w, self.link, hosted, compute, timings))
 
     def _safely(self, robot: Robot, action: Callable[[], bool]) -> bool:
         """``action()`` for robot, and a step whose arithmetic fails on what arrived

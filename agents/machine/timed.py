@@ -45,8 +45,9 @@ from agents.control.controllers import Controller, RobotView, make_controller
 from agents.geometry.voronoi import cell_metrics, voronoi_cell
 from agents.machine.heard import Heard
 from agents.machine.hooks import LinkHook
+from agents.machine.outgoing import FAULT_LOG_LIMIT
 from agents.machine.receive import checked_plan, decode_pending
-from agents.machine.robot import FAULT_LOG_LIMIT, Outbox, Want, first_view
+from agents.machine.robot import Outbox, Want, first_view
 from agents.machine.setup import SwarmSetup
 from agents.net import protocol
 
