@@ -46,11 +46,12 @@ def test_the_command_line_prints_any_drhcc_error_as_one_line_with_its_code(
     error: DrhccError,
     code: int,
 ) -> None:
+    import sim.cli.commands.scenarios as scenarios_command
     import sim.cli.main as cli
 
     def fail(_args: object) -> int:
         raise error
 
-    monkeypatch.setattr(cli, "_cmd_scenarios", fail)
+    monkeypatch.setattr(scenarios_command, "run", fail)
     assert cli.main(["scenarios"]) == code
     assert capsys.readouterr().err == f"drhcc: {error}\n"

@@ -166,10 +166,11 @@ def test_drhcc_run_prints_the_failed_start_as_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """``drhcc run`` reports robots that failed to start as one line and exits non-zero."""
+    import sim.cli.commands.run as run_command
     import sim.cli.main as cli
 
     bad = _bad("xi", -1.0)
-    monkeypatch.setattr(cli, "load_scenario", lambda *_a, **_k: bad)
+    monkeypatch.setattr(run_command, "load_scenario", lambda *_a, **_k: bad)
     code = cli.main(["run", SCENARIO, "--out", str(tmp_path), "--swarm", "wire-cli"])
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert code != 0

@@ -1,2 +1,1 @@
-"""The ``drhcc`` command line (also ``python -m sim.cli``).
-"""
+"""The ``drhcc`` command line (also ``python -m sim.cli``)."""

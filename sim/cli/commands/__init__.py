@@ -1,0 +1,2 @@
+"""One module per ``drhcc`` command: ``add_parser(sub)`` sets up its options and ``run``
+is its body."""
