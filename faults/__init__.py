@@ -1,2 +1,1 @@
-"""Fault plans and their injectors; imports ``agents``, never ``sim``.
-"""
+"""Fault plans and their injectors; imports ``agents``, never ``sim``."""

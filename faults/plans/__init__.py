@@ -1,2 +1,1 @@
-"""The bundled fault plans (``*.toml``); ``drhcc faults plans`` lists them.
-"""
+"""The bundled fault plans (``*.toml``); ``drhcc faults plans`` lists them."""

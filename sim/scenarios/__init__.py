@@ -1,2 +1,1 @@
-"""The bundled scenarios (``*.toml``); ``drhcc scenarios`` lists them.
-"""
+"""The bundled scenarios (``*.toml``); ``drhcc scenarios`` lists them."""
