@@ -306,88 +306,139 @@ def check_against(
     ``region_contains`` (optional) tells whether a point [m] lies in the region. The
     events are replayed in order; see the module docstring for the rules.
     """
-    known: set[int] = {int(i) for i in ids}
-    ever: set[int] = set(known)  # every id used so far: an added id must be new
-    gone: dict[int, str] = {}  # robot -> "killed at t=..." / "terminated at t=..."
-    paused: set[int] = set()
-    partitioned = False
-    added = {int(e.params["id"]) for e in plan.events if e.kind == "add"}
+    timeline = _Timeline(
+        known={int(i) for i in ids},
+        added=frozenset(int(e.params["id"]) for e in plan.events if e.kind == "add"),
+    )
     for e in plan.events:
         w = e.where or f"event at t={e.t:g} ({e.kind})"
-        if not (math.isfinite(e.t) and 0.0 <= e.t < duration):
-            raise FaultPlanError(
-                f"{w}.t: {e.t:g} s is outside the run [0, {duration:g}) s "
-                "(fire it before the run ends, or run longer with --duration)"
-            )
-        until = e.until
-        if until is not None and until > duration:
-            raise FaultPlanError(
-                f"{w}.until: {until:g} s is after the end of the run ({duration:g} s) "
-                "(drop until to last to the end, or run longer with --duration)"
-            )
+        _check_window(e, w, duration)
         if e.kind == "add":
-            rid = int(e.params["id"])
-            if rid in ever:
-                state = "in use" if rid in known and rid not in gone else "used before"
+            timeline.add(e, w, region_contains)
+        elif e.kind == "partition":
+            timeline.partition(e, w)
+        elif e.kind == "heal":
+            timeline.heal(e, w)
+        else:
+            timeline.check_targets(e, w)
+            if e.kind in PROCESS_KINDS:
+                timeline.signal(e, w)
+
+
+def _check_window(e: FaultEvent, w: str, duration: float) -> None:
+    """Refuse an event ``w`` that fires outside the run [0, duration) [s] or whose
+    window ends after it."""
+    if not (math.isfinite(e.t) and 0.0 <= e.t < duration):
+        raise FaultPlanError(
+            f"{w}.t: {e.t:g} s is outside the run [0, {duration:g}) s "
+            "(fire it before the run ends, or run longer with --duration)"
+        )
+    until = e.until
+    if until is not None and until > duration:
+        raise FaultPlanError(
+            f"{w}.until: {until:g} s is after the end of the run ({duration:g} s) "
+            "(drop until to last to the end, or run longer with --duration)"
+        )
+
+
+@dataclass
+class _Timeline:
+    """The robots as a plan's events leave them, replayed in order by ``check_against``:
+    each method checks one event ``e`` (named ``w`` in errors) against the state so far,
+    then applies it.
+
+    ``known``: the robots in the run so far (the scenario's and those added); ``added``:
+    every id an ``add`` of the plan brings, at any time; ``ever``: every id used so far
+    (an added id must be new); ``gone``: robot -> ``"killed at t=..."`` or
+    ``"terminated at t=..."``; ``paused``: the robots paused now; ``partitioned``:
+    whether a partition holds now.
+    """
+
+    known: set[int]
+    added: frozenset[int]
+    ever: set[int] = field(default_factory=set)
+    gone: dict[int, str] = field(default_factory=dict)
+    paused: set[int] = field(default_factory=set)
+    partitioned: bool = False
+
+    def __post_init__(self) -> None:
+        self.ever.update(self.known)
+
+    def add(
+        self,
+        e: FaultEvent,
+        w: str,
+        region_contains: Callable[[tuple[float, float]], bool] | None,
+    ) -> None:
+        """An ``add``: a new id, at a position inside the region (if both are given)."""
+        rid = int(e.params["id"])
+        if rid in self.ever:
+            state = "in use" if rid in self.known and rid not in self.gone else "used before"
+            raise FaultPlanError(
+                f"{w}.id: robot {rid} is already {state} at t={e.t:g} (add a new id)"
+            )
+        position = e.params.get("position")
+        if position is not None and region_contains is not None:
+            x, y = position
+            if not region_contains((float(x), float(y))):
                 raise FaultPlanError(
-                    f"{w}.id: robot {rid} is already {state} at t={e.t:g} (add a new id)"
+                    f"{w}.position: ({x:g}, {y:g}) is outside the region "
+                    "(move it inside, or omit position for a random free one)"
                 )
-            position = e.params.get("position")
-            if position is not None and region_contains is not None:
-                x, y = position
-                if not region_contains((float(x), float(y))):
+        self.known.add(rid)
+        self.ever.add(rid)
+
+    def partition(self, e: FaultEvent, w: str) -> None:
+        """A ``partition``: its groups name known robots only (that they do not overlap is
+        checked where they are parsed: ``_groups``)."""
+        for g, group in enumerate(e.params["groups"]):
+            for r in group:
+                if r not in self.known:
                     raise FaultPlanError(
-                        f"{w}.position: ({x:g}, {y:g}) is outside the region "
-                        "(move it inside, or omit position for a random free one)"
+                        f"{w}.groups[{g}]: unknown robot id {r} at t={e.t:g} "
+                        f"(known: {_ids_text(self.known)})"
                     )
-            known.add(rid)
-            ever.add(rid)
-            continue
-        if e.kind == "partition":
-            # (that the groups do not overlap is checked where they are parsed: _groups)
-            for g, group in enumerate(e.params["groups"]):
-                for r in group:
-                    if r not in known:
-                        raise FaultPlanError(
-                            f"{w}.groups[{g}]: unknown robot id {r} at t={e.t:g} "
-                            f"(known: {_ids_text(known)})"
-                        )
-            partitioned = True
-            continue
-        if e.kind == "heal":
-            if not partitioned:
-                raise FaultPlanError(
-                    f"{w}: heal at t={e.t:g} without an earlier partition "
-                    "(add a partition before it or remove the heal)"
-                )
-            partitioned = False
-            continue
+        self.partitioned = True
+
+    def heal(self, e: FaultEvent, w: str) -> None:
+        """A ``heal``: only after a partition."""
+        if not self.partitioned:
+            raise FaultPlanError(
+                f"{w}: heal at t={e.t:g} without an earlier partition "
+                "(add a partition before it or remove the heal)"
+            )
+        self.partitioned = False
+
+    def check_targets(self, e: FaultEvent, w: str) -> None:
+        """Any other event: its ``robots`` and ``to`` are known robots."""
         for field_name, targets in (("robots", e.robots), ("to", e.params.get("to", ()))):
             for r in targets:
-                if r not in known:
-                    later = "; it is added only later" if r in added else ""
+                if r not in self.known:
+                    later = "; it is added only later" if r in self.added else ""
                     raise FaultPlanError(
                         f"{w}.{field_name}: unknown robot id {r} at t={e.t:g} "
-                        f"(known: {_ids_text(known)}{later})"
+                        f"(known: {_ids_text(self.known)}{later})"
                     )
-        if e.kind not in PROCESS_KINDS:
-            continue
+
+    def signal(self, e: FaultEvent, w: str) -> None:
+        """A kill, terminate, pause or resume: never of a robot gone; pause a running
+        robot, resume a paused one (``check_pause_resume``)."""
         for r in e.robots:
-            if r in gone:
+            if r in self.gone:
                 raise FaultPlanError(
-                    f"{w}.robots: robot {r} was {gone[r]} (remove it from this {e.kind})"
+                    f"{w}.robots: robot {r} was {self.gone[r]} (remove it from this {e.kind})"
                 )
         if e.kind in ("pause", "resume"):
-            check_pause_resume(e.kind, e.robots, paused, f"{w}.robots", f" at t={e.t:g}")
+            check_pause_resume(e.kind, e.robots, self.paused, f"{w}.robots", f" at t={e.t:g}")
             if e.kind == "pause":
-                paused.update(e.robots)
+                self.paused.update(e.robots)
             else:
-                paused.difference_update(e.robots)
+                self.paused.difference_update(e.robots)
         else:  # kill, terminate
             verb = "killed" if e.kind == "kill" else "terminated"
             for r in e.robots:
-                gone[r] = f"{verb} at t={e.t:g}"
-                paused.discard(r)
+                self.gone[r] = f"{verb} at t={e.t:g}"
+                self.paused.discard(r)
 
 
 # --- the plan and its events ------------------------------------------------------------

@@ -226,68 +226,86 @@ def scene_update(
                 lines=[_line(_finite_rows(region), _rgba(0.2, 0.2, 0.2))],
             )
         )
-    sphere_size = Vector3(x=size, y=size, z=size)
-    cube_size = Vector3(x=0.5 * size, y=0.5 * size, z=0.5 * size)
-    black = _rgba(0.0, 0.0, 0.0)
-    plans = rec.plans if dt is not None else None
     for n, rid in enumerate(ids):
-        color = robot_color(rid)
-        nbrs = rec.neighbours[n] if n < len(rec.neighbours) else ()
-        spheres, texts, lines, cubes = [], [], [], []
-        pos = _finite_rows(rec.positions[n])
-        if len(pos):
-            x, y = pos[0].tolist()
-            spheres.append(SpherePrimitive(pose=_pose(x, y), size=sphere_size, color=color))
-            texts.append(
-                TextPrimitive(
-                    pose=_pose(x, y + size),
-                    billboard=True,
-                    font_size=FONT_PX,
-                    scale_invariant=True,
-                    color=black,
-                    text=str(rid),
-                )
-            )
-        if n < len(rec.cells):
-            cell = _finite_rows(rec.cells[n])
-            if len(cell) >= 2:
-                lines.append(_line(cell, color))
-        if plans is not None and dt is not None and n < len(plans) and len(pos):
-            path = pos[0] + np.cumsum(np.asarray(plans[n], dtype=float) * dt, axis=0)
-            path = _finite_rows(np.vstack([pos, path]))
-            if len(path) >= 2:
-                lines.append(
-                    _line(path, robot_color(rid, 0.8), LinePrimitiveLineType.LineStrip, PLAN_PX)
-                )
-        if n < len(rec.centroids):
-            cen = _finite_rows(rec.centroids[n])
-            if len(cen):
-                cubes.append(
-                    CubePrimitive(
-                        pose=_pose(*cen[0].tolist()),
-                        size=cube_size,
-                        color=robot_color(rid, alpha=0.6),
-                    )
-                )
-        entities.append(
-            SceneEntity(
-                timestamp=stamp,
-                frame_id=FRAME_ID,
-                id=f"robot/{rid}",
-                metadata=[
-                    KeyValuePair(key="id", value=str(rid)),
-                    KeyValuePair(key="neighbours", value=str(list(nbrs))),
-                ],
-                spheres=spheres,
-                lines=lines,
-                cubes=cubes,
-                texts=texts,
-            )
-        )
+        entities.append(_robot_entity(rec, n, rid, size, stamp, dt))
     return SceneUpdate(
         deletions=[SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All, id="")],
         entities=entities,
     )
+
+
+def _robot_entity(
+    rec: StepRecord, n: int, rid: int, size: float, stamp: Timestamp, dt: float | None
+) -> SceneEntity:
+    """Entity ``robot/<rid>`` of row ``n`` of ``rec`` (see :func:`scene_update`): its
+    sphere and label, its cell, its plan (given ``dt`` [s]) and its centroid's cube,
+    each left out where it is unknown; ``size`` [m] is the sphere's diameter."""
+    color = robot_color(rid)
+    nbrs = rec.neighbours[n] if n < len(rec.neighbours) else ()
+    pos = _finite_rows(rec.positions[n])
+    spheres, texts = _marker(pos, rid, size, color)
+    lines, cubes = [], []
+    if n < len(rec.cells):
+        cell = _finite_rows(rec.cells[n])
+        if len(cell) >= 2:
+            lines.append(_line(cell, color))
+    if dt is not None and rec.plans is not None and n < len(rec.plans) and len(pos):
+        path = _plan_path(pos, rec.plans[n], dt)
+        if len(path) >= 2:
+            lines.append(
+                _line(path, robot_color(rid, 0.8), LinePrimitiveLineType.LineStrip, PLAN_PX)
+            )
+    if n < len(rec.centroids):
+        cen = _finite_rows(rec.centroids[n])
+        if len(cen):
+            cubes.append(
+                CubePrimitive(
+                    pose=_pose(*cen[0].tolist()),
+                    size=Vector3(x=0.5 * size, y=0.5 * size, z=0.5 * size),
+                    color=robot_color(rid, alpha=0.6),
+                )
+            )
+    return SceneEntity(
+        timestamp=stamp,
+        frame_id=FRAME_ID,
+        id=f"robot/{rid}",
+        metadata=[
+            KeyValuePair(key="id", value=str(rid)),
+            KeyValuePair(key="neighbours", value=str(list(nbrs))),
+        ],
+        spheres=spheres,
+        lines=lines,
+        cubes=cubes,
+        texts=texts,
+    )
+
+
+def _marker(
+    pos: np.ndarray, rid: int, size: float, color: Color
+) -> tuple[list[SpherePrimitive], list[TextPrimitive]]:
+    """Robot ``rid``'s sphere of diameter ``size`` [m] at ``pos`` (a (1, 2) row [m]) and
+    its id as a label ``size`` above it; neither if ``pos`` is empty (unknown)."""
+    if not len(pos):
+        return [], []
+    x, y = pos[0].tolist()
+    sphere = SpherePrimitive(pose=_pose(x, y), size=Vector3(x=size, y=size, z=size), color=color)
+    label = TextPrimitive(
+        pose=_pose(x, y + size),
+        billboard=True,
+        font_size=FONT_PX,
+        scale_invariant=True,
+        color=_rgba(0.0, 0.0, 0.0),
+        text=str(rid),
+    )
+    return [sphere], [label]
+
+
+def _plan_path(pos: np.ndarray, plan: Any, dt: float) -> np.ndarray:
+    """The planned trajectory from ``pos`` (a (1, 2) row [m]): ``pos``, then
+    pos + (u_0 + ... + u_j) dt after step j, the plan's velocities u_i [m/s] each held
+    ``dt`` [s]; empty if any point is non-finite."""
+    path = pos[0] + np.cumsum(np.asarray(plan, dtype=float) * dt, axis=0)
+    return _finite_rows(np.vstack([pos, path]))
 
 
 def density_grid(

@@ -274,7 +274,42 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
     messages, complete = read_messages(path)
     metadata = read_metadata(path)
     run_meta = metadata.get("run", {})
-    version = run_meta.get("schema_version")
+    _warn_if_newer(path, run_meta.get("schema_version"))
+    scenario = _scenario(metadata, path)
+    swarm = _swarm(metadata, messages)
+    by_k = _world_updates(messages, swarm)
+    kept = _complete_updates(by_k, scenario)
+    if not kept:
+        raise ValueError(
+            f"{path}: no complete update in the recording "
+            f"({len(messages)} messages, {'complete' if complete else 'truncated'} file)"
+        )
+    ids = _robots_in_order(kept)
+    steps = [_step(k, parts) for k, parts in kept]
+    result = _rebuilt_run(scenario, steps, ids, kept[-1][1]["metrics"], messages, swarm)
+    result.controller = run_meta.get("controller") or scenario.params.kind
+
+    channels = Counter(m.topic for m in messages)
+    info = RecordingInfo(
+        path=path,
+        complete=complete,
+        channels=dict(sorted(channels.items())),
+        robots=list(ids),
+        time_span=(steps[0].t, steps[-1].t),
+        updates=len(steps),
+        dropped_updates=len(by_k) - len(kept),
+        dropped=dict(sorted(result.dropped.items())),
+        missed=result.missed,
+        swarm=swarm,
+        transport=run_meta.get("transport", "local"),
+        raw_samples=sum(n for topic, n in channels.items() if _is_raw(topic)),
+        metadata=metadata,
+    )
+    return result, info
+
+
+def _warn_if_newer(path: Path, version: str | None) -> None:
+    """Log a warning if the recording's schema ``version`` is newer than this reader's."""
     if version is not None and version.isdigit() and int(version) > SCHEMA_VERSION:
         _log.warning(
             "%s: schema version %s is newer than this reader's %d; reading anyway",
@@ -282,9 +317,13 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
             version,
             SCHEMA_VERSION,
         )
-    scenario = _scenario(metadata, path)
-    swarm = _swarm(metadata, messages)
 
+
+def _world_updates(
+    messages: list[RecordedMessage], swarm: str
+) -> dict[int, dict[str, dict[str, Any]]]:
+    """The decoded world messages of each update: ``{k: {kind: payload}}``, the last
+    message of a kind winning; other channels are left out."""
     by_k: dict[int, dict[str, dict[str, Any]]] = {}
     for m in messages:
         kind = _world_kind(m.topic, swarm)
@@ -292,8 +331,15 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
             continue
         payload = m.decode()
         by_k.setdefault(int(payload["k"]), {})[kind] = payload
-    with_plans = any("plans" in parts for parts in by_k.values())
+    return by_k
 
+
+def _complete_updates(
+    by_k: dict[int, dict[str, dict[str, Any]]], scenario: Scenario
+) -> list[tuple[int, dict[str, dict[str, Any]]]]:
+    """The complete updates, by ``k`` (see :func:`load_recording`): every required
+    channel, and plans unless final or the recording has none."""
+    with_plans = any("plans" in parts for parts in by_k.values())
     kept: list[tuple[int, dict[str, dict[str, Any]]]] = []
     for k in sorted(by_k):
         parts = by_k[k]
@@ -302,12 +348,11 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         if with_plans and "plans" not in parts and not _is_final(parts, scenario):
             continue
         kept.append((k, parts))
-    if not kept:
-        raise ValueError(
-            f"{path}: no complete update in the recording "
-            f"({len(messages)} messages, {'complete' if complete else 'truncated'} file)"
-        )
+    return kept
 
+
+def _robots_in_order(kept: list[tuple[int, dict[str, dict[str, Any]]]]) -> list[int]:
+    """Every robot id of the updates' positions, once, in order of first appearance."""
     ids: list[int] = []
     seen: set[int] = set()
     for _, parts in kept:
@@ -315,19 +360,30 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
             if int(rid) not in seen:
                 seen.add(int(rid))
                 ids.append(int(rid))
-    steps = [_step(k, parts) for k, parts in kept]
+    return ids
 
-    controller = run_meta.get("controller") or scenario.params.kind
+
+def _rebuilt_run(
+    scenario: Scenario,
+    steps: list[StepRecord],
+    ids: list[int],
+    last_metrics: dict[str, Any],
+    messages: list[RecordedMessage],
+    swarm: str,
+) -> RunResult:
+    """The run of the complete updates ``steps`` (see :func:`load_recording`), its
+    totals summed by the run's own code (``Lockstep``); ``ids`` are every robot seen,
+    ``last_metrics`` the last update's metrics (its running totals ``dropped``)."""
     events, removed, added = _world_events(messages, swarm)
     # the simulator records running totals: the last update's are the run's
-    dropped = {str(r): int(n) for r, n in (kept[-1][1]["metrics"].get("dropped") or {}).items()}
+    dropped = {str(r): int(n) for r, n in (last_metrics.get("dropped") or {}).items()}
     stale, link, rx = _agent_reports(messages, swarm, scenario, round(steps[-1].t * 1e9))
     clock, measured = _clock(messages, swarm)
     lock = Lockstep(scenario)  # the run's sums, through the run's own code
     lock.moves_per_step = 1 if clock == "realtime" else None
     for step in steps:
         lock.replayed(step)
-    result = lock.result(
+    return lock.result(
         [int(i) for i in steps[-1].ids] or ids,
         wall_time=float(sum(s.wall for s in steps)),
         dropped=dropped,
@@ -340,25 +396,6 @@ def load_recording(path: Path) -> tuple[RunResult, RecordingInfo]:
         clock=clock,
         realtime=measured,
     )
-    result.controller = controller
-
-    channels = Counter(m.topic for m in messages)
-    info = RecordingInfo(
-        path=path,
-        complete=complete,
-        channels=dict(sorted(channels.items())),
-        robots=list(ids),
-        time_span=(steps[0].t, steps[-1].t),
-        updates=len(steps),
-        dropped_updates=len(by_k) - len(kept),
-        dropped=dict(sorted(dropped.items())),
-        missed=result.missed,
-        swarm=swarm,
-        transport=run_meta.get("transport", "local"),
-        raw_samples=sum(n for topic, n in channels.items() if _is_raw(topic)),
-        metadata=metadata,
-    )
-    return result, info
 
 
 # -- replay and inspect ------------------------------------------------------------------
