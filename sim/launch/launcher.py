@@ -231,57 +231,31 @@ def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
         groups = secure_groups(secure, scenario.ids)
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{launch.port or free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
-    bus = Bus(
-        make_config(
-            "router",
-            listen=[endpoint],
-            lease_ms=lease_ms,
-            secure=secure,
-            identity=SIM,
-            access=access_control(secure) if secure else None,
-        )
-    )
+    bus = _router(endpoint, lease_ms, secure)
     recorder = None
     sim: Simulator | None = None
     injector: ProcessInjector | None = None
     log_dir = out_dir / "logs"
     try:
         recorder = open_recorder(out_dir / "run.mcap", scenario, swarm, launch.live)
-        added = (
-            tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
-        )
-        link = plan_to_table(faults) if faults and faults.link_events() else None
-        sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=launch.on_step)
-        sim.links.table = link
-        if launch.finish is not None:  # set from outside (a signal handler)
-            sim.finish = launch.finish
+        sim = _launched_simulator(bus, config, recorder, launch)
         sim.start()
         spawn = partial(
             spawn_agents,
+            endpoint=endpoint,
+            swarm=swarm,
             log_dir=log_dir,
             lease_ms=lease_ms,
             secure=secure,
             sim_grace=config.sim_grace,
         )
-        procs = spawn(groups, endpoint, swarm)
+        procs += spawn(groups)
         if launch.on_started:
             launch.on_started([p.pid for p in procs])
         if launch.on_router:
             launch.on_router(endpoint)
         if faults is not None:
-
-            def spawn_one(rid: int) -> int:
-                proc = spawn([[rid]], endpoint, swarm)[0]
-                procs.append(proc)
-                return proc.pid
-
-            injector = ProcessInjector(
-                faults.process_events(),
-                {g[0]: p.pid for g, p in zip(groups, procs, strict=True)},
-                spawn_one,
-            )
-            sim.before_step = partial(_inject, injector, faults.seed, launch.startup_timeout)
-            sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
+            injector = _planned_faults(sim, faults, groups, procs, spawn, launch.startup_timeout)
         sim.wait_for_robots(
             launch.startup_timeout,
             failed=agent_failures(groups, procs, log_dir, lambda: sim.alive),
@@ -299,6 +273,65 @@ def run_zenoh(config: SimConfig, launch: Launch) -> RunResult:
         if recorder is not None:
             recorder.close()
         bus.close()
+
+
+def _router(endpoint: str, lease_ms: int, secure: SecureDir | None) -> Bus:
+    """The simulator's session, the swarm's Zenoh router, listening on ``endpoint``
+    (``secure``: mutual TLS, and the directory's access control)."""
+    return Bus(
+        make_config(
+            "router",
+            listen=[endpoint],
+            lease_ms=lease_ms,
+            secure=secure,
+            identity=SIM,
+            access=access_control(secure) if secure else None,
+        )
+    )
+
+
+def _launched_simulator(
+    bus: Bus, config: SimConfig, recorder: Recorder, launch: Launch
+) -> Simulator:
+    """The simulator of a launch: a plan's added robots may join, its link faults are
+    served from the start, and ``launch.finish`` (set from outside, a signal handler)
+    ends it at the next step."""
+    faults = launch.faults
+    added = tuple(int(e.params["id"]) for e in faults.events if e.kind == "add") if faults else ()
+    link = plan_to_table(faults) if faults and faults.link_events() else None
+    sim = make_simulator(bus, config, recorder, extra_ids=added, on_step=launch.on_step)
+    sim.links.table = link
+    if launch.finish is not None:
+        sim.finish = launch.finish
+    return sim
+
+
+def _planned_faults(
+    sim: Simulator,
+    faults: FaultPlan,
+    groups: Sequence[Sequence[int]],
+    procs: list[subprocess.Popen[bytes]],
+    spawn: Callable[[Sequence[Sequence[int]]], list[subprocess.Popen[bytes]]],
+    startup_timeout: float,
+) -> ProcessInjector:
+    """The plan's process events, fired by the simulator's before-step hook at their sim
+    times (``_inject``) on the agents of ``groups`` (started, one robot each, as
+    ``procs``); an added robot's agent is started by ``spawn`` and joins ``procs``. The
+    run does not stop on convergence before the plan's last fault."""
+
+    def spawn_one(rid: int) -> int:
+        proc = spawn([[rid]])[0]
+        procs.append(proc)
+        return proc.pid
+
+    injector = ProcessInjector(
+        faults.process_events(),
+        {g[0]: p.pid for g, p in zip(groups, procs, strict=True)},
+        spawn_one,
+    )
+    sim.before_step = partial(_inject, injector, faults.seed, startup_timeout)
+    sim.last_fault_time = max((e.until or e.t for e in faults.events), default=None)
+    return injector
 
 
 def _inject(

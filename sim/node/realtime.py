@@ -25,10 +25,11 @@ announced. What a tick measures of the robots' clocks is summed in ``ClockStats`
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -36,11 +37,13 @@ from agents.arrays import FloatArray
 from agents.geometry.density import Density
 from agents.geometry.tessellation import Tessellation, tessellate
 from agents.geometry.voronoi import all_cell_metrics
+from sim.node.inbox import Inbox
+from sim.node.journal import Journal
+from sim.node.waits import Waits
 from sim.world.lockstep import Lockstep, covered
-from sim.world.records import RunnerTimings
-
-if TYPE_CHECKING:
-    from sim.node.simulator import Simulator
+from sim.world.membership import Membership
+from sim.world.records import RunnerTimings, StepRecord
+from sim.world.scenario import Scenario
 
 
 def _metrics(cells: Tessellation, density: Density) -> tuple[FloatArray, list[float]]:
@@ -115,13 +118,61 @@ class ClockStats:
         }
 
 
-class RealtimeClock:
-    """Runs a ``Simulator``'s world on the wall clock (the module docstring)."""
+class TickedWorld(Protocol):
+    """What the real-time clock needs of the networked world it runs (the simulator's
+    updates, ``sim.node.source.NetworkSource``): its parts, and the phases of an update
+    that lockstep runs too."""
 
-    def __init__(self, sim: Simulator, speed: float) -> None:
-        self.sim = sim
+    @property
+    def scenario(self) -> Scenario: ...
+
+    @property
+    def members(self) -> Membership: ...
+
+    @property
+    def inbox(self) -> Inbox: ...
+
+    @property
+    def journal(self) -> Journal: ...
+
+    @property
+    def waits(self) -> Waits: ...
+
+    @property
+    def finish(self) -> threading.Event: ...
+
+    def begin(self, k: int) -> None:
+        """Tick k begins: what is recorded now is of it."""
+        ...
+
+    def world_at(self, t: float) -> bool:
+        """Who is in the world at t [s] (planned faults, tokens); True: it is empty."""
+        ...
+
+    def publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
+        """The world's roster and every robot's pose p_i(t_k) [m] out, stamped k."""
+        ...
+
+    def settled(self, t: float) -> bool:
+        """Whether the stop rule may stop at t [s] (no fault still to come)."""
+        ...
+
+    def ended(self, k: int) -> bool:
+        """Whether the run must end at tick k (Ctrl-C, the wall-time limit)."""
+        ...
+
+    def recorded(self, rec: StepRecord) -> None:
+        """Tick ``rec`` is finished: record it and publish its metrics."""
+        ...
+
+
+class RealtimeClock:
+    """Runs a networked world on the wall clock (the module docstring)."""
+
+    def __init__(self, world: TickedWorld, speed: float) -> None:
+        self.world = world
         self.speed = speed  # [sim s / wall s]
-        self.dt = sim.scenario.params.dt
+        self.dt = world.scenario.params.dt
         self.stats = ClockStats(self.dt)
         #: robot -> (tick of the pose it was made from, plan (N,2) [m/s]): the newest
         self.newest: dict[int, tuple[int, FloatArray]] = {}
@@ -129,13 +180,13 @@ class RealtimeClock:
 
     def run(self, lock: Lockstep) -> None:
         """Tick until the stop rule (converged and settled, the duration, forced)."""
-        sim = self.sim
+        world = self.world
         lock.moves_per_step = 1  # a tick is one dt
-        last = math.ceil(sim.scenario.duration / self.dt - 1e-9)
+        last = math.ceil(world.scenario.duration / self.dt - 1e-9)
         start = time.monotonic()
         for k in range(last + 1):
             due = start + k * self.dt / self.speed
-            sim.waits.pump(due, sim.finish.is_set)
+            world.waits.pump(due, world.finish.is_set)
             if time.monotonic() - due > self.dt / self.speed:
                 self.stats.late_ticks += 1
             if self._tick(lock, k, k * self.dt, k == last):
@@ -143,35 +194,35 @@ class RealtimeClock:
 
     def _tick(self, lock: Lockstep, k: int, t: float, at_end: bool) -> bool:
         """Sensing tick k at t [s] (the module docstring, 2-5); True: it was the last."""
-        sim, t0 = self.sim, time.perf_counter()
-        sim.begin(k)
-        emptied = sim.world_at(t)
-        ids, positions = sim.members.ids(), sim.members.positions()
-        sim.publish_poses(k, t, ids, positions)
+        world, t0 = self.world, time.perf_counter()
+        world.begin(k)
+        emptied = world.world_at(t)
+        ids, positions = world.members.ids(), world.members.positions()
+        world.publish_poses(k, t, ids, positions)
         published = time.perf_counter()
         fallbacks = self._take_plans()
-        cells = tessellate(sim.scenario.region, ids, positions)
-        sim.journal.neighbours(t, cells)
-        centroids, costs = _metrics(cells, sim.scenario.density)
+        cells = tessellate(world.scenario.region, ids, positions)
+        world.journal.neighbours(t, cells)
+        centroids, costs = _metrics(cells, world.scenario.density)
         runner = RunnerTimings(publish=published - t0, cells=time.perf_counter() - published)
         rec = lock.measure(k, t, ids, positions, cells, centroids, costs, runner)
         rec.fallbacks = fallbacks
         lock.fallbacks += fallbacks
-        done = covered(sim.scenario, ids, rec.residual) and sim.settled(t)
-        last = done or at_end or emptied or sim.ended(k)
-        lock.converged = done or (last and covered(sim.scenario, ids, rec.residual))
+        done = covered(world.scenario, ids, rec.residual) and world.settled(t)
+        last = done or at_end or emptied or world.ended(k)
+        lock.converged = done or (last and covered(world.scenario, ids, rec.residual))
         if not last:
             rec.plans = self._inputs(k, ids)
-            sim.members.move(ids, lock.advance(positions, rec.plans))
+            world.members.move(ids, lock.advance(positions, rec.plans))
         lock.finish(rec, t0)
-        sim.recorded(rec)
+        world.recorded(rec)
         return last
 
     def _take_plans(self) -> int:
         """The plans that came since the last tick: each robot's newest is kept. Returns
         how many of them were fallbacks."""
         fallbacks = 0
-        for msg in self.sim.inbox.take_arrived():
+        for msg in self.world.inbox.take_arrived():
             self.stats.took(msg)
             fallbacks += bool(msg["fallback"])
             rid, k_plan = msg["id"], msg["k"]
@@ -183,7 +234,7 @@ class RealtimeClock:
         """(n,N,2) [m/s] the plans in effect over tick k, each from its input for now
         on (the first is applied); counts plans applied, first inputs' latencies and
         robot-ticks held still."""
-        horizon = self.sim.scenario.params.horizon
+        horizon = self.world.scenario.params.horizon
         out = np.zeros((len(ids), horizon, 2))
         for row, rid in enumerate(ids):
             self.stats.in_world[rid] = self.stats.in_world.get(rid, 0) + 1

@@ -7,15 +7,16 @@ for m = update_every steps; compute cells, centroids and the metrics from the tr
 positions; record. Every sample seen on ``drhcc/<swarm>/**`` goes to the MCAP file as it
 arrives (log time = receive time, publish time = the sim time of the current step), next
 to the per-update ``world/*`` channels that the in-process runner writes too.
+
+The ``Simulator`` is the process's life on the bus (start, waits, faults, the run and
+its stop); the updates themselves are ``sim.node.source.NetworkSource``'s.
 """
 
 from __future__ import annotations
 
 import json
-import sys
 import threading
 import time
-import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -24,9 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from agents.arrays import FloatArray
-from agents.control.controllers import StepResult
-from agents.geometry.tessellation import Tessellation, tessellate
 from agents.machine.heard import STALE_LIMIT
 from agents.net import protocol
 from agents.net.bus import Bus, Event
@@ -36,15 +34,16 @@ from sim.node.inbox import Inbox, Traffic
 from sim.node.journal import Journal
 from sim.node.linktable import LinkTable
 from sim.node.realtime import RealtimeClock
+from sim.node.source import NetworkSource
 from sim.node.waits import Waits
 from sim.record.foxglove import write_density
 from sim.record.outputs import SCHEMA_VERSION
 from sim.record.recording import LiveSink, Recorder
-from sim.world.lockstep import Lockstep, Sensed
+from sim.world.lockstep import Lockstep
 from sim.world.membership import Membership
-from sim.world.records import RunnerTimings, RunResult, StepRecord
+from sim.world.records import RunResult, StepRecord
 from sim.world.scenario import Scenario
-from sim.world.truth import Truth, record_centroids
+from sim.world.truth import Truth
 
 
 def scenario_message(
@@ -87,31 +86,6 @@ def stop_message(sim: str, k: int, h_c: float) -> bytes:
     return protocol.encode("control", k, k * h_c, cmd="stop", sim=sim)
 
 
-@dataclass
-class _StepClocks:
-    """[s] the clocks of one update at its phases (perf_counter, thread CPU time, and the
-    simulator's running totals of handling and raw recording)."""
-
-    wall: float
-    cpu: float
-    handled: float
-    raw_wall: float
-    raw_cpu: float
-    published: float = 0.0  # the poses are out
-    cut: float = 0.0  # the true cells are cut
-    collected: float = 0.0  # the agents' centroids and plans are in
-
-    @classmethod
-    def now(cls, sim: Simulator) -> _StepClocks:
-        return cls(
-            time.perf_counter(),
-            time.thread_time(),
-            sim.inbox.handle_time,
-            sim.journal.raw_time,
-            sim.journal.raw_cpu,
-        )
-
-
 #: the simulator's hooks: called before each update with (simulator, t [s]), and with
 #: each ``fault/request`` payload
 BeforeStep = Callable[["Simulator", float], None]
@@ -137,16 +111,10 @@ class Simulator:
     links: LinkTable = field(default_factory=LinkTable)  # the agents' link faults
     last_fault_time: float | None = None  # [s] no convergence stop before this
     finish: threading.Event = field(default_factory=threading.Event)  # end at next step
-    #: why the run ended before its time, if it failed (the world emptied): one line
-    failure: str | None = None
     truth: Truth = field(init=False)  # what the agents' messages are checked against
     journal: Journal = field(init=False)  # what it writes down
     inbox: Inbox = field(init=False)  # what reaches it, and the current update ``k``
     waits: Waits = field(init=False)  # for events, for a step's plans, through outages
-    _finish_at: int | None = field(default=None, init=False)  # the last step, once finish
-    _started: float = field(default=0.0, init=False)  # [s] perf_counter: the run began
-    _clocks: _StepClocks = field(init=False)  # the step's clocks at its phases
-    _cells: Tessellation = field(init=False)  # the step's true cells
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -236,9 +204,6 @@ class Simulator:
         """Block until robots added at t [s] are up (``Waits.wait_for_added``)."""
         self.waits.wait_for_added(t, rids, timeout)
 
-    def _close(self, k: int, t: float, due: list[int] | None) -> None:
-        self.put(f"{self.prefix}/sim/control", self.close_payload(k, t, due))
-
     # -- faults and world events ---------------------------------------------------------
 
     def set_link_faults(self, table: dict[str, Any]) -> None:
@@ -254,10 +219,7 @@ class Simulator:
 
     def record_event(self, t: float, text: str) -> None:
         """A fault or other world event at sim time t [s], in the recording and plots."""
-        self._event(t, text, kind="fault")
-
-    def _event(self, t: float, text: str, marker: bool = True, **fields: Any) -> None:
-        self.journal.event(t, text, marker, **fields)
+        self.journal.event(t, text, kind="fault")
 
     def settled(self, t: float) -> bool:
         """No scheduled fault is still to come (a run does not stop before its faults),
@@ -275,14 +237,14 @@ class Simulator:
         and in the result's events, so in summary.json), the agents are told to stop,
         and the result holds every update finished before it."""
         lock = Lockstep(self.scenario)
-        self._started = lock.start
+        source = self._source(lock.start)
         clock = None
         try:
             if self.config.realtime:
-                clock = RealtimeClock(self, self.config.speed)
+                clock = RealtimeClock(source, self.config.speed)
                 clock.run(lock)
             else:
-                lock.run(self)
+                lock.run(source)
         finally:
             if self.waits.watch is not None:
                 self.waits.watch.stop()
@@ -301,188 +263,32 @@ class Simulator:
             removed=list(self.members.removed),
             added=list(self.members.added),
             events=list(self.events),
-            failure=self.failure,
+            failure=source.failure,
         )
 
     def stop_payload(self) -> bytes:
         """This simulator's ``stop`` at the current step (agents check who sends it)."""
         return stop_message(self.bus.nonce, self.k, self.config.step_time)
 
-    def close_payload(self, k: int, t: float, due: list[int] | None = None) -> bytes:
-        """This simulator's ``close`` of step k at t [s]: in part (``due``: the robots
-        whose centroids are still to come, the only ones still waited for), or for good
-        (None: nobody waits for anything of that step any more)."""
-        extra = {} if due is None else {"due": due}
-        return protocol.encode("control", k, t, cmd="close", sim=self.bus.nonce, **extra)
-
-    # -- the lockstep's source (sim.world.lockstep.StepSource) --------------------------------
-
-    def sense(self, k: int, t: float) -> Sensed:
-        """Update k at t [s] begins: planned faults, the tokens, the world's poses out;
-        while the agents work, the true cells for the record; then the agents' centroids
-        and plans (``_collect``), the centroids trusted or computed (``_centroids``)."""
-        self.begin(k)
-        emptied = self.world_at(t)
-        waits = self.waits
-        ids, positions = self.members.ids(), self.members.positions()
-        self.inbox.begin(ids)
-        self.publish_poses(k, t, ids, positions)
-        clocks = self._clocks
-        clocks.published = time.perf_counter()
-        self._cells = tessellate(self.scenario.region, ids, positions)
-        self.truth.cut(self._cells)
-        clocks.cut = time.perf_counter()
-        waits.collect(k, t, self._close)
-        clocks.collected = time.perf_counter()
-        centroids, costs, borrowed = self._centroids(self._cells)
-        self.journal.neighbours(t, self._cells)
-        forced = self.ended(k) or emptied
-        return Sensed(
-            ids,
-            positions,
-            self._cells,
-            centroids,
-            costs,
-            RunnerTimings(cells=clocks.cut - clocks.published),
-            settled=self.settled(t),
-            forced=forced,
-            borrowed=borrowed,
-            stale=self.inbox.stale,
-            inexact=[
-                c.owner
-                for c in self._cells
-                if not self.inbox.reported.get(c.owner, {}).get("exact")
-            ],
+    def _source(self, started: float) -> NetworkSource:
+        """The run's updates (``sim.node.source``), begun at ``started`` [s]
+        (perf_counter), on this simulator's parts and hooks."""
+        hook = self.before_step
+        return NetworkSource(
+            self.config,
+            self.members,
+            self.inbox,
+            self.truth,
+            self.journal,
+            self.waits,
+            put=self.put,
+            nonce=self.bus.nonce,
+            settled=self.settled,
+            finish=self.finish,
+            started=started,
+            before_step=None if hook is None else partial(hook, self),
+            on_step=self.on_step,
         )
-
-    def begin(self, k: int) -> None:
-        """Step k begins: what is recorded now is of it; its clocks start."""
-        self.inbox.k = k
-        self._clocks = _StepClocks.now(self)
-
-    def world_at(self, t: float) -> bool:
-        """Who is in the world at sim time t [s]: planned faults fire, what came is
-        handled (tokens too), the simulator's own freezes outlived, the tokens applied;
-        an emptied world waits for a robot that may come back. True if it stays empty."""
-        if self.before_step is not None:
-            self.before_step(self, t)
-        waits = self.waits
-        waits.drain()  # what came in since the last step, tokens too
-        waits.check_freeze()
-        waits.outlive(t, self.finish)
-        waits.update_membership(t)
-        if not self.members.world:
-            self.failure = waits.await_return(t, self.finish)
-        return not self.members.world
-
-    def ended(self, k: int) -> bool:
-        """Whether the run must end at step k: Ctrl-C (one more step after it, to take in
-        what was noticed until then) or the wall-time limit."""
-        if self.finish.is_set() and self._finish_at is None:
-            self._finish_at = k + 1
-        wall_limit = self.config.wall_limit
-        return (self._finish_at is not None and k >= self._finish_at) or (
-            wall_limit is not None and time.perf_counter() - self._started > wall_limit
-        )
-
-    def own_centroids(self, sensed: Sensed) -> tuple[FloatArray, list[float]]:
-        centroids, costs, _ = self._centroids(self._cells, borrow=False)
-        return centroids, costs
-
-    def plans(self, rec: StepRecord) -> list[StepResult | None]:
-        """The plans of the step that came, as step results (None: missed)."""
-        return [self.inbox.result(rid) for rid in rec.ids]
-
-    def move(self, rec: StepRecord, positions: FloatArray) -> None:
-        """The robots' true positions [m] after the update, and where the step's wall
-        time went (``RunnerTimings``)."""
-        self.members.move(rec.ids, positions)
-        clocks, runner = self._clocks, rec.runner
-        runner.publish = clocks.published - clocks.wall
-        runner.wait_plans = clocks.collected - clocks.cut
-        runner.handle = self.inbox.handle_time - clocks.handled
-        runner.finish = time.perf_counter() - clocks.collected
-
-    def recorded(self, rec: StepRecord) -> None:
-        """Record update ``rec`` and publish its metrics, timed (``RunnerTimings``: the
-        step's CPU time and its raw samples' recording, then the update's)."""
-        clocks, runner = self._clocks, rec.runner
-        raw_cpu = self.journal.raw_cpu - clocks.raw_cpu
-        runner.cpu = time.thread_time() - clocks.cpu - raw_cpu
-        runner.record_raw = self.journal.raw_time - clocks.raw_wall
-        t_record, cpu_record = time.perf_counter(), time.thread_time()
-        self._finish_step(rec)
-        runner.record = time.perf_counter() - t_record
-        runner.record_cpu = raw_cpu + time.thread_time() - cpu_record
-
-    def failed(self, lock: Lockstep, k: int, t: float, err: Exception) -> None:
-        """Update k raised: the error as a world event (and on stderr). A run that failed
-        before finishing any update gets one of the world as it is, measured by the
-        simulator alone, so that it still has a summary."""
-        traceback.print_exception(err, file=sys.stderr)
-        self._event(t, f"step {k} failed: {type(err).__name__}: {err}", kind="error")
-        if lock.steps:
-            return
-        ids, positions = self.members.ids(), self.members.positions()
-        cells = tessellate(self.scenario.region, ids, positions)
-        centroids, costs, _ = self._centroids(cells, borrow=False)
-        rec = lock.measure(k, t, ids, positions, cells, centroids, costs)
-        lock.finish(rec, time.perf_counter())
-        self._finish_step(rec)
-
-    def publish_poses(self, k: int, t: float, ids: list[int], positions: FloatArray) -> None:
-        """B1's input: the world of step k once (who is in it, and in which tile), then
-        every robot's sensed pose p_i(t_k) [m]; the truth the agents' messages of step k
-        are checked against."""
-        self.truth.pose(k, ids, positions)
-        self.put(
-            f"{self.prefix}/sim/world",
-            protocol.encode(
-                "world",
-                k,
-                t,
-                ids=ids,
-                tiles=self.config.grid.indices(positions),
-                sim=self.bus.nonce,
-            ),
-        )
-        sim = self.bus.nonce
-        for group in self.members.by_process(ids):
-            poses = [
-                protocol.message("pose", k, t, id=rid, p=positions[row].tolist(), sim=sim)
-                for row, rid in group
-            ]
-            for first, payload in protocol.batches(poses):
-                self.put(protocol.key(self.swarm, "robot", first, "pose"), payload)
-
-    def _centroids(
-        self, cells: Tessellation, borrow: bool = True
-    ) -> tuple[FloatArray, list[float], int]:
-        """The record's centroids and costs, and how many were the agents' (``borrow``:
-        may any be; ``sim.world.truth.record_centroids``)."""
-        reported = self.inbox.reported if borrow else {}
-        return record_centroids(cells, reported, self.scenario.density)
-
-    def _finish_step(self, rec: StepRecord) -> None:
-        """Record update ``rec`` (``Journal.update``) and publish its metrics."""
-        missed = rec.missed
-        dropped = self.traffic.dropped_counts()
-        self.journal.update(rec, dropped)
-        self.put(
-            f"{self.prefix}/sim/metrics",
-            protocol.encode(
-                "metrics",
-                rec.k,
-                rec.t,
-                residual=rec.residual,
-                J=rec.J,
-                H_star=rec.H_star,
-                missed=missed,
-                dropped=dropped,
-            ),
-        )
-        if self.on_step:
-            self.on_step(rec)
 
 
 def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, dict[str, str]]:
