@@ -2,5 +2,5 @@
 
 Layers, lowest first (each imports only the ones below it, never ``sim`` or ``faults``):
 ``arrays``, ``errors``, ``values``, ``tomlfiles`` (what every layer shares);
-``geometry``; ``control``; ``net``; ``machine``; ``node``.
+``geometry``; ``control``; ``net``; ``hearing``; ``machine``; ``node``.
 """

@@ -20,6 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("agents.geometry",),
     ("agents.control",),
     ("agents.net",),
+    ("agents.hearing",),
     ("agents.machine",),
     ("agents.node",),
     ("faults.plan", "faults.plans"),

@@ -161,7 +161,7 @@ def test_a_garbled_robot_is_counted_and_the_others_go_on(tmp_path: Path) -> None
     their own residual (cells of the 19) falls below the tolerance. Nobody misses a
     deadline or leaves S. (Robot 2 itself hears everyone, so the true configuration is
     not a CVT.)"""
-    from agents.machine.heard import STALE_LIMIT
+    from agents.hearing.heard import STALE_LIMIT
     from sim.world.groups import group_course
 
     sc = load_scenario("paper-uniform-20", duration=2.0)

@@ -235,8 +235,8 @@ def test_the_staleness_limit_travels_with_the_scenario_and_rules_the_agents() ->
     """--stale-limit reaches every agent in the scenario message; with a limit of L a
     neighbour's data is used for L steps after its last message and then dropped (and
     not waited for); a scenario message with a negative limit is refused."""
-    from agents.machine.heard import Heard
-    from agents.machine.setup import setup_from_message
+    from agents.hearing.heard import Heard
+    from agents.hearing.setup import setup_from_message
     from sim.node.simulator import scenario_message
 
     sc = load_scenario("paper-uniform-20")

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from agents.control.controllers import RobotView, make_controller
-from agents.machine.heard import Heard
-from agents.machine.receive import Receiver
+from agents.hearing.heard import Heard
+from agents.hearing.receive import Receiver
+from agents.hearing.setup import SwarmSetup, setup_from_message
 from agents.machine.robot import Robots
-from agents.machine.setup import SwarmSetup, setup_from_message
 from agents.net import protocol
 from agents.net.bus import Event
 from sim.node.simulator import scenario_message

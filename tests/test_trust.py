@@ -17,10 +17,10 @@ from agents.geometry.density import density_from_table
 from agents.geometry.tessellation import tessellate
 from agents.geometry.tiles import TileGrid
 from agents.geometry.voronoi import all_cell_metrics, all_cells, cell_metrics, voronoi_cell
-from agents.machine.heard import Heard
-from agents.machine.receive import Receiver, decode_pending
+from agents.hearing.heard import Heard
+from agents.hearing.receive import Receiver, decode_pending
+from agents.hearing.setup import setup_from_message
 from agents.machine.robot import Robots
-from agents.machine.setup import setup_from_message
 from agents.net import protocol, trust
 from agents.net.bus import Bus, Event, make_config
 from sim.launch.launcher import STOP_GRACE, free_port, make_simulator

@@ -99,7 +99,7 @@ def test_from_mapping_names_each_key_by_its_own_prefix() -> None:
 def test_stale_limit_and_step_timeout_are_checked_where_received() -> None:
     """A scenario message with a step timeout <= 0 or a negative staleness limit is
     refused by the agent's setup, naming the field."""
-    from agents.machine.setup import setup_from_message
+    from agents.hearing.setup import setup_from_message
 
     sc = load_scenario(SCENARIO)
     setup = setup_from_message(protocol.decode("scenario", scenario_message(sc, "w", 0.5)))

@@ -1,4 +1,3 @@
-"""The robot machine without I/O: what an agent process learns and hears (setup, roster,
-heard, the tile view), the receiver that vets samples into it, and the robots' phases
-on the lockstep clock (``robot``) and on their own clocks (``timed``).
-"""
+"""The robot machine without I/O: the robots' phases on the lockstep clock (``robot``,
+with each robot's state, waits and messages) and on their own clocks (``timed``), and
+the outbox of what they send."""

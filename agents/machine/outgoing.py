@@ -9,7 +9,7 @@ from typing import Any
 
 from agents.control.controllers import StepResult
 from agents.geometry.voronoi import CellMetrics
-from agents.machine.heard import Heard
+from agents.hearing.heard import Heard
 from agents.machine.hooks import LinkHook
 from agents.machine.hosted import Robot
 from agents.net import protocol

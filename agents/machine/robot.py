@@ -3,7 +3,7 @@
 Per update k each robot goes ``pose -> positions -> cut -> centroids -> pose``:
 1. its pose p_i(t_k) and the step's roster have come: it publishes its position under
    its tile (B1), with its plan of step k-1 riding on it, and wants the tiles within its
-   last cell's reach plus a margin (``agents.machine.view``);
+   last cell's reach plus a margin (``agents.hearing.view``);
 2. once the positions of the robots in those tiles have come, or the step is over, it
    cuts its cell (B2); a cell whose reach goes past the tiles heard is not trusted: the
    robot widens its view (and asks for the new tiles' latest samples) and cuts again;
@@ -12,8 +12,8 @@ Per update k each robot goes ``pose -> positions -> cut -> centroids -> pose``:
 4. once its neighbours' centroids and their plans of step k-1 have come, the
    controller step (B5-B7, the same code as the in-process runner) and its plan (C1-C3).
 
-The phases read what came (``agents.machine.heard.Heard``, written by
-``agents.machine.receive``) and the monotonic time they are given; they write what to send
+The phases read what came (``agents.hearing.heard.Heard``, written by
+``agents.hearing.receive``) and the monotonic time they are given; they write what to send
 into an ``Outbox`` and which tiles each robot wants into ``Robots.wants``. The agent
 process (``agents.node.agent``) sends and subscribes: nothing here calls the bus.
 
@@ -27,93 +27,26 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Any
 
 import numpy as np
 
-from agents.arrays import FloatArray
 from agents.control.bodies import Guard, buffered_rows, guard, held
 from agents.control.controllers import RobotView, make_controller
-from agents.geometry.tiles import TileGrid
 from agents.geometry.voronoi import CellMetrics, all_cell_metrics, cell_metrics, voronoi_cell
-from agents.machine.heard import Heard
+from agents.hearing.heard import Heard
+from agents.hearing.receive import decode_pending, neighbour_plan
+from agents.hearing.roster import Roster
+from agents.hearing.setup import SwarmSetup
 from agents.machine.hooks import LinkHook
 from agents.machine.hosted import Robot
+from agents.machine.outbox import Outbox, Want
 from agents.machine.outgoing import centroid_message, plan_message, position_message
-from agents.machine.receive import decode_pending, neighbour_plan
-from agents.machine.roster import Roster
-from agents.machine.setup import SwarmSetup
 from agents.machine.waits import Wakeups, centroids_awaited, positions_awaited, wait_deadline
-from agents.net import protocol
 
 #: [tile sides] the view of a robot whose first cell is not known (one added at run time)
 FIRST_VIEW_TILES = 3.0
-
-Tile = tuple[int, int]
-
-
-@dataclass(frozen=True)
-class Want:
-    """Robot ``rid`` hears the tiles ``tiles`` from now on; ``ask``: the new ones among
-    them are asked for their latest samples too (a view widened mid-step)."""
-
-    rid: int
-    tiles: set[int]
-    ask: bool
-
-
-class Outbox:
-    """What the hosted robots published in one round, sent together by the process:
-    one sample per kind and tile for all of them (``protocol.batches``), under the first
-    one's key. The latest sample of each robot and kind is kept to answer other
-    processes' gets for a tile."""
-
-    def __init__(self, swarm: str, grid: TileGrid) -> None:
-        self.swarm = swarm
-        self.grid = grid
-        #: the messages of this round, by (kind, tile or None)
-        self.messages: dict[tuple[str, Tile | None], list[dict[str, Any]]] = {}
-        #: (robot, kind) -> (tile, key, payload), read by zenoh's thread (``answer``)
-        self.latest: dict[tuple[int, str], tuple[Tile, str, bytes]] = {}
-
-    def plan(self, msg: dict[str, Any]) -> None:
-        """A robot's plan, under no tile."""
-        self.messages.setdefault(("plan", None), []).append(msg)
-
-    def in_tile(self, kind: str, position: FloatArray, msg: dict[str, Any]) -> None:
-        """A position or centroid, under the tile of the robot's position [m]."""
-        tile = self.grid.xy(position)
-        key = protocol.tile_key(self.swarm, msg["id"], tile, kind)
-        self.latest[(msg["id"], kind)] = (tile, key, protocol.pack(msg))
-        self.messages.setdefault((kind, tile), []).append(msg)
-
-    def drain(self) -> Iterator[tuple[str, bytes]]:
-        """The round's samples (key, payload), once."""
-        for (kind, tile), msgs in self.messages.items():
-            for first, payload in protocol.batches(msgs):
-                if tile is None:
-                    key = protocol.key(self.swarm, "agent", first, kind)
-                else:
-                    key = protocol.tile_key(self.swarm, first, tile, kind)
-                yield key, payload
-        self.messages.clear()
-
-    def answer(self, selector: str) -> list[tuple[str, bytes]]:
-        """Another process asks for a tile: the latest samples that lie in it (runs on
-        zenoh's thread: reads only). Every process is asked for every tile a view gains,
-        so the usual selector, a tile's (``protocol.tile_selector``), is looked up by its
-        tile."""
-        tile = protocol.selector_tile(self.swarm, selector)
-        if tile is not None:
-            return [(key, data) for t, key, data in list(self.latest.values()) if t == tile]
-        return [
-            (key, data)
-            for _, key, data in list(self.latest.values())
-            if protocol.key_matches(selector, key)
-        ]
 
 
 def first_view(setup: SwarmSetup, rid: int) -> tuple[float, Want | None]:
@@ -157,7 +90,7 @@ def guard_of(setup: SwarmSetup, heard: Heard, robot: Robot) -> Guard | None:
 
 class Robots:
     """The phases of the robots ``ids`` hosted by one process (see the module
-    docstring): fed what came (the ``agents.machine.receive.Listener`` calls), advanced one
+    docstring): fed what came (the ``agents.hearing.receive.Listener`` calls), advanced one
     round at a time (``round``)."""
 
     def __init__(self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str) -> None:
@@ -200,7 +133,7 @@ class Robots:
         """The oldest step a hosted robot is in (-1 before any)."""
         return min(r.k for r in self.robots.values())
 
-    # -- what came (agents.machine.receive.Listener) ------------------------------------------
+    # -- what came (agents.hearing.receive.Listener) ------------------------------------------
 
     def wake(self, rid: int) -> None:
         """Hosted robot rid is due (its pose came)."""

@@ -25,7 +25,7 @@ whole period before the robot could take it (the process was busy) is skipped an
 counted (``overruns``). Data older than the horizon h_p = N dt is not used:
 a neighbour's announced plan predicts it only that far (``age_limit``).
 
-The same controller and the same vetting as in lockstep (``agents.machine.receive``); the
+The same controller and the same vetting as in lockstep (``agents.hearing.receive``); the
 agent process (``agents.node.agent``) drives this machine as it drives the lockstep one.
 """
 
@@ -43,12 +43,13 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.control.controllers import Controller, RobotView, make_controller
 from agents.geometry.voronoi import cell_metrics, voronoi_cell
-from agents.machine.heard import Heard
+from agents.hearing.heard import Heard
+from agents.hearing.receive import checked_plan, decode_pending
+from agents.hearing.setup import SwarmSetup
 from agents.machine.hooks import LinkHook
+from agents.machine.outbox import Outbox, Want
 from agents.machine.outgoing import FAULT_LOG_LIMIT
-from agents.machine.receive import checked_plan, decode_pending
-from agents.machine.robot import Outbox, Want, first_view
-from agents.machine.setup import SwarmSetup
+from agents.machine.robot import first_view
 from agents.net import protocol
 
 #: [ticks] a plan acts from this many ticks after its pose at the earliest: the simulator
@@ -122,7 +123,7 @@ class TimedRobot:
 
 class TimedRobots:
     """The robots ``ids`` of one process on their own timers (the module docstring). The
-    ``agents.machine.receive.Listener`` calls are no-ops: nobody waits."""
+    ``agents.hearing.receive.Listener`` calls are no-ops: nobody waits."""
 
     def __init__(self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str) -> None:
         self.setup = setup
@@ -181,7 +182,7 @@ class TimedRobots:
         any): the process forgets what is older."""
         return min(r.k for r in self.robots.values()) - self.age_limit
 
-    # -- what came (agents.machine.receive.Listener): nobody waits ----------------------------
+    # -- what came (agents.hearing.receive.Listener): nobody waits ----------------------------
 
     def heard_of(self, rid: int) -> None:
         self.heard.arrivals[rid] += 1

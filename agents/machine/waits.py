@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
-from agents.machine.heard import Heard
+from agents.hearing.heard import Heard
 from agents.machine.hooks import LinkHook
 from agents.machine.hosted import Robot
 

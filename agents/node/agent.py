@@ -2,15 +2,15 @@
 
 A thin loop (``AgentProcess.run``): receive, feed the robots' phases, send.
 - **receive**: every sample, through the link faults if any (a held one comes later),
-  goes to ``agents.machine.receive``, which vets it into the tables of what was heard
-  (``agents.machine.heard``) and tells the phases what came;
+  goes to ``agents.hearing.receive``, which vets it into the tables of what was heard
+  (``agents.hearing.heard``) and tells the phases what came;
 - **feed**: ``agents.machine.robot.Robots.round`` moves each due robot through as many of
   its phases as its data allows (lockstep with the simulator: its ``sim/world`` says who
   is in which tile, ``robot/<id>/pose`` gives p_i(t_k); positions and centroids come by
   tile, a neighbour's plan rides on its position); in real time
   ``agents.machine.timed.TimedRobots.round`` ticks each robot whose timer is due instead;
 - **send**: the tiles the robots want are subscribed to (and asked for) first, then the
-  round's messages go out, one sample per kind and tile (``agents.machine.view``).
+  round's messages go out, one sample per kind and tile (``agents.hearing.view``).
 
 A robot whose message misses the deadline is used with its last known data (a plan is
 shifted by its age); payloads that fail ``agents.net.protocol.decode``, or contradict
@@ -28,13 +28,13 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from agents.machine.heard import Heard
+from agents.hearing.heard import Heard
+from agents.hearing.receive import Receiver
+from agents.hearing.setup import SwarmSetup
+from agents.hearing.view import TileView
 from agents.machine.hooks import LinkFactory, LinkHook
-from agents.machine.receive import Receiver
 from agents.machine.robot import Robots
-from agents.machine.setup import SwarmSetup
 from agents.machine.timed import TimedRobots
-from agents.machine.view import TileView
 from agents.net import protocol
 from agents.net.bus import Bus, Event
 

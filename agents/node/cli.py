@@ -12,8 +12,8 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from agents.hearing.setup import SwarmSetup, setup_from_message
 from agents.machine.hooks import LinkFactory
-from agents.machine.setup import SwarmSetup, setup_from_message
 from agents.net import protocol
 from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
 from agents.net.tls import SecureDir, SecureDirError
@@ -96,7 +96,7 @@ def _join(
     """Subscribe to what the robots ``ids`` hear besides their tiles, and fetch the
     simulator's scenario: its message and the setup built from it."""
     prefix = protocol.key(swarm)
-    # positions and centroids come by tile (agents.machine.view); neighbours' plans ride
+    # positions and centroids come by tile (agents.hearing.view); neighbours' plans ride
     # on their positions: agents never subscribe to plans
     bus.subscribe(f"{prefix}/sim/world")
     bus.subscribe(f"{prefix}/sim/control")

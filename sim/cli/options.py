@@ -12,7 +12,7 @@ import threading
 from typing import TYPE_CHECKING
 
 from agents.errors import DrhccError
-from agents.machine.heard import STALE_LIMIT
+from agents.hearing.heard import STALE_LIMIT
 from agents.net.bus import LEASE_MS, MIN_LEASE_MS
 from agents.node.args import lease_ms, positive_seconds, stale_limit
 

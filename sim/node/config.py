@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 from agents.geometry.tiles import TileGrid
-from agents.machine.heard import STALE_LIMIT
-from agents.machine.setup import step_time
+from agents.hearing.heard import STALE_LIMIT
+from agents.hearing.setup import step_time
 from agents.net import protocol
 from agents.net.bus import LEASE_MS
 from agents.node.agent import SIM_GRACE

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.machine.heard import STALE_LIMIT
+from agents.hearing.heard import STALE_LIMIT
 from agents.net import protocol
 from agents.net.bus import Bus, Event
 from sim.node.config import STARTUP_TIMEOUT, SimConfig, tile_grid

@@ -1,6 +1,6 @@
 """What an agent process has heard: the tables its robots' phases read.
 
-The receiver (``agents.machine.receive``) writes them from the samples that arrive; the
+The receiver (``agents.hearing.receive``) writes them from the samples that arrive; the
 robots' phases (``agents.machine.robot``) read them and add their own robots' messages.
 Nothing here does I/O: these are the data and the staleness rule over them.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.arrays import FloatArray
-from agents.machine.roster import Roster
+from agents.hearing.roster import Roster
 from agents.net import protocol, trust
 
 PLAN_MEMORY = 8  # plans kept per robot (a neighbour's plan may be a few steps old)

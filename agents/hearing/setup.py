@@ -13,7 +13,7 @@ from agents.control.params import ControllerParams, ParamsError
 from agents.geometry.density import Density, DensityError, density_from_table
 from agents.geometry.region import ConvexRegion, RegionError
 from agents.geometry.tiles import TileGrid
-from agents.machine.heard import STALE_LIMIT
+from agents.hearing.heard import STALE_LIMIT
 from agents.net import protocol, trust
 from agents.values import integer, positive
 

@@ -19,9 +19,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from agents.arrays import FloatArray
-from agents.machine.heard import Heard
-from agents.machine.roster import Roster
-from agents.machine.setup import SwarmSetup
+from agents.hearing.heard import Heard
+from agents.hearing.roster import Roster
+from agents.hearing.setup import SwarmSetup
 from agents.net import protocol, trust
 from agents.net.bus import Event
 

@@ -1,0 +1,76 @@
+"""What the hosted robots of one process want and send, gathered per round: the tiles a
+robot hears from now on (``Want``) and the samples of the round (``Outbox``), which the
+agent process sends together and answers other processes' gets from."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from agents.arrays import FloatArray
+from agents.geometry.tiles import TileGrid
+from agents.net import protocol
+
+Tile = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Want:
+    """Robot ``rid`` hears the tiles ``tiles`` from now on; ``ask``: the new ones among
+    them are asked for their latest samples too (a view widened mid-step)."""
+
+    rid: int
+    tiles: set[int]
+    ask: bool
+
+
+class Outbox:
+    """What the hosted robots published in one round, sent together by the process:
+    one sample per kind and tile for all of them (``protocol.batches``), under the first
+    one's key. The latest sample of each robot and kind is kept to answer other
+    processes' gets for a tile."""
+
+    def __init__(self, swarm: str, grid: TileGrid) -> None:
+        self.swarm = swarm
+        self.grid = grid
+        #: the messages of this round, by (kind, tile or None)
+        self.messages: dict[tuple[str, Tile | None], list[dict[str, Any]]] = {}
+        #: (robot, kind) -> (tile, key, payload), read by zenoh's thread (``answer``)
+        self.latest: dict[tuple[int, str], tuple[Tile, str, bytes]] = {}
+
+    def plan(self, msg: dict[str, Any]) -> None:
+        """A robot's plan, under no tile."""
+        self.messages.setdefault(("plan", None), []).append(msg)
+
+    def in_tile(self, kind: str, position: FloatArray, msg: dict[str, Any]) -> None:
+        """A position or centroid, under the tile of the robot's position [m]."""
+        tile = self.grid.xy(position)
+        key = protocol.tile_key(self.swarm, msg["id"], tile, kind)
+        self.latest[(msg["id"], kind)] = (tile, key, protocol.pack(msg))
+        self.messages.setdefault((kind, tile), []).append(msg)
+
+    def drain(self) -> Iterator[tuple[str, bytes]]:
+        """The round's samples (key, payload), once."""
+        for (kind, tile), msgs in self.messages.items():
+            for first, payload in protocol.batches(msgs):
+                if tile is None:
+                    key = protocol.key(self.swarm, "agent", first, kind)
+                else:
+                    key = protocol.tile_key(self.swarm, first, tile, kind)
+                yield key, payload
+        self.messages.clear()
+
+    def answer(self, selector: str) -> list[tuple[str, bytes]]:
+        """Another process asks for a tile: the latest samples that lie in it (runs on
+        zenoh's thread: reads only). Every process is asked for every tile a view gains,
+        so the usual selector, a tile's (``protocol.tile_selector``), is looked up by its
+        tile."""
+        tile = protocol.selector_tile(self.swarm, selector)
+        if tile is not None:
+            return [(key, data) for t, key, data in list(self.latest.values()) if t == tile]
+        return [
+            (key, data)
+            for _, key, data in list(self.latest.values())
+            if protocol.key_matches(selector, key)
+        ]
