@@ -25,8 +25,9 @@ from faults.plan import plan_from_table
 from sim.cli.main import main
 from sim.launch.launcher import Launch, run_zenoh
 from sim.node.config import SimConfig
-from sim.record.outputs import summary_dict, summary_table
+from sim.record.outputs import summary_dict, summary_table, write_mcap
 from sim.record.recording import read_messages
+from sim.record.replay import load_recording
 from sim.world.local import run_local
 from sim.world.membership import Membership
 from sim.world.records import RunResult
@@ -173,6 +174,46 @@ def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Pa
     )
     assert summary["collisions"] == counted > 0
     assert summary["min_separation"] < 2 * RADIUS
+
+
+def test_separation_is_measured_at_every_dt_sample_between_updates(tmp_path: Path) -> None:
+    """With update_every = 3 and safety none, the pairs closer than 2 r are counted at
+    every step of dt, not only at updates: the summary a replay recomputes equals a
+    pairwise count over the positions rebuilt from the recording (each update's positions
+    moved by its plans, one dt at a time), which finds more than the updates alone."""
+    table = copy.deepcopy(load_scenario(PACKED).table)
+    table["timing"] |= {"update_every": 3, "duration": 0.9}
+    table["controller"]["safety"] = "none"
+    out = tmp_path / "run.mcap"
+    write_mcap(out, run_local(scenario_from_table(table, "packed-m3.toml")))
+    replayed, _ = load_recording(out)  # the totals recomputed from the recording
+    summary = summary_dict(replayed)
+    msgs, _ = read_messages(out)
+    by_kind: dict[str, dict[int, Any]] = {"positions": {}, "plans": {}}
+    for m in msgs:
+        kind = m.topic.rsplit("/", 1)[-1]
+        if m.topic.split("/")[-2:-1] == ["world"] and kind in by_kind:
+            msg = m.decode()
+            by_kind[kind][msg["k"]] = np.array(msg[kind])
+    distance, dt = 2 * RADIUS * (1 - 1e-9), float(table["timing"]["dt"])
+    at_updates = inside = 0
+    closest = np.inf
+    for k, positions in by_kind["positions"].items():
+        at_updates += _pairs_closer(positions, distance)
+        closest = min(closest, _closest(positions))
+        plans = by_kind["plans"].get(k)
+        for step in range(2 if plans is not None else 0):
+            positions = positions + dt * plans[:, step, :]
+            inside += _pairs_closer(positions, distance)
+            closest = min(closest, _closest(positions))
+    assert inside > 0
+    assert summary["collisions"] == at_updates + inside
+    assert summary["min_separation"] == pytest.approx(closest, abs=1e-12)
+
+
+def _closest(positions: np.ndarray) -> float:
+    d = np.linalg.norm(positions[:, None] - positions[None], axis=2)
+    return float(np.min(d[np.triu_indices(len(positions), k=1)]))
 
 
 def test_bodies_that_keep_the_swarm_from_its_cvt_are_reported_as_a_deadlock() -> None:

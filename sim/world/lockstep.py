@@ -13,7 +13,7 @@ One update k (the paper's Table I), as ``run`` drives a source::
             ...                                      # the final update: no plans
         else:
             plans = lock.take_plans(rec, source.plans(rec))   # B5-B7: missed, fallbacks, H*
-            source.move(rec, lock.advance(rec.positions, plans))  # C1
+            source.move(rec, lock.advance(rec.positions, plans, rec))  # C1
         lock.finish(rec, t0); source.recorded(rec)
     result = lock.result(ids)
 """
@@ -38,17 +38,34 @@ from sim.world.records import RunnerTimings, RunResult, StepRecord
 from sim.world.scenario import Scenario
 
 
+@dataclass(frozen=True)
+class Moved:
+    """The world after one update's moves: the positions [m], the robot-steps spent
+    outside S, and how close the robots came at the dt samples strictly inside the
+    update (t_k + s dt, s = 1..m-1; the update's own instant t_k is its record's): the
+    smallest distance between two centres [m] (inf: none, or fewer than two robots) and
+    the pairs closer than 2 r summed over those samples."""
+
+    positions: FloatArray
+    outside: int
+    closest: float = math.inf
+    collisions: int = 0
+
+
 def integrate(
-    region: ConvexRegion, positions: FloatArray, plans: FloatArray, dt: float, m: int
-) -> tuple[FloatArray, int]:
+    region: ConvexRegion, positions: FloatArray, plans: FloatArray, dt: float, m: int, radius: float
+) -> Moved:
     """C1, the world's dynamics: p(t + dt) = p(t) + dt u for the first m inputs of every
-    plan (n,N,2) [m/s] (zero-order hold). Returns the positions [m] and the robot-steps
-    spent outside S."""
-    outside = 0
+    plan (n,N,2) [m/s] (zero-order hold), with ``separation`` at every dt sample the
+    update passes through for robots of radius r [m] (``Moved``)."""
+    outside, closest, collisions = 0, math.inf, 0
     for step in range(m):
         positions = positions + dt * plans[:, step, :]
         outside += int(np.sum(region.distance_outside(positions) > 1e-9))
-    return positions, outside
+        if step < m - 1:
+            near, pairs = separation(positions, radius)
+            closest, collisions = min(closest, near), collisions + pairs
+    return Moved(positions, outside, closest, collisions)
 
 
 def residual_of(positions: FloatArray, centroids: FloatArray) -> float:
@@ -253,7 +270,7 @@ class Lockstep:
             last = self.is_last(rec, sensed.settled, sensed.forced)
         if not last:
             plans = self.take_plans(rec, source.plans(rec))
-            source.move(rec, self.advance(rec.positions, plans))
+            source.move(rec, self.advance(rec.positions, plans, rec))
         self.finish(rec, t0)
         source.recorded(rec)
         return last
@@ -289,13 +306,20 @@ class Lockstep:
         self.fallbacks += rec.fallbacks
         return plans
 
-    def advance(self, positions: FloatArray, plans: FloatArray) -> FloatArray:
-        """C1 over one update: m = update_every steps of dt [s]; counts steps outside S."""
+    def advance(
+        self, positions: FloatArray, plans: FloatArray, rec: StepRecord | None = None
+    ) -> FloatArray:
+        """C1 over one update: m = update_every steps of dt [s]; counts steps outside S
+        and, into ``rec`` (the update moved from), how close the robots came at the dt
+        samples inside it."""
         params = self.scenario.params
         moves = params.update_every if self.moves_per_step is None else self.moves_per_step
-        positions, outside = integrate(self.scenario.region, positions, plans, params.dt, moves)
-        self.left_region += outside
-        return positions
+        moved = integrate(self.scenario.region, positions, plans, params.dt, moves, params.radius)
+        self.left_region += moved.outside
+        if rec is not None:
+            rec.min_separation = min(rec.min_separation, moved.closest)
+            rec.collisions += moved.collisions
+        return moved.positions
 
     def finish(self, rec: StepRecord, t0: float) -> None:
         """Close update ``rec``: its compute time since ``t0`` [s] (perf_counter)."""
@@ -311,7 +335,7 @@ class Lockstep:
         if len(rec.positions):
             _, rec.blocked = self.reachable(rec.ids, rec.positions, rec.neighbours, rec.centroids)
         if rec.plans is not None and len(rec.positions):
-            self.advance(rec.positions, rec.plans)
+            self.advance(rec.positions, rec.plans, rec)
         self.converged = covered(self.scenario, rec.ids, rec.residual)
         self.steps.append(rec)
 

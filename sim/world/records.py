@@ -77,8 +77,9 @@ class StepRecord:
     #: agent as exact (computed it itself: the agent's was not the true one, or missing)
     stale: int = 0
     inexact: list[int] = field(default_factory=list)
-    #: the smallest distance between two robots' centres at t_k [m] (inf: fewer than
-    #: two), and the pairs closer than twice the robots' radius (collisions)
+    #: the smallest distance between two robots' centres [m] at t_k and at every dt
+    #: sample the update then moves through (inf: fewer than two robots), and the pairs
+    #: closer than twice the robots' radius summed over those samples (collisions)
     min_separation: float = math.inf
     collisions: int = 0
     #: robots of radius r whose centroid lies beyond their buffered cell by more than the
