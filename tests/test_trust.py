@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -285,6 +286,21 @@ def test_plans_must_be_feasible() -> None:
     assert _reason(truth.vet_plan, 1, {**plan, "k": 5}) == "wrong_step"
     lqr = ControllerParams(kind="lqr", u_max=u_max, dt=0.01)
     assert trust.input_bound(lqr, sc.region) == pytest.approx(sc.region.diameter / 0.01)
+
+
+@pytest.mark.parametrize("kind", ["drhcc", "lqr", "lloyd"])
+def test_with_bodies_every_accepted_plan_is_within_u_max(kind: str) -> None:
+    """With bodies the simulator and the agents take no plan beyond u_max, whatever the
+    controller (an lqr plan up to diam(S) / dt would break the bodies' margin): one just
+    above it is dropped as infeasible_plan, one at it is taken."""
+    truth, sc = _truth()
+    params = replace(sc.params, kind=kind, radius=0.01, safety="bvc")
+    truth.bound = trust.input_bound(params, sc.region)
+    u_max, horizon = params.u_max, params.horizon
+    plan = {"k": 3, "u": [[u_max, -u_max]] * horizon, "cost": 1.0}
+    truth.vet_plan(1, plan)
+    fast = {**plan, "u": [[u_max * 1.001, 0.0]] * horizon}
+    assert _reason(truth.vet_plan, 1, fast) == "infeasible_plan"
 
 
 def test_a_control_counts_only_from_the_simulator_joined() -> None:

@@ -84,9 +84,11 @@ def newest_plan_step(k: int, realtime: bool) -> int:
 
 def input_bound(params: ControllerParams, region: ConvexRegion) -> float:
     """[m/s] the largest |u|_inf a plan may hold: u_max for the controllers that obey the
-    input box (drhcc, lloyd); lqr has none, so diam(S) / dt: no plan may carry a robot
-    across S within one dt step."""
-    if params.kind in BOXED:
+    input box (drhcc, lloyd), and for every controller of robots with bodies (the bodies'
+    proof counts on no robot moving more than sqrt(2) u_max dt in a step: lqr's plans
+    are saturated into the box then); lqr without bodies has none, so diam(S) / dt: no
+    plan may carry a robot across S within one dt step."""
+    if params.kind in BOXED or params.buffered:
         return params.u_max * (1.0 + INPUT_TOL)
     return region.diameter / params.dt
 
