@@ -176,6 +176,24 @@ def test_a_packed_start_with_bodies_never_collides_and_without_does(tmp_path: Pa
     assert summary["min_separation"] < 2 * RADIUS
 
 
+def test_no_collision_is_counted_from_the_solvers_tolerance() -> None:
+    """8 robots of 3 cm drawn to a narrow Gaussian with update_every = 3: PIQP meets the
+    buffered rows to its feasibility tolerance, which put pairs 2e-10 m inside 2 r (22
+    pair-samples counted as collisions); the plan scaled into the rows after the solve
+    keeps every pair 2 r apart to rounding."""
+    table = {
+        "name": "narrow-8",
+        "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+        "robots": {"count": 8, "seed": 5, "radius": RADIUS},
+        "density": {"kind": "gaussian", "center": [0.5, 0.5], "std": 0.02},
+        "controller": {"kind": "drhcc", "u_max": 1.0},
+        "timing": {"dt": 0.01, "horizon": 10, "update_every": 3, "duration": 3.0},
+    }
+    res = run_local(scenario_from_table(table, "narrow-8.toml"))
+    assert res.collisions == 0
+    assert res.min_separation >= 2 * RADIUS * (1 - 1e-9)
+
+
 def test_separation_is_measured_at_every_dt_sample_between_updates(tmp_path: Path) -> None:
     """With update_every = 3 and safety none, the pairs closer than 2 r are counted at
     every step of dt, not only at updates: the summary a replay recomputes equals a

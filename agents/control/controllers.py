@@ -155,7 +155,10 @@ class Controller:
         each input saturated into the box |u|_inf <= u_max (a body's move per update must
         be bounded: the rows over the network count on it), then scaled down so that every
         position it predicts stays in S and in the robot's buffered cell, or the
-        ``guard``'s rows; zero if the guard holds it still."""
+        ``guard``'s rows; zero if the guard holds it still. DRHCC's QP solution passes
+        through here too: PIQP meets a row to its feasibility tolerance (1e-9), and a
+        row broken by that much puts two bodies 1e-10 m inside 2 r, a collision the
+        simulator would count; scaled, the rows hold to rounding."""
         if not self.params.buffered:
             return plan
         if guard is not None and not guard.clear:
@@ -206,16 +209,22 @@ class DRHCC(Controller):
         timings = {"qp_build": t1 - t0, "qp_solve": t2 - t1}
         n = self.params.horizon
         if result.x is None and problem.safe is not None:
-            return self._safe_stop(problem, result.status, timings)
+            return self._safe_stop(problem, own, neighbours, guard, result.status, timings)
         if result.x is None:
             # the estimated control keeps compatibility and (if the last plan did) S
             plan = shift_and_pad(own.plan, self.params.update_every, n)
             return StepResult(plan, True, result.status, problem.cost(plan), timings)
-        plan = result.x[: 2 * n].reshape(n, 2).copy()
+        plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
         return StepResult(plan, False, result.status, problem.cost(plan), timings)
 
     def _safe_stop(
-        self, problem: LocalProblem, status: str, timings: dict[str, float]
+        self,
+        problem: LocalProblem,
+        own: RobotView,
+        neighbours: Sequence[RobotView],
+        guard: Guard | None,
+        status: str,
+        timings: dict[str, float],
     ) -> StepResult:
         """Problem 2 with the buffered cell failed (``status``): the compatibility and
         terminal constraints give way, never the cell. The problem without them is
@@ -231,7 +240,7 @@ class DRHCC(Controller):
         if result.x is None:
             plan = np.zeros((n, 2))
             return StepResult(plan, True, f"hold: {status}", problem.cost(plan), timings)
-        plan = result.x[: 2 * n].reshape(n, 2).copy()
+        plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
         return StepResult(plan, True, f"safe_stop: {status}", problem.cost(plan), timings)
 
 
