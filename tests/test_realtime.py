@@ -100,6 +100,12 @@ def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> No
     final = np.array(summary["final_positions"])
     assert np.array_equal(replayed.steps[-1].positions, final)
     assert len(replayed.steps) == summary["steps"] + 1
+    # a real-time run is never the in-process run: exact is not applicable, everywhere
+    assert summary["exact"] is None and replayed.exact is None
+    assert "exact" in done.stdout and "n/a (real time" in done.stdout
+    assert "warning: not exact" not in done.stderr
+    shown = drhcc("inspect", str(out / "run.mcap"))
+    assert shown.returncode == 0 and "exact       n/a (real time" in shown.stdout
 
 
 def test_with_a_delay_on_every_link_the_swarm_converges_in_real_time(tmp_path: Path) -> None:

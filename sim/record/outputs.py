@@ -320,7 +320,7 @@ def write_outputs(result: RunResult, out_dir: Path, scene_hz: float = math.inf) 
 def exactness_warning(summary: dict[str, Any]) -> str | None:
     """One line for a run that was not exact (None for one that was): how many updates
     it touched, what made them inexact, and what to change."""
-    if summary.get("exact", True):
+    if summary.get("exact", True) in (True, None):  # None: a real-time run, not applicable
         return None
     counts = {
         "stale waits": summary.get("stale_waits", 0),
@@ -334,6 +334,13 @@ def exactness_warning(summary: dict[str, Any]) -> str | None:
         "injected, the machine stalled for longer than the step timeout, or a robot's link "
         "lapsed under load (its lease): raise --step-timeout, or --lease"
     )
+
+
+def _exact_line(exact: bool | None) -> str:
+    """The summary table's ``exact``: True, False, or n/a for a real-time run."""
+    if exact is None:
+        return "n/a (real time: robots plan on their own clocks, never as in one process)"
+    return str(exact)
 
 
 def summary_table(summary: dict[str, Any]) -> str:
@@ -359,12 +366,12 @@ def summary_table(summary: dict[str, Any]) -> str:
             "min separation [m]",
             "-" if summary.get("min_separation") is None else f"{summary['min_separation']:.4g}",
         ),
-        ("collisions [pair-updates]", summary.get("collisions", 0)),
+        ("collisions [pair-samples]", summary.get("collisions", 0)),
         ("blocked by bodies (end)", _blocked_line(summary)),
         ("fallbacks", summary["fallbacks"]),
         ("missed plans [robot-steps]", summary.get("missed", 0)),
         ("stale waits", summary.get("stale_waits", 0)),
-        ("exact", summary.get("exact", True)),
+        ("exact", _exact_line(summary.get("exact", True))),
         (
             "dropped payloads",
             ", ".join(f"{k} {v}" for k, v in summary.get("dropped", {}).items()) or "0",

@@ -446,7 +446,10 @@ def inspect_text(path: Path) -> str:
 
 
 def _exactness(result: RunResult) -> str:
-    """``yes``, or ``no`` with the updates it touched and the counts that decided it."""
+    """``yes``, ``n/a`` for a real-time run, or ``no`` with the updates it touched and
+    the counts that decided it."""
+    if result.exact is None:
+        return "n/a (real time: robots plan on their own clocks, never as in one process)"
     if result.exact:
         return "yes (every update as in one process)"
     return (

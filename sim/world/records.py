@@ -121,12 +121,12 @@ class RunResult:
 
     @property
     def min_separation(self) -> float:
-        """[m] the closest two robots' centres came at any update (inf: never two)."""
+        """[m] the closest two robots' centres came at any dt sample (inf: never two)."""
         return min((s.min_separation for s in self.steps), default=math.inf)
 
     @property
     def collisions(self) -> int:
-        """Pairs of robots closer than twice their radius, summed over updates."""
+        """Pairs of robots closer than twice their radius, summed over the dt samples."""
         return sum(s.collisions for s in self.steps)
 
     @property
@@ -153,9 +153,14 @@ class RunResult:
         return sum(not s.exact for s in self.steps)
 
     @property
-    def exact(self) -> bool:
+    def exact(self) -> bool | None:
         """The run is the in-process run of its scenario: no wait ran out (``stale``), no
-        plan was missed, and every centroid the simulator took was the agent's exact one."""
+        plan was missed, and every centroid the simulator took was the agent's exact one.
+        None (not applicable) for a real-time run: its robots plan on their own clocks
+        from data of different ages, so it is never the in-process run, and nothing in it
+        could be."""
+        if self.clock == "realtime":
+            return None
         return self.stale == 0 and self.missed == 0 and self.inexact_steps == 0
 
     def step_ids(self, step: StepRecord) -> list[int]:
