@@ -25,6 +25,7 @@ from agents.control.bodies import Guard, buffered_rows, scaled_into
 from agents.control.params import ControllerParams
 from agents.control.problem import LocalProblem, rollout, shift_and_pad
 from agents.control.qp import QPSolver
+from agents.control.tube import TubeGuard, scaled_from
 from agents.geometry.region import ConvexRegion
 
 
@@ -66,7 +67,7 @@ def build_local_problem(
     neighbours: Sequence[RobotView],
     *,
     constrained: bool = True,
-    guard: Guard | None = None,
+    guard: Guard | TubeGuard | None = None,
 ) -> LocalProblem:
     """Problem 2's data for robot ``own`` (B5: estimated trajectories by shift-and-pad).
 
@@ -95,7 +96,11 @@ def build_local_problem(
     else:
         traj = np.zeros((0, n, 2))
         offsets = np.zeros((0, 2))
-    safe = _safe_rows(params, own, neighbours, guard) if constrained else None
+    tube = guard if isinstance(guard, TubeGuard) and constrained else None
+    lockstep_guard = guard if isinstance(guard, Guard) else None
+    safe = None
+    if constrained and tube is None:
+        safe = _safe_rows(params, own, neighbours, lockstep_guard)
     compat_lo = compat_hi = None
     delta = params.delta
     if constrained and not first and math.isfinite(delta):
@@ -116,6 +121,9 @@ def build_local_problem(
         compat_hi=compat_hi,
         terminal_half_width=params.terminal_half_width if constrained else math.inf,
         safe=safe,
+        step_rows=(tube.rows.a, tube.rows.b) if tube is not None else None,
+        nest_lo=tube.nest_lo if tube is not None else None,
+        nest_hi=tube.nest_hi if tube is not None else None,
     )
 
 
@@ -138,7 +146,10 @@ class Controller:
         self.region = region
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
+        self,
+        own: RobotView,
+        neighbours: Sequence[RobotView],
+        guard: Guard | TubeGuard | None = None,
     ) -> StepResult:
         """B5-B7 for ``own``; ``guard``: with bodies over the network, the rows it keeps
         to instead of its neighbours' buffered rows (``agents.control.bodies.Guard``)."""
@@ -149,7 +160,7 @@ class Controller:
         own: RobotView,
         neighbours: Sequence[RobotView],
         plan: FloatArray,
-        guard: Guard | None = None,
+        guard: Guard | TubeGuard | None = None,
     ) -> FloatArray:
         """``plan`` (N,2) [m/s] with bodies (``params.buffered``; else the plan as it is):
         each input saturated into the box |u|_inf <= u_max (a body's move per update must
@@ -161,6 +172,8 @@ class Controller:
         simulator would count; scaled, the rows hold to rounding."""
         if not self.params.buffered:
             return plan
+        if isinstance(guard, TubeGuard):
+            return self._nested(own, plan, guard)
         if guard is not None and not guard.clear:
             return np.zeros_like(plan)
         p0 = np.asarray(own.position, dtype=float)
@@ -168,6 +181,25 @@ class Controller:
         assert rows is not None  # buffered
         in_s = (np.vstack([rows[0], self.region.A]), np.concatenate([rows[1], self.region.b]))
         return scaled_into(p0, saturate(plan, self.params.u_max), self.params.dt, in_s)
+
+    def _nested(self, own: RobotView, plan: FloatArray, guard: TubeGuard) -> FloatArray:
+        """In real time: ``plan`` saturated into the box, then moved from the previous
+        plan towards it as far as the guard's rows, its nesting box and S allow
+        (``agents.control.tube.scaled_from``); the previous plan itself when the robot
+        cannot certify a new one."""
+        if not guard.rows.clear:
+            return guard.previous
+        p0 = np.asarray(own.position, dtype=float)
+        boxed = saturate(plan, self.params.u_max)
+        region_rows = (self.region.A, self.region.b)
+        kept = scaled_from(p0, guard.previous, boxed, self.params.dt, guard, region_rows)
+        return guard.previous if kept is None else kept
+
+
+def _followed(guard: Guard | TubeGuard | None, plan: FloatArray) -> bool:
+    """Whether a real-time plan is the previous one, followed: no new plan could be
+    certified."""
+    return isinstance(guard, TubeGuard) and plan is guard.previous
 
 
 def _safe_rows(
@@ -195,9 +227,14 @@ class DRHCC(Controller):
         self.solver = QPSolver(params.qp_form)
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
+        self,
+        own: RobotView,
+        neighbours: Sequence[RobotView],
+        guard: Guard | TubeGuard | None = None,
     ) -> StepResult:
-        if guard is not None and not guard.clear:  # e.g. too near a robot it cannot hear
+        if isinstance(guard, TubeGuard) and not guard.rows.clear:
+            return StepResult(guard.previous, True, f"follow: {guard.why}", None)
+        if isinstance(guard, Guard) and not guard.clear:  # e.g. too near an unheard robot
             plan = np.zeros((self.params.horizon, 2))
             return StepResult(plan, True, f"hold: {guard.why}", None)
         t0 = time.perf_counter()
@@ -208,13 +245,15 @@ class DRHCC(Controller):
         t2 = time.perf_counter()
         timings = {"qp_build": t1 - t0, "qp_solve": t2 - t1}
         n = self.params.horizon
-        if result.x is None and problem.safe is not None:
+        if result.x is None and (problem.safe is not None or problem.step_rows is not None):
             return self._safe_stop(problem, own, neighbours, guard, result.status, timings)
         if result.x is None:
             # the estimated control keeps compatibility and (if the last plan did) S
             plan = shift_and_pad(own.plan, self.params.update_every, n)
             return StepResult(plan, True, result.status, problem.cost(plan), timings)
         plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
+        if _followed(guard, plan):
+            return StepResult(plan, True, f"follow: {result.status}", problem.cost(plan), timings)
         return StepResult(plan, False, result.status, problem.cost(plan), timings)
 
     def _safe_stop(
@@ -222,7 +261,7 @@ class DRHCC(Controller):
         problem: LocalProblem,
         own: RobotView,
         neighbours: Sequence[RobotView],
-        guard: Guard | None,
+        guard: Guard | TubeGuard | None,
         status: str,
         timings: dict[str, float],
     ) -> StepResult:
@@ -230,31 +269,45 @@ class DRHCC(Controller):
         terminal constraints give way, never the cell. The problem without them is
         feasible (u = 0 is a point of it), so it is solved instead (``safe_stop``); should
         that fail too, the robot holds still (``hold``). The estimated control of an
-        unsafe run is no fallback here: it may leave the cell."""
+        unsafe run is no fallback here: it may leave the cell. In real time (a
+        ``TubeGuard``) the nesting box stays, and the last resort is the previous plan,
+        followed (``follow``): holding still would leave what it announced."""
         t0 = time.perf_counter()
         gateless = problem.without_gates()
         data = gateless.staged() if self.params.qp_form == "sparse" else gateless.condensed()
         result = self.solver.solve(data)
         timings["qp_solve"] += time.perf_counter() - t0
         n = self.params.horizon
+        if result.x is None and isinstance(guard, TubeGuard):
+            plan = guard.previous
+            return StepResult(plan, True, f"follow: {status}", problem.cost(plan), timings)
         if result.x is None:
             plan = np.zeros((n, 2))
             return StepResult(plan, True, f"hold: {status}", problem.cost(plan), timings)
         plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
-        return StepResult(plan, True, f"safe_stop: {status}", problem.cost(plan), timings)
+        status = f"follow: {status}" if _followed(guard, plan) else f"safe_stop: {status}"
+        return StepResult(plan, True, status, problem.cost(plan), timings)
 
 
 class LQR(Controller):
     """The same per-robot problem, unconstrained, in closed form (a linear feedback)."""
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
+        self,
+        own: RobotView,
+        neighbours: Sequence[RobotView],
+        guard: Guard | TubeGuard | None = None,
     ) -> StepResult:
         t0 = time.perf_counter()
         problem = build_local_problem(self.params, self.region, own, neighbours, constrained=False)
         plan = self._kept_safe(own, neighbours, problem.unconstrained(), guard)
+        status = "follow: closed_form" if _followed(guard, plan) else "closed_form"
         return StepResult(
-            plan, False, "closed_form", problem.cost(plan), {"qp_solve": time.perf_counter() - t0}
+            plan,
+            _followed(guard, plan),
+            status,
+            problem.cost(plan),
+            {"qp_solve": time.perf_counter() - t0},
         )
 
 
@@ -262,11 +315,15 @@ class Lloyd(Controller):
     """Cortes' gradient law u = -k_p (p - C), saturated at u_max; the plan repeats it."""
 
     def step(
-        self, own: RobotView, neighbours: Sequence[RobotView], guard: Guard | None = None
+        self,
+        own: RobotView,
+        neighbours: Sequence[RobotView],
+        guard: Guard | TubeGuard | None = None,
     ) -> StepResult:
         u = saturate(-self.params.lloyd_gain * (own.position - own.centroid), self.params.u_max)
         plan = self._kept_safe(own, neighbours, np.tile(u, (self.params.horizon, 1)), guard)
-        return StepResult(plan, False, "gradient", None)
+        followed = _followed(guard, plan)
+        return StepResult(plan, followed, "follow: gradient" if followed else "gradient", None)
 
 
 def make_controller(params: ControllerParams, region: ConvexRegion) -> Controller:

@@ -42,6 +42,10 @@ class ControllerParams:
     qp_form "sparse" (staged, piqp.SparseSolver) or "dense" (condensed, piqp.DenseSolver)
     radius  every robot's body radius r [m]; 0: points
     safety  "auto", "bvc" or "none" (SAFETY): how bodies are kept apart
+    replan_accel  in real time with bodies, how fast a robot may change the plan it
+            announced [m/s^2]: a new plan moves its position at lead tau ticks by at
+            most a dt^2 (tau^2 - (tau - d)^2) / 2, d ticks after the last
+            (agents.control.tube)
     """
 
     kind: str = "drhcc"
@@ -58,6 +62,7 @@ class ControllerParams:
     qp_form: str = "sparse"
     radius: float = 0.0
     safety: str = "auto"
+    replan_accel: float = 1.0
 
     @classmethod
     def from_mapping(
@@ -94,7 +99,17 @@ class ControllerParams:
             key: positive(
                 v[key], name(key), ParamsError, allow_inf=key in MAY_BE_INF, inf_hint=inf_hint
             )
-            for key in ("xi", "eta", "sigma", "kappa", "eps", "u_max", "lloyd_gain", "dt")
+            for key in (
+                "xi",
+                "eta",
+                "sigma",
+                "kappa",
+                "eps",
+                "u_max",
+                "lloyd_gain",
+                "dt",
+                "replan_accel",
+            )
         }
         horizon = integer(v["horizon"], name("horizon"), ParamsError)
         if horizon < 2:

@@ -46,7 +46,10 @@ class LocalProblem:
     p0 (2,) [m]; centroid C_i (2,) [m]; neighbour_traj (n_i,N,2) estimated phat_j [m];
     offsets d_ij = C_j - C_i (n_i,2) [m]; compat_lo/hi (N,2) [m] or None; terminal box
     half-width [m] (inf: none); region half-planes; ``safe``: the buffered Voronoi cell
-    as rows (A_s (q,2), b_s (q,)) that every p(k), k = 1..N, obeys (None: none).
+    as rows (A_s (q,2), b_s (q,)) that every p(k), k = 1..N, obeys (None: none). In
+    real time with bodies: ``step_rows`` (A (N,q,2), b (N,q)), rows A_k p(k) <= b_k of
+    each step's own (inactive: b = inf), and the nesting box nest_lo/hi (N,2) [m] on
+    p(1..N), which no fallback drops (agents.control.tube).
     """
 
     p0: FloatArray
@@ -63,6 +66,9 @@ class LocalProblem:
     compat_hi: FloatArray | None
     terminal_half_width: float
     safe: tuple[FloatArray, FloatArray] | None = None
+    step_rows: tuple[FloatArray, FloatArray] | None = None
+    nest_lo: FloatArray | None = None
+    nest_hi: FloatArray | None = None
 
     @property
     def horizon(self) -> int:
@@ -106,6 +112,8 @@ class LocalProblem:
         if math.isfinite(self.terminal_half_width):
             lo[-1] = np.maximum(lo[-1], self.centroid - self.terminal_half_width)
             hi[-1] = np.minimum(hi[-1], self.centroid + self.terminal_half_width)
+        if self.nest_lo is not None and self.nest_hi is not None:
+            lo, hi = np.maximum(lo, self.nest_lo), np.minimum(hi, self.nest_hi)
         return lo, hi
 
     def staged(self) -> QPData:
@@ -127,6 +135,7 @@ class LocalProblem:
             self.compat_lo is not None
             and self.compat_hi is not None
             and not math.isfinite(self.terminal_half_width)
+            and self.nest_lo is None
         ):
             lo, hi = self.compat_lo, self.compat_hi  # position_bounds() without its copies
         else:
@@ -136,6 +145,11 @@ class LocalProblem:
             a_s, b_s = self.safe
             g_mat = _with_rows(self.region, n, a_s)
             h_u = np.concatenate([h_u, np.tile(b_s, n)])
+            h_l = np.full(len(h_u), -np.inf)
+        if self.step_rows is not None:  # A_k p(k) <= b_k, each step its own rows
+            g_steps, b_steps = _staged_step_rows(n, *self.step_rows)
+            g_mat = sp.vstack([g_mat, g_steps], format="csc")
+            h_u = np.concatenate([h_u, b_steps])
             h_l = np.full(len(h_u), -np.inf)
         return QPData(
             P=weights.hessian,
@@ -170,6 +184,15 @@ class LocalProblem:
             a_blk = np.kron(np.eye(n), a_rows)
             g_rows.append(self.dt * a_blk @ t_mat)
             h_u.append(np.tile(b_rows, n) - a_blk @ p0)
+            h_l.append(np.full(len(h_u[-1]), -np.inf))
+        if self.step_rows is not None:  # A_k p(k) <= b_k: p(k) = p0 + dt T_k u
+            a_k, b_k = self.step_rows
+            active = np.isfinite(b_k)
+            steps, _ = np.nonzero(active)
+            a_rows = a_k[active]  # (r, 2), row r on p(steps[r])
+            t_rows = t_mat.reshape(n, 2, 2 * n)[steps]  # (r, 2, 2N)
+            g_rows.append(self.dt * np.einsum("rd,rdc->rc", a_rows, t_rows))
+            h_u.append(b_k[active] - a_rows @ self.p0)
             h_l.append(np.full(len(h_u[-1]), -np.inf))
         lo, hi = self.position_bounds()
         lo, hi = lo.ravel(), hi.ravel()
@@ -323,6 +346,20 @@ def _with_rows(region: ConvexRegion, n: int, a_s: FloatArray) -> sp.csc_matrix:
     vals = np.concatenate([region.A.T[ds], np.asarray(a_s, dtype=float).T[ds]], axis=1)
     indptr = np.concatenate([np.zeros(2 * n, dtype=np.int64), np.arange(2 * n + 1) * (e + q)])
     return sp.csc_matrix((vals.ravel(), rows.ravel(), indptr), shape=(n * (e + q), 4 * n))
+
+
+def _staged_step_rows(n: int, a_k: FloatArray, b_k: FloatArray) -> tuple[sp.csc_matrix, FloatArray]:
+    """The staged G's rows A_k p(k) <= b_k of each step k = 1..N (a_k (N,q,2), b_k
+    (N,q); the inactive ones, b = inf, left out): rows (r, 4N) on the variables of p(k),
+    2N + 2(k - 1) and the next, and their right-hand sides."""
+    active = np.isfinite(b_k)
+    steps, _ = np.nonzero(active)
+    a_rows = a_k[active]
+    r = len(steps)
+    rows = np.repeat(np.arange(r), 2)
+    cols = (2 * n + 2 * steps[:, None] + np.arange(2)).ravel()
+    g = sp.csc_matrix((a_rows.ravel(), (rows, cols)), shape=(r, 4 * n))
+    return g, b_k[active]
 
 
 _staged_cache: dict[tuple[int, float, bytes], tuple[sp.csc_matrix, sp.csc_matrix]] = {}

@@ -73,13 +73,26 @@ class SwarmSetup:
         return math.sqrt(2.0) * p.u_max * p.update_every * p.dt
 
     @property
-    def contact_reach(self) -> float:
-        """[m] with bodies, the farthest apart two robots may be at an update and still
-        come within 2 r of each other before the next: 2 r + 2 step_move (each moves at
-        most step_move). Every robot's view reaches this far (0 without the buffered
-        cells' safety)."""
+    def tick_move(self) -> float:
+        """[m] rho, the farthest a robot moves in one step of dt: sqrt(2) u_max dt, with
+        the slack the plans' input bound allows (agents.net.trust.input_bound)."""
         p = self.params
-        return 2.0 * p.radius + 2.0 * self.step_move if p.buffered else 0.0
+        return math.sqrt(2.0) * p.u_max * (1.0 + trust.INPUT_TOL) * p.dt
+
+    @property
+    def contact_reach(self) -> float:
+        """[m] with bodies, the farthest apart two robots may be and still come within
+        2 r of each other while the rows a robot plans with must keep them apart. In
+        lockstep 2 r + 2 step_move, before the next update (each moves at most
+        step_move). In real time 2 r + 3 N rho: a plan covers N ticks, the other robot's
+        tile or announcement may be N ticks old, and each moves rho a tick. Every
+        robot's view reaches this far (0 without bodies' safety)."""
+        p = self.params
+        if not p.buffered:
+            return 0.0
+        if self.realtime:
+            return 2.0 * p.radius + 3.0 * p.horizon * self.tick_move
+        return 2.0 * p.radius + 2.0 * self.step_move
 
     @property
     def view_margin(self) -> float:

@@ -42,6 +42,8 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.control.controllers import Controller, RobotView, make_controller
+from agents.control.problem import rollout, shift_and_pad
+from agents.control.tube import Announcement, TubeGuard, nesting_half_widths, tube_rows
 from agents.geometry.voronoi import cell_metrics, voronoi_cell
 from agents.hearing.heard import Heard
 from agents.hearing.receive import checked_plan, decode_pending
@@ -276,14 +278,16 @@ class TimedRobots:
             nbrs.append(RobotView(j, p_j, cen[1], as_of(plan, at - k_j, m)))
             ages.append((k - k_j) * setup.params.dt)
         own_prev = as_of(robot.own_plan, at - robot.k_plan, m)
-        res = robot.controller.step(RobotView(robot.id, ahead, met.centroid, own_prev), nbrs)
+        guard = self._tube_guard(robot, k, ahead, expected, own_prev)
+        own = RobotView(robot.id, ahead, met.centroid, own_prev)
+        res = robot.controller.step(own, nbrs, guard)
         if self.link is not None and (extra := self.link.extra_compute(robot.id, k)) > 0:
             time.sleep(extra)  # the injected "slow" fault: this tick takes longer
         compute = time.perf_counter() - t_cell
         # stamped with the pose's tick: the tick under way's input, then the new plan
         plan = np.vstack([u_now, res.plan[:-LEAD]])
         robot.k, robot.position, robot.own_plan, robot.k_plan = k, position, plan, k
-        robot.view = cell.reach + setup.view_margin
+        robot.view = setup.view_at_least(cell.reach + setup.view_margin)
         self.wants.append(Want(robot.id, setup.grid.within(position, robot.view), True))
         t = k * setup.params.dt
         u = plan.tolist()
@@ -305,6 +309,49 @@ class TimedRobots:
         ):
             self.outbox.in_tile(kind, position, protocol.message(kind, k, t, id=robot.id, **fields))
         self.outbox.plan(self._plan_message(robot, res, u, t, ages, compute, t_cell - t0))
+
+    def _tube_guard(
+        self,
+        robot: TimedRobot,
+        k: int,
+        ahead: FloatArray,
+        expected: list[int],
+        own_prev: FloatArray | None,
+    ) -> TubeGuard | None:
+        """With bodies, what the plan from the pose of tick k keeps to
+        (``agents.control.tube``): 2 r from the announcements of the robots it expects
+        and from the tiles of those it has no fresh one of, its positions nested in its
+        own last announcement (made at ``robot.k``; none before the first), else it
+        follows its previous plan (inputs from tick k + 1: ``own_prev`` shifted)."""
+        setup, w = self.setup, self.heard
+        params = setup.params
+        if not params.buffered:
+            return None
+        n, dt, rho = params.horizon, params.dt, setup.tick_move
+        previous = shift_and_pad(own_prev, params.update_every, n)
+        reference = rollout(ahead, previous, dt)  # ticks k + 2 .. k + N + 1
+        announced, squares = [], []
+        roster = w.roster_at(k)
+        for j in expected:
+            entry = w.latest_pos.get(j)
+            if entry is not None and k - entry[0] <= self.age_limit:
+                k_j, p_j = entry
+                plan = checked_plan(w, setup, j, k_j) if k_j in w.plans.get(j, {}) else None
+                path = rollout(p_j, plan, dt) if plan is not None else np.zeros((0, 2))
+                far = np.hypot(*(p_j - ahead)) - rho * (k + n - k_j + n)
+                if far <= 2.0 * params.radius:
+                    announced.append(Announcement(k_j, p_j, path))
+            elif roster is not None and j in roster.order:
+                lo, hi = setup.grid.square(roster.tiles[roster.order[j]])
+                squares.append((lo, hi, roster.k))
+        rows = tube_rows(
+            ahead, reference, k, announced, squares, params.radius, (dt, rho, params.replan_accel)
+        )
+        half = np.full((n, 2), np.inf)
+        if robot.k >= 0:  # nested in what it announced at robot.k (its plan, or held)
+            ticks = np.arange(k + 2, k + n + 1, dtype=float)
+            half[: n - 1] = nesting_half_widths(ticks, robot.k, k, dt, params.replan_accel)[:, None]
+        return TubeGuard(rows, reference - half, reference + half, previous)
 
     def _plan_message(
         self,

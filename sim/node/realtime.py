@@ -37,6 +37,7 @@ from agents.arrays import FloatArray
 from agents.geometry.density import Density
 from agents.geometry.tessellation import Tessellation, tessellate
 from agents.geometry.voronoi import all_cell_metrics
+from agents.machine.timed import LEAD
 from sim.node.inbox import Inbox
 from sim.node.journal import Journal
 from sim.node.waits import Waits
@@ -80,6 +81,10 @@ class ClockStats:
     ages: list[float] = field(default_factory=list)  # [s] of sim time
     timers: dict[int, tuple[int, int]] = field(default_factory=dict)  # id -> (ticks, skipped)
     held: int = 0  # robot-ticks with no plan input (none came, or it ran out)
+    #: plans first applied later than the tick after their pose: their robot moved, for
+    #: a tick or more, otherwise than its plan announced (the bodies' guarantee in real
+    #: time counts on none: docs/algorithm.md, "Bodies in real time")
+    late_plans: int = 0
     late_ticks: int = 0  # ticks the simulator began a whole tick behind the wall clock
 
     def took(self, msg: dict[str, Any]) -> None:
@@ -113,6 +118,7 @@ class ClockStats:
             "ticks": due,
             "ticks_kept": (due - skipped) / due if due else None,
             "held_robot_ticks": self.held,
+            "late_plans": self.late_plans,
             "sim_late_ticks": self.late_ticks,
             "speed_achieved": _speed(lock),
         }
@@ -247,6 +253,7 @@ class RealtimeClock:
                 self._applied[rid] = k_plan
                 self.stats.plans[rid] = self.stats.plans.get(rid, 0) + 1
                 self.stats.latencies.append(k - k_plan)
+                self.stats.late_plans += int(k - k_plan > LEAD)
             j = k - k_plan  # u_j, u_j+1, ... from now on (input_at, for the horizon)
             out[row, : horizon - j] = plan[j:]
         return out

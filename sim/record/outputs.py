@@ -187,6 +187,7 @@ def _clock_rows(summary: dict[str, Any]) -> list[tuple[str, Any]]:
             "overruns [ticks]",
             f"{summary['overruns']} of {summary['ticks']} ({fmt(kept and 100 * kept)} % kept)",
         ),
+        ("late plans", summary.get("late_plans", 0)),
     ]
 
 
