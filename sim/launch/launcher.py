@@ -10,6 +10,7 @@ PID on the way out: the ``stop`` message first, then SIGTERM, then SIGKILL.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -187,7 +188,11 @@ def make_simulator(
     """A simulator of the scenario's robots at their starts, with runtime fault requests
     answered (``sim.node.injection``); ``extra_ids`` may join later (planned adds)."""
     sc = config.scenario
-    members = Membership.starting(sc.ids, sc.positions, extra_ids, sc.params.radius)
+    params = sc.params
+    clearance = 0.0
+    if config.realtime and params.buffered:  # N rho: the robots' plans made before it came
+        clearance = params.horizon * math.sqrt(2.0) * params.u_max * params.dt
+    members = Membership.starting(sc.ids, sc.positions, extra_ids, params.radius, clearance)
     return Simulator(bus, config, recorder, members, on_step=on_step, on_request=handle_request)
 
 

@@ -57,8 +57,12 @@ class Membership:
     removed: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     added: list[dict[str, Any]] = field(default_factory=list)  # {id, t [s], cause}
     #: [m] the robots' body radius: a robot joins (or returns) only at an update where its
-    #: position is at least 2 r from every robot in the world (else it waits for one)
+    #: position is at least 2 r + ``clearance`` from every robot in the world (else it
+    #: waits for one)
     radius: float = 0.0
+    #: [m] in real time, N rho: the robots' plans, made before they heard of the newcomer,
+    #: may carry them that far towards it before they plan around it
+    clearance: float = 0.0
 
     @classmethod
     def starting(
@@ -67,17 +71,20 @@ class Membership:
         positions: Iterable[Any],
         extra_ids: tuple[int, ...] = (),
         radius: float = 0.0,
+        clearance: float = 0.0,
     ) -> Membership:
-        """The scenario's robots (of ``radius`` [m]) at their start positions [m]."""
+        """The scenario's robots (of ``radius`` [m]) at their start positions [m]; a
+        robot joins ``clearance`` [m] beyond 2 r from the others."""
         world = {rid: np.array(p, dtype=float) for rid, p in zip(ids, positions, strict=True)}
-        return cls(world=world, extra_ids=extra_ids, radius=radius)
+        return cls(world=world, extra_ids=extra_ids, radius=radius, clearance=clearance)
 
     def _free(self, position: FloatArray) -> bool:
         """Whether a body at ``position`` [m] overlaps no robot in the world."""
         if self.radius <= 0 or not self.world:
             return True
         others = np.array(list(self.world.values()))
-        return bool(np.min(np.linalg.norm(others - position, axis=1)) >= 2.0 * self.radius)
+        gap = 2.0 * self.radius + self.clearance
+        return bool(np.min(np.linalg.norm(others - position, axis=1)) >= gap)
 
     # -- tokens ----------------------------------------------------------------------------
 
