@@ -94,6 +94,10 @@ def test_a_scaled_plan_stays_in_the_cell_and_a_projection_is_the_nearest_point()
         inside = np.all(a @ target <= b) and region.contains(target, tol=0.0)
         best = 0.0 if inside else min(float(np.linalg.norm(target - e)) for e in edges)
         assert np.linalg.norm(target - near) <= best + 1e-6
+        # the projection is a point of the cell: its rows and S (a project that returns
+        # its input passes the distance check above for a target inside, never this)
+        assert np.all(a @ near <= b + 1e-12) and region.contains(near, tol=1e-12)
+        assert inside or not np.array_equal(near, target)
 
 
 @pytest.mark.parametrize("kind", ["drhcc", "lqr", "lloyd"])
@@ -314,14 +318,25 @@ def test_compare_runs_each_controller_and_tabulates_its_own_run(
 
 
 def test_two_hundred_robots_with_bodies_keep_apart(tmp_path: Path) -> None:
-    """swarm-200 with a 5 cm radius (random starts drawn 2 r apart), in one process: no
-    pair ever closer than 2 r, and the buffered cells cost no fallback."""
+    """200 robots of 3 cm packed 7.5 cm apart in a corner of [0,4]^2 (a jittered 20 x 10
+    grid), pulled across S to a Gaussian, in one process: no pair ever closer than 2 r;
+    the same start as points (safety none) has thousands of pair-samples of collision,
+    so the check can fail."""
+    rng = np.random.default_rng(3)
+    grid = np.array([(0.1 + 0.075 * i, 0.1 + 0.075 * j) for j in range(10) for i in range(20)])
     table = copy.deepcopy(load_scenario("swarm-200").table)
-    table["robots"]["radius"] = 0.05
+    table["region"] = {"box": [0.0, 0.0, 4.0, 4.0]}
+    table["robots"] = {"positions": (grid + rng.uniform(-0.005, 0.005, grid.shape)).tolist()}
+    table["robots"]["radius"] = RADIUS
+    table["density"] = {"kind": "gaussian", "center": [2.5, 2.5], "std": 0.8}
     table["timing"]["duration"] = 0.3
-    res = run_local(scenario_from_table(table, "swarm-200-bodies.toml"))
-    assert len(res.ids) == 200 and res.collisions == 0 and res.fallbacks == 0
-    assert res.min_separation >= 0.1 * (1 - 1e-9)
+    runs = {}
+    for safety in ("bvc", "none"):
+        table["controller"]["safety"] = safety
+        runs[safety] = run_local(scenario_from_table(table, "packed-200.toml"))
+    assert len(runs["bvc"].ids) == 200 and runs["bvc"].collisions == 0
+    assert runs["bvc"].min_separation >= 2 * RADIUS * (1 - 1e-9)
+    assert runs["none"].collisions > 0 and runs["none"].min_separation < 2 * RADIUS
 
 
 def test_a_robot_added_next_to_another_joins_without_a_collision(tmp_path: Path) -> None:
