@@ -24,6 +24,7 @@ import pytest
 from agents.net import protocol
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
+from sim.world.records import RunResult
 from tests.foxglove_log import log_text
 from tests.netns import Hosts, NetnsUnavailable, stop_processes
 from tests.processes import ROOT, project_env
@@ -199,6 +200,36 @@ def test_sim_and_two_agent_hosts_in_namespaces(hosts: Hosts, tmp_path: Path, siz
     assert topics.get(f"{prefix}/world/positions") == summary["steps"] + 1
 
 
+def _announced_neighbours(
+    res: RunResult, mcap: Path, removed: dict[int, dict], returned: dict[int, dict]
+) -> dict[str, int]:
+    """Check the neighbour set every robot in the world announced in its recorded
+    centroids (its agent's own cell, not the simulator's): it names no robot that is out
+    of the world at that step, and when the agent claims the cell exact it is the
+    simulator's neighbour set of that robot at that step (``world/neighbours``). Returns
+    how many announcements were checked: all, while gone, claimed exact (and both)."""
+    steps = {s.k: s for s in res.steps}
+    counts = {"all": 0, "while_gone": 0, "exact": 0, "exact_while_gone": 0}
+    for m in read_messages(mcap)[0]:
+        if "/agent/" not in m.topic or not m.topic.endswith("/centroid"):
+            continue
+        for entry in protocol.decode_batch("centroid", m.data, int(m.topic.split("/")[3])):
+            step = steps.get(entry["k"])
+            if step is None or entry["id"] not in res.step_ids(step):
+                continue  # a robot out of the world, or a step not recorded: no claim
+            said = tuple(entry["neighbours"])
+            gone = {r for r in removed if removed[r]["t"] <= step.t < returned[r]["t"]}
+            assert not gone & set(said), (entry["id"], step.k, sorted(gone & set(said)))
+            counts["all"] += 1
+            counts["while_gone"] += bool(gone)
+            if entry.get("exact") is True:
+                own = step.neighbours[res.step_ids(step).index(entry["id"])]
+                assert said == own, (entry["id"], step.k, said, own)
+                counts["exact"] += 1
+                counts["exact_while_gone"] += bool(gone)
+    return counts
+
+
 def _gone_robot(text: str) -> int | None:
     """The robot of a recorded token loss ``gone drhcc/<swarm>/alive/<id>/...``."""
     parts = text.split("/")
@@ -306,7 +337,10 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     for step in res.steps:
         gone = {r for r in host_b if removed[r]["t"] <= step.t < returned[r]["t"]}
         assert not gone & set(res.step_ids(step))
-        assert all(not gone & set(nb) for nb in step.neighbours)
+    # the agents' own cells: what each robot announced in its centroids, against the world
+    checks = _announced_neighbours(res, out / "run.mcap", removed, returned)
+    assert checks["while_gone"] >= 10 * 5, checks  # host A's robots, over 5 updates at least
+    assert checks["exact_while_gone"] > 0 and checks["exact"] > 20 * 20, checks
     # how soon the cut was noticed [ms of wall time]: the recorded token losses (the log
     # time of a foxglove/log record is when the sim saw it); a figure, not an assertion
     gone_ms = [
@@ -320,5 +354,6 @@ def test_a_cut_host_is_noticed_dropped_and_taken_back(hosts: Hosts, tmp_path: Pa
     print(
         f"cut host B for {CUT} s: tokens gone after {min(gone_ms):.0f}-{max(gone_ms):.0f} ms, "
         f"removed at t = {min(r['t'] for r in removed.values()):.2f} s, "
-        f"back at t = {min(a['t'] for a in returned.values()):.2f} s"
+        f"back at t = {min(a['t'] for a in returned.values()):.2f} s; "
+        f"announced neighbour sets checked {checks}"
     )

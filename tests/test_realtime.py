@@ -5,6 +5,7 @@ delay only makes the waits longer."""
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -13,21 +14,36 @@ import numpy as np
 import pytest
 
 from agents.control.problem import rollout, shift_and_pad
+from agents.geometry.tessellation import tessellate
+from agents.geometry.voronoi import all_cell_metrics
 from agents.machine.timed import as_of, input_at, phase_of, predicted
 from agents.net import protocol
 from faults.plan import load_plan, plan_from_table
 from sim.launch.launcher import Launch, run_zenoh
 from sim.node.config import SimConfig
-from sim.record.recording import read_messages
+from sim.record.outputs import summary_dict
+from sim.record.recording import RecordedMessage, read_messages
 from sim.record.replay import load_recording
 from sim.world.local import run_local
+from sim.world.lockstep import residual_of
 from sim.world.records import RunResult
-from sim.world.scenario import load_scenario
+from sim.world.scenario import load_scenario, scenario_from_table
 from tests.processes import drhcc
 
 SPEED = 0.25  # [sim s / wall s]
 #: every agent link delayed 20 ms +- 10 ms of wall time
 DELAY = {"t": 0.0, "kind": "delay", "mean": 0.02, "jitter": 0.01}
+#: robots 0-9 hear the other robots 160 ms +- 10 ms of wall time late (40 ms of sim time,
+#: 4 ticks, at SPEED; still 2 ticks should the simulator fall to half of it under load)
+LATE_HEARERS = list(range(10))
+DELAY_IN = {
+    "t": 0.0,
+    "kind": "delay",
+    "mean": 0.16,
+    "jitter": 0.01,
+    "keys": "agent/**",
+    "to": LATE_HEARERS,
+}
 
 
 def _plan(rng: np.random.Generator, horizon: int = 10) -> np.ndarray:
@@ -72,12 +88,50 @@ def _realtime(
     return run_zenoh(config, Launch(tmp_path / "out", faults=plan))
 
 
-def _clocks_ran(summary: dict[str, Any]) -> None:
-    """The robots planned on their timers: a rate, latencies and ages were measured."""
+def _plans(msgs: list[RecordedMessage]) -> dict[int, list[dict[str, Any]]]:
+    """Every recorded ``agent/<id>/plan`` message, by robot, in log-time order (the order
+    the simulator took them in)."""
+    out: dict[int, list[dict[str, Any]]] = {}
+    for m in msgs:
+        parts = m.topic.split("/")
+        if len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
+            for msg in protocol.decode_batch("plan", m.data, int(parts[3])):
+                out.setdefault(msg["id"], []).append(msg)
+    return out
+
+
+def _clocks_ran(summary: dict[str, Any], mcap: Path) -> None:
+    """The robots planned on their timers, and the summary says how the clocks ran as the
+    recording shows it: the ticks and overruns are the sums of the robots' own counts on
+    their last plans, the neighbour ages those the plans reported; the speed achieved is
+    the sim time over the wall time the world's ticks were sent in (``sim/world``, log
+    time = send time), plus at most a second before the first and after the last; and
+    the late ticks are those sent a tick behind the schedule, give or take a tick."""
     assert summary["clock"] == "realtime"
     assert summary["control_rate_hz"]["median"] > 0 and summary["ticks"] > 0
     assert summary["plan_latency_ms"]["median"] >= 10.0  # a plan acts a tick after its pose
-    assert summary["neighbour_age_ms"]["median"] is not None
+    msgs, _ = read_messages(mcap)
+    plans = _plans(msgs)
+    assert summary["ticks"] == sum(p[-1]["ticks"] for p in plans.values())
+    assert summary["overruns"] == sum(p[-1]["overruns"] for p in plans.values())
+    assert summary["ticks_kept"] == (summary["ticks"] - summary["overruns"]) / summary["ticks"]
+    ages_ms = [a * 1e3 for p in plans.values() for msg in p for a in msg["ages"]]
+    assert summary["neighbour_age_ms"]["median"] == np.percentile(ages_ms, 50)
+
+    sent = [(m.log_time_ns / 1e9, m.decode()["t"]) for m in msgs if m.topic.endswith("/sim/world")]
+    wall, t = np.array(sent).T  # [s] send time, sim time of every tick
+    assert len(t) == summary["steps"] + 1 and t[-1] == summary["sim_time"]
+    span = wall[-1] - wall[0]
+    ran = summary["sim_time"] / summary["speed_achieved"]  # [s] the run's wall time
+    assert span * (1 - 1e-3) <= ran <= span + 1.0
+    assert summary["speed_achieved"] <= SPEED * (1 + 1e-6)  # never ahead of the wall clock
+    # [s] how far behind its schedule start + t / SPEED each tick went out (the start:
+    # the earliest, every tick waits for its time)
+    behind = wall - t / SPEED
+    behind -= behind.min()
+    tick = summary["params"]["dt"] / SPEED  # [s] of wall time
+    late = summary["sim_late_ticks"]
+    assert np.sum(behind > 2 * tick) <= late <= np.sum(behind > 0.5 * tick)
 
 
 def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> None:
@@ -89,17 +143,11 @@ def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> No
     assert done.returncode == 0, done.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["converged"] and summary["final_residual"] < summary["residual_tol"]
-    _clocks_ran(summary)
+    _clocks_ran(summary, out / "run.mcap")
     assert "plan latency [ms]" in done.stdout
     replayed, _ = load_recording(out / "run.mcap")
     assert replayed.clock == "realtime"
-    assert {k: replayed.realtime[k] for k in ("ticks", "overruns")} == {
-        "ticks": summary["ticks"],
-        "overruns": summary["overruns"],
-    }
-    final = np.array(summary["final_positions"])
-    assert np.array_equal(replayed.steps[-1].positions, final)
-    assert len(replayed.steps) == summary["steps"] + 1
+    _replays_to_the_run(replayed, summary, out / "run.mcap")
     # a real-time run is never the in-process run: exact is not applicable, everywhere
     assert summary["exact"] is None and replayed.exact is None
     assert "exact" in done.stdout and "n/a (real time" in done.stdout
@@ -108,12 +156,84 @@ def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> No
     assert shown.returncode == 0 and "exact       n/a (real time" in shown.stdout
 
 
-def test_with_a_delay_on_every_link_the_swarm_converges_in_real_time(tmp_path: Path) -> None:
-    """Every agent link delayed 20 ms +- 10 ms: robots plan with older data, and the
-    swarm still converges."""
-    res = _realtime("paper-gaussian-20", tmp_path, [DELAY])
+def _replays_to_the_run(replayed: RunResult, summary: dict[str, Any], mcap: Path) -> None:
+    """What the replay rebuilds is the run's: every summary field but the unrecorded
+    wall time (converged, left_region, min_separation and collisions recomputed through
+    the run's own sums, Lockstep.replayed; residual and J as recorded); each tick's
+    positions are the poses the simulator sent the robots at that tick, and the last
+    tick's moved by the dt its plans' first inputs give (the world's dynamics); and each
+    tick's recorded centroids, residual and J are those of its positions' cells."""
+    again = json.loads(json.dumps(summary_dict(replayed)))
+    assert again.keys() == summary.keys()
+    for key in summary.keys() - {"wall_time"}:
+        assert again[key] == summary[key], key
+    msgs, _ = read_messages(mcap)
+    sent: dict[int, dict[int, list[float]]] = {}  # k -> robot -> the pose sent at tick k
+    for m in msgs:
+        parts = m.topic.split("/")
+        if len(parts) == 5 and parts[2] == "robot" and parts[4] == "pose":
+            for pose in protocol.decode_batch("pose", m.data, int(parts[3])):
+                sent.setdefault(pose["k"], {})[pose["id"]] = pose["p"]
+    sc = replayed.scenario
+    steps = replayed.steps
+    assert [s.k for s in steps] == list(range(summary["steps"] + 1))
+    for step, after in zip(steps, [*steps[1:], None], strict=True):
+        assert np.array_equal(step.positions, [sent[step.k][rid] for rid in step.ids]), step.k
+        if after is not None:
+            assert step.plans is not None and after.ids == step.ids
+            moved = step.positions + sc.params.dt * step.plans[:, 0, :]
+            assert np.array_equal(after.positions, moved), step.k
+        cells = tessellate(sc.region, step.ids, step.positions)
+        metrics = all_cell_metrics([cells[row] for row in range(len(cells))], sc.density)
+        assert np.array_equal(step.centroids, [m.centroid for m in metrics]), step.k
+        assert step.J == float(sum(m.cost for m in metrics)), step.k
+        assert step.residual == residual_of(step.positions, step.centroids), step.k
+
+
+def test_robots_that_hear_their_neighbours_late_plan_with_older_data(tmp_path: Path) -> None:
+    """In real time, the other robots' messages reach robots 0-9 160 ms +- 10 ms of wall
+    time late (4 ticks of sim time at SPEED), and reach robots 10-19 at once: the
+    neighbour data robots 0-9 plan with, as their plans report its age, is older by a
+    tick or more (in the median) than that of robots 10-19 in the same run, on the same
+    machine under the same load; and the swarm still converges."""
+    res = _realtime("paper-gaussian-20", tmp_path, [DELAY_IN])
     assert res.converged and res.link.get("delay", 0) > 0
-    _clocks_ran({"clock": res.clock, **res.realtime})
+    mcap = tmp_path / "out" / "run.mcap"
+    _clocks_ran(summary_dict(res), mcap)
+    msgs, _ = read_messages(mcap)
+    ages: dict[bool, list[float]] = {True: [], False: []}  # heard late -> ages [s]
+    for rid, plans in _plans(msgs).items():
+        ages[rid in LATE_HEARERS].extend(a for msg in plans for a in msg["ages"])
+    dt = res.scenario.params.dt
+    assert np.median(ages[True]) >= np.median(ages[False]) + dt * (1 - 1e-9)
+
+
+def test_robots_with_update_every_2_plan_once_per_h_c_in_real_time(tmp_path: Path) -> None:
+    """paper-gaussian-20 with update_every = 2 (h_c = 2 dt) in real time: every robot's
+    timer ticks once per h_c of sim time, h_c / SPEED of wall time (as its plans' tick
+    counts over their log times show), half as often as once per dt; and the swarm
+    converges."""
+    table = copy.deepcopy(load_scenario("paper-gaussian-20").table)
+    table["timing"]["update_every"] = 2
+    sc = scenario_from_table(table, "paper-gaussian-20-m2.toml")
+    out = tmp_path / "out"
+    res = run_zenoh(SimConfig(sc, clock="realtime", speed=SPEED), Launch(out))
+    assert res.converged
+    _clocks_ran(summary_dict(res), out / "run.mcap")
+    msgs, _ = read_messages(out / "run.mcap")
+    logged: dict[int, list[float]] = {}  # robot -> the log times [s] of its plans
+    for m in msgs:
+        parts = m.topic.split("/")
+        if len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
+            logged.setdefault(int(parts[3]), []).append(m.log_time_ns / 1e9)
+    plans = _plans(msgs)
+    assert sorted(plans) == sorted(sc.ids)
+    h_c = sc.params.h_c
+    assert h_c == pytest.approx(2 * sc.params.dt)
+    for rid, p in plans.items():
+        ticks = p[-1]["ticks"] - p[0]["ticks"]
+        wall = logged[rid][-1] - logged[rid][0]
+        assert ticks / wall == pytest.approx(SPEED / h_c, rel=0.1), rid
 
 
 def test_killing_five_of_twenty_in_real_time_the_survivors_converge(tmp_path: Path) -> None:
@@ -146,7 +266,7 @@ def test_a_paused_robot_follows_its_last_plan_until_it_runs_out(tmp_path: Path) 
     so it moves on for at most the horizon (and the tick or two its last plan was late)
     after the pause, then stands still, as a real robot would, until its lease runs out
     and it leaves the world; resumed, it comes back and the swarm converges."""
-    pause = {"t": 0.2, "kind": "pause", "robots": [4]}
+    pause: dict[str, Any] = {"t": 0.2, "kind": "pause", "robots": [4]}
     resume = {"t": 1.5, "kind": "resume", "robots": [4]}
     # a lease of 3 s of wall time: at least 15 ticks (horizon 10) while the simulator
     # reaches 0.05 of the wall clock or more, and over before the resume (5 s of wall

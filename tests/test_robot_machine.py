@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from agents.control.controllers import RobotView, make_controller
+from agents.control.problem import shift_and_pad
 from agents.hearing.heard import Heard
 from agents.hearing.receive import Receiver
 from agents.hearing.setup import SwarmSetup, setup_from_message
@@ -17,7 +18,7 @@ from agents.machine.robot import Robots
 from agents.net import protocol
 from agents.net.bus import Event
 from sim.node.simulator import scenario_message
-from sim.world.local import measure
+from sim.world.local import measure, run_local
 from sim.world.scenario import load_scenario, scenario_from_table
 
 SWARM = "default"
@@ -181,3 +182,96 @@ def test_a_robot_not_heard_in_time_is_kept_apart_from(missed: str) -> None:
     paths = [positions[i] + dt * np.cumsum(plan[:m], axis=0) for i, plan in enumerate(plans)]
     gaps = np.hypot(*(paths[0] - paths[1]).T)
     assert gaps.min() >= 2 * radius * (1 - 1e-9), gaps
+
+
+#: three robots drawn to (0.8, 0.8) with a compatibility constant small enough that
+#: |p - phat|_inf <= delta = h_c^2 kappa = 4 mm binds at step 1
+C3_TABLE: dict[str, Any] = {
+    "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+    "density": {"kind": "gaussian", "center": [0.8, 0.8], "k": 1.0},
+    "robots": {"positions": [[0.2, 0.3], [0.5, 0.6], [0.7, 0.2]]},
+    "controller": {"kind": "drhcc", "xi": 10.0, "kappa": 10.0, "u_max": 2.0},
+    "timing": {"dt": 0.01, "horizon": 10, "update_every": 2, "duration": 0.04},
+}
+
+
+def _networked_step(
+    processes: list[tuple[Robots, Receiver]], setup: SwarmSetup, k: int, positions: np.ndarray
+) -> dict[int, np.ndarray]:
+    """Step k of the robots 0..n-1 at ``positions``, robot i hosted alone by process i:
+    the step's roster and each robot's pose go in; what each process publishes in a
+    tile reaches every process (its own included), as the router would deliver it to
+    the subscribers of that tile; the plans, which go to the simulator alone, come out
+    by robot."""
+    ids = list(range(len(positions)))
+    world = protocol.encode("world", k, 0.0, ids=ids, tiles=setup.grid.indices(positions))
+    plans: dict[int, np.ndarray] = {}
+    for rid, (_, receiver) in enumerate(processes):
+        _put(receiver, ("sim", "world"), world)
+        pose = protocol.message("pose", k, 0.0, id=rid, p=positions[rid].tolist())
+        for first, payload in protocol.batches([pose]):
+            _put(receiver, ("robot", first, "pose"), payload)
+    for _ in range(50):  # rounds, until nobody is due and nothing is on its way
+        busy, sent = False, []
+        for robots, _ in processes:
+            busy |= robots.round(now=0.0)
+            sent += list(robots.outbox.drain())
+        for key, payload in sent:
+            if "/tile/" in key:
+                for _, receiver in processes:
+                    receiver.handle(Event("put", key, payload, 0))
+            elif key.endswith("/plan"):
+                first = int(key.split("/")[3])
+                for msg in protocol.unpack_batch(payload, first):
+                    plans[msg["id"]] = np.array(msg["u"])
+        if not busy and not sent:
+            break
+    return plans
+
+
+def test_step_one_plans_with_the_previous_plans_that_came_over_the_network() -> None:
+    """Two steps of three robots, each hosted by its own process, whose plans of step 0
+    reach the others only riding on their positions of step 1 (C3: a neighbour's
+    estimated trajectory is its previous plan shifted and padded; a robot's own previous
+    plan bounds its new one, |p - phat|_inf <= delta). Each plan of step 1 is, to the
+    bit, the in-process runner's; it keeps the compatibility bound, and it is neither
+    the plan made without the neighbours' previous plans nor without its own (so the
+    data of step 0 made the difference)."""
+    sc = scenario_from_table(C3_TABLE, "c3.toml")
+    records: list[Any] = []
+    run_local(sc, records.append)
+    assert len(records) >= 2 and records[1].k == 1
+    setup = setup_from_message(protocol.decode("scenario", scenario_message(sc, SWARM, 2.0)))
+    processes = []
+    for rid in sc.ids:
+        heard = Heard(stale_limit=setup.stale_limit)
+        robots = Robots(setup, heard, [rid], SWARM)
+        processes.append((robots, Receiver(SWARM, setup, heard, [rid], robots, lambda _: None)))
+
+    for k in (0, 1):
+        rec = records[k]
+        plans = _networked_step(processes, setup, k, rec.positions)
+        assert sorted(plans) == list(sc.ids)
+        for i, rid in enumerate(rec.ids):
+            assert np.array_equal(plans[rid], rec.plans[i]), (k, rid)
+
+    params, (r0, r1) = sc.params, records[:2]
+    m, n, dt = params.update_every, params.horizon, params.dt
+    for i, rid in enumerate(r1.ids):
+        own_estimate = r1.positions[i] + dt * np.cumsum(shift_and_pad(r0.plans[i], m, n), axis=0)
+        path = r1.positions[i] + dt * np.cumsum(r1.plans[i], axis=0)
+        gap = np.abs(path - own_estimate).max()
+        assert params.delta * 0.99 <= gap <= params.delta * (1 + 1e-6)  # it binds
+
+        def view(row: int, plan: np.ndarray | None) -> RobotView:
+            return RobotView(r1.ids[row], r1.positions[row], r1.centroids[row], plan)
+
+        rows = [r1.ids.index(j) for j in r1.neighbours[i]]
+        blind = make_controller(params, sc.region).step(
+            view(i, r0.plans[i]), [view(row, None) for row in rows]
+        )
+        amnesiac = make_controller(params, sc.region).step(
+            view(i, None), [view(row, r0.plans[row]) for row in rows]
+        )
+        assert np.abs(blind.plan - r1.plans[i]).max() > 1e-3, rid
+        assert np.abs(amnesiac.plan - r1.plans[i]).max() > 1e-3, rid
