@@ -176,8 +176,9 @@ def test_a_robot_not_heard_in_time_is_kept_apart_from(missed: str) -> None:
     while robots_a.round(now=0.0):
         sent_a += list(robots_a.outbox.drain())
     sent_a += list(robots_a.outbox.drain())
-    plans = [_plan_in(sent_a, 0), _plan_in(sent_b, 1)]
-    assert plans[0] is not None and plans[1] is not None
+    plan_a, plan_b = _plan_in(sent_a, 0), _plan_in(sent_b, 1)
+    assert plan_a is not None and plan_b is not None
+    plans = [plan_a, plan_b]
     m, dt = setup.params.update_every, setup.params.dt
     paths = [positions[i] + dt * np.cumsum(plan[:m], axis=0) for i, plan in enumerate(plans)]
     gaps = np.hypot(*(paths[0] - paths[1]).T)

@@ -321,11 +321,11 @@ def _path(p: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def test_with_bodies_a_plan_keeps_2r_from_the_tube_of_what_a_neighbour_announced() -> None:
     """Robot B announced at tick 0 its position and a slow plan upwards; robot A, drawn
-    towards B, plans from its pose of tick 1. A new plan (no fallback), whose every
-    position at a tick s = 2 .. N + 1 after the input under way is 2 r plus B's tube
-    radius eps(s - 0) from B's announced position at s, or 2 r plus the farthest B can
-    have moved since, rho s, from where B announced itself: the rows of
-    agents/control/tube.py. They bind: A comes within a millimetre of that."""
+    towards B, plans from its pose of tick 1. A new plan (no fallback), whose position
+    at every tick s = 3 .. N + 1 (those after the input under way, over tick 1) is
+    2 r plus B's tube radius eps(s - 0) from B's announced position at s, or 2 r plus
+    the farthest B can have moved since, rho s, from where B announced itself: the rows
+    of agents/control/tube.py. They bind: A comes within a millimetre of that."""
     proc = Process(BODIES, [A])
     setup = proc.setup
     assert setup.params.buffered
@@ -337,7 +337,8 @@ def test_with_bodies_a_plan_keeps_2r_from_the_tube_of_what_a_neighbour_announced
     proc.tick(1, both, [A])
     proc.round(T0)
     plan = _plan(proc.round(proc.next_tick(A)), A)
-    assert plan is not None and not plan["fallback"], plan["status"]
+    assert plan is not None
+    assert not plan["fallback"], plan["status"]
     x_a = _path(p_a, np.array(plan["u"]))  # ticks 2 .. N + 1
     x_b = _path(p_b, u_b)  # ticks 1 .. N, held after
     rho, accel = setup.tick_move, setup.params.replan_accel

@@ -5,20 +5,28 @@ with and without the cell's rows: the QP's build and solve time per robot-step
 (medians), and the ratio. Table 2: the paper's scenarios with a robot radius, run in
 one process with safety ``bvc`` and ``none``: steps, convergence, J at the end,
 collisions, the closest two robots came, and the robots whose centroid the others' bodies
-keep out of reach at the end (blocked).
+keep out of reach at the end (blocked). Table 3: the packed start in real time over
+Zenoh, every robot on its own clock, per controller, with and without a delay on every
+agent link: collisions, the closest two robots came, the plans the world applied late
+(the guarantee's condition), the robots' fallbacks (plans followed), J and the ticks kept.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
 from agents.control.controllers import DRHCC, RobotView
 from agents.control.params import ControllerParams
 from agents.geometry.region import ConvexRegion
+from faults.plan import plan_from_table
 from sim.bench.common import table
+from sim.launch.launcher import Launch, run_zenoh
+from sim.node.config import SimConfig
 from sim.world.local import run_local
 from sim.world.scenario import load_scenario, scenario_from_table
 
@@ -36,6 +44,46 @@ BODIES = (
     ("paper-lqr-3-far", 0.4),
     ("packed-corner-30", 0.03),
 )
+
+
+#: table 3: the packed start in real time at this speed [sim s / wall s], its delay
+REALTIME_SPEED = 0.1
+DELAY = {"t": 0.0, "kind": "delay", "mean": 0.02, "jitter": 0.01}  # [s] of wall time
+
+
+def realtime_rows(duration: float | None) -> list[list[object]]:
+    """Table 3's rows: packed-corner-30 over Zenoh in real time for ``duration`` [s] of
+    sim time (None: the scenario's), each controller without and with DELAY."""
+    rows: list[list[object]] = []
+    for kind in ("drhcc", "lqr", "lloyd"):
+        for delayed in (False, True):
+            table_ = copy.deepcopy(load_scenario("packed-corner-30").table)
+            table_["controller"]["kind"] = kind
+            if duration is not None:
+                table_["timing"]["duration"] = duration
+            sc = scenario_from_table(table_, "packed-corner-30.toml")
+            plan = (
+                plan_from_table({"name": "delay", "events": [DELAY]}, "delay") if delayed else None
+            )
+            with tempfile.TemporaryDirectory() as out:
+                config = SimConfig(sc, clock="realtime", speed=REALTIME_SPEED)
+                res = run_zenoh(config, Launch(Path(out), faults=plan))
+            clock = res.realtime
+            rows.append(
+                [
+                    kind,
+                    "20 +- 10 ms" if delayed else "none",
+                    res.steps[-1].t,
+                    res.converged,
+                    res.collisions,
+                    res.min_separation,
+                    clock.get("late_plans"),
+                    res.fallbacks,
+                    f"{res.steps[0].J:.4g} -> {res.steps[-1].J:.4g}",
+                    None if clock.get("ticks_kept") is None else 100 * clock["ticks_kept"],
+                ]
+            )
+    return rows
 
 
 def step_cost(neighbours: int, safety: str, reps: int) -> tuple[float, float]:
@@ -110,8 +158,25 @@ def bench_bodies(quick: bool = False) -> str:
         ],
         run_rows,
     )
+    realtime = table(
+        [
+            "controller",
+            "delay",
+            "sim time [s]",
+            "converged",
+            "collisions",
+            "min separation [m]",
+            "late plans",
+            "fallbacks",
+            "J (start -> end)",
+            "ticks kept [%]",
+        ],
+        realtime_rows(1.0 if quick else None),
+    )
     return (
         f"One DRHCC step, a robot amid a ring of neighbours {RING} m away (r = {RADIUS} m), "
         f"median of {reps}, per robot-step:\n\n{costs}\n\n"
-        f"The paper's scenarios with a radius, in one process:\n\n{runs}"
+        f"The paper's scenarios with a radius, in one process:\n\n{runs}\n\n"
+        f"The packed start in real time over Zenoh at speed {REALTIME_SPEED}, 20 agent "
+        f"processes, every robot on its own clock:\n\n{realtime}"
     )
