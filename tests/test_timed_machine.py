@@ -14,7 +14,7 @@ import numpy as np
 
 from agents.control.controllers import RobotView, make_controller
 from agents.control.tube import tube_radius
-from agents.geometry.voronoi import cell_metrics, voronoi_cell
+from agents.geometry.voronoi import Cell, cell_metrics, voronoi_cell
 from agents.hearing.heard import Heard
 from agents.hearing.receive import Receiver
 from agents.hearing.setup import SwarmSetup, setup_from_message
@@ -50,6 +50,11 @@ TABLE: dict[str, Any] = {
 }
 
 
+def _no_faults(table: dict[str, Any]) -> None:
+    """No link faults are sent to these processes."""
+    raise AssertionError(f"a sim/faults table came: {table}")
+
+
 class Process:
     """An agent process without I/O in real time hosting ``hosted``: its TimedRobots and
     the receiver that vets what comes into their Heard."""
@@ -61,7 +66,7 @@ class Process:
         assert self.setup.realtime
         self.heard = Heard(stale_limit=self.setup.stale_limit)
         self.robots = TimedRobots(self.setup, self.heard, hosted, SWARM)
-        self.receiver = Receiver(SWARM, self.setup, self.heard, hosted, self.robots, print)
+        self.receiver = Receiver(SWARM, self.setup, self.heard, hosted, self.robots, _no_faults)
 
     def _put(self, key: str, payload: bytes) -> None:
         self.receiver.handle(Event("put", key, payload, 0))
@@ -213,7 +218,10 @@ def _as_made_before(u: np.ndarray, k_plan: int, at: int, m: int) -> np.ndarray:
     return out
 
 
-def _cell_centroid(setup: SwarmSetup, rid: int, p: np.ndarray, others: dict[int, Any]) -> Any:
+def _cell_centroid(
+    setup: SwarmSetup, rid: int, p: np.ndarray, others: dict[int, np.ndarray]
+) -> tuple[Cell, np.ndarray]:
+    """Robot rid's cell at p [m] among ``others`` (id -> position [m]) and its centroid."""
     ids = list(others)
     pts = np.array([others[j] for j in ids]).reshape(-1, 2)
     cell = voronoi_cell(setup.region, rid, p, ids, pts)
