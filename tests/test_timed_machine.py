@@ -1,8 +1,11 @@
-"""The real-time robot machine without I/O (agents/machine/timed.py): TimedRobots fed
+"""Real time without I/O. The robot machine (agents/machine/timed.py): TimedRobots fed
 through its real receiver the samples an agent process would receive (the simulator's
 rosters and poses, other robots' positions with their plans riding on them, their
 centroids) and the monotonic times of its rounds; what it publishes is read from its
-outbox. Nothing here touches a bus or sleeps: the times are chosen."""
+outbox. The simulator's clock (sim/node/realtime.py): RealtimeClock over a world of the
+simulator's real parts (membership, inbox, truth, journal without a recorder), whose
+only stand-in is the wire: the samples the test sends reach the inbox before the tick
+they are scheduled for. Nothing here touches a bus or sleeps: the times are chosen."""
 
 from __future__ import annotations
 
