@@ -90,7 +90,8 @@ class ClockStats:
     def took(self, msg: dict[str, Any]) -> None:
         """A vetted plan message arrived: its robot's timer and its neighbours' ages."""
         rid = msg["id"]
-        if "ticks" in msg and "overruns" in msg:
+        newer = msg.get("ticks", -1) >= self.timers.get(rid, (-1, 0))[0]
+        if "ticks" in msg and "overruns" in msg and newer:  # a late plan's counts are older
             self.timers[rid] = (msg["ticks"], msg["overruns"])
         self.ages.extend(msg.get("ages", ()))
 
@@ -101,7 +102,7 @@ class ClockStats:
             self.plans.get(rid, 0) / (n * self.dt) for rid, n in self.in_world.items() if n > 0
         ]
         lat_ms = [n * self.dt * 1e3 for n in self.latencies]
-        ages_ms = [a * 1e3 for a in self.ages]
+        ages_ms = [a * 1e2 for a in self.ages]
         due = sum(t for t, _ in self.timers.values())
         skipped = sum(s for _, s in self.timers.values())
         return {
