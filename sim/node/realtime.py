@@ -102,7 +102,7 @@ class ClockStats:
             self.plans.get(rid, 0) / (n * self.dt) for rid, n in self.in_world.items() if n > 0
         ]
         lat_ms = [n * self.dt * 1e3 for n in self.latencies]
-        ages_ms = [a * 1e2 for a in self.ages]
+        ages_ms = [a * 1e3 for a in self.ages]
         due = sum(t for t, _ in self.timers.values())
         skipped = sum(s for _, s in self.timers.values())
         return {
