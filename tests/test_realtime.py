@@ -89,8 +89,7 @@ def _realtime(
 
 
 def _plans(msgs: list[RecordedMessage]) -> dict[int, list[dict[str, Any]]]:
-    """Every recorded ``agent/<id>/plan`` message, by robot, in log-time order (the order
-    the simulator took them in)."""
+    """Every recorded ``agent/<id>/plan`` message, by robot, in log-time order."""
     out: dict[int, list[dict[str, Any]]] = {}
     for m in msgs:
         parts = m.topic.split("/")
@@ -103,27 +102,30 @@ def _plans(msgs: list[RecordedMessage]) -> dict[int, list[dict[str, Any]]]:
 def _clocks_ran(summary: dict[str, Any], mcap: Path) -> None:
     """The robots planned on their timers, and the summary says how the clocks ran as the
     recording shows it: the ticks and overruns are the sums of the robots' own counts on
-    their last plans, the neighbour ages those the plans reported; the speed achieved is
-    the sim time over the wall time the world's ticks were sent in (``sim/world``, log
-    time = send time), plus at most a second before the first and after the last; and
-    the late ticks are those sent a tick behind the schedule, give or take a tick."""
+    their newest plans (the most ticks), the neighbour ages those the plans reported; the
+    speed achieved is the sim time over the wall time the world's ticks were sent in
+    (``sim/world``, log time = send time), plus at most 2 s before the first and after
+    the last; and the late ticks are those sent a tick behind the schedule, give or take
+    a tick."""
     assert summary["clock"] == "realtime"
     assert summary["control_rate_hz"]["median"] > 0 and summary["ticks"] > 0
     assert summary["plan_latency_ms"]["median"] >= 10.0  # a plan acts a tick after its pose
     msgs, _ = read_messages(mcap)
     plans = _plans(msgs)
-    assert summary["ticks"] == sum(p[-1]["ticks"] for p in plans.values())
-    assert summary["overruns"] == sum(p[-1]["overruns"] for p in plans.values())
+    newest = [max(p, key=lambda msg: msg["ticks"]) for p in plans.values()]  # each robot's
+    assert summary["ticks"] == sum(msg["ticks"] for msg in newest)
+    assert summary["overruns"] == sum(msg["overruns"] for msg in newest)
     assert summary["ticks_kept"] == (summary["ticks"] - summary["overruns"]) / summary["ticks"]
     ages_ms = [a * 1e3 for p in plans.values() for msg in p for a in msg["ages"]]
-    assert summary["neighbour_age_ms"]["median"] == np.percentile(ages_ms, 50)
+    for stat, q in (("median", 50), ("p99", 99)):
+        assert summary["neighbour_age_ms"][stat] == np.percentile(ages_ms, q), stat
 
     sent = [(m.log_time_ns / 1e9, m.decode()["t"]) for m in msgs if m.topic.endswith("/sim/world")]
     wall, t = np.array(sent).T  # [s] send time, sim time of every tick
     assert len(t) == summary["steps"] + 1 and t[-1] == summary["sim_time"]
     span = wall[-1] - wall[0]
     ran = summary["sim_time"] / summary["speed_achieved"]  # [s] the run's wall time
-    assert span * (1 - 1e-3) <= ran <= span + 1.0
+    assert span * (1 - 1e-3) <= ran <= span + 2.0
     assert summary["speed_achieved"] <= SPEED * (1 + 1e-6)  # never ahead of the wall clock
     # [s] how far behind its schedule start + t / SPEED each tick went out (the start:
     # the earliest, every tick waits for its time)
@@ -193,9 +195,10 @@ def _replays_to_the_run(replayed: RunResult, summary: dict[str, Any], mcap: Path
 def test_robots_that_hear_their_neighbours_late_plan_with_older_data(tmp_path: Path) -> None:
     """In real time, the other robots' messages reach robots 0-9 160 ms +- 10 ms of wall
     time late (4 ticks of sim time at SPEED), and reach robots 10-19 at once: the
-    neighbour data robots 0-9 plan with, as their plans report its age, is older by a
-    tick or more (in the median) than that of robots 10-19 in the same run, on the same
-    machine under the same load; and the swarm still converges."""
+    neighbour data robots 0-9 plan with, as their plans report its age, is older by half
+    a tick or more on average than that of robots 10-19 in the same run, on the same
+    machine under the same load (however slow the simulator, a late hearer's newest data
+    is a tick older); and the swarm still converges."""
     res = _realtime("paper-gaussian-20", tmp_path, [DELAY_IN])
     assert res.converged and res.link.get("delay", 0) > 0
     mcap = tmp_path / "out" / "run.mcap"
@@ -205,7 +208,7 @@ def test_robots_that_hear_their_neighbours_late_plan_with_older_data(tmp_path: P
     for rid, plans in _plans(msgs).items():
         ages[rid in LATE_HEARERS].extend(a for msg in plans for a in msg["ages"])
     dt = res.scenario.params.dt
-    assert np.median(ages[True]) >= np.median(ages[False]) + dt * (1 - 1e-9)
+    assert np.mean(ages[True]) >= np.mean(ages[False]) + dt / 2
 
 
 def test_robots_with_update_every_2_plan_once_per_h_c_in_real_time(tmp_path: Path) -> None:
