@@ -18,7 +18,7 @@ import zenoh
 from agents.net.bus import Bus, make_config, open_client
 from agents.node.args import format_ids, parse_ids
 from sim.launch.launcher import free_port
-from sim.record.outputs import step_messages, write_outputs
+from sim.record.outputs import step_messages, summary_dict, write_mcap, write_outputs
 from sim.record.recording import Recorder, read_messages
 from sim.record.replay import (
     WORLD_KINDS,
@@ -29,7 +29,7 @@ from sim.record.replay import (
 )
 from sim.world.local import run_local
 from sim.world.records import RunResult
-from sim.world.scenario import scenario_from_table
+from sim.world.scenario import Scenario, load_scenario, scenario_from_table
 from tests.processes import drhcc
 
 SAME_KEYS = (
@@ -532,3 +532,52 @@ def test_replay_of_a_faulty_networked_run_keeps_every_summary_field(tmp_path: Pa
     }
     assert differ == {}
     assert replayed["missed"] == original["missed"]
+
+
+# -- replay of a run with bodies ------------------------------------------------------------
+
+
+def _bodies_scenario(case: str) -> Scenario:
+    """packed-corner-30 for 0.2 s without safety (``collide``: pairs closer than 2 r) and
+    with the buffered cells (``apart``: none closer, some robots blocked on the way); four
+    robots of radius 0.3 in the unit square, whose CVT is closer than 2 r (``deadlock``:
+    each at rest short of its centroid, tests/test_bodies.py)."""
+    if case == "deadlock":
+        corners = [[0.15, 0.15], [0.85, 0.15], [0.15, 0.85], [0.85, 0.85]]
+        table = {
+            "region": {"box": [0.0, 0.0, 1.0, 1.0]},
+            "density": {"kind": "uniform"},
+            "robots": {"positions": corners, "radius": 0.3},
+            "timing": {"duration": 2.0},
+        }
+        return scenario_from_table(table, "stuck-4.toml")
+    safety = {"collide": "none", "apart": "bvc"}[case]
+    return load_scenario("packed-corner-30", duration=0.2, safety=safety)
+
+
+@pytest.mark.parametrize("case", ["collide", "apart", "deadlock"])
+def test_replay_recomputes_the_bodies_of_a_run(case: str, tmp_path: Path) -> None:
+    """A run with bodies written to run.mcap and loaded again: the pairs closer than 2 r
+    (at every dt sample), the closest distance and the robots blocked at every update,
+    and whether the swarm deadlocked, recomputed from the recorded positions, plans,
+    neighbours and centroids (Lockstep.replayed, not the recorded metrics), are the run's;
+    and each case shows what it is for (collisions, blocked robots, a deadlock)."""
+    run = run_local(_bodies_scenario(case))
+    write_mcap(tmp_path / "run.mcap", run)
+    replayed, _ = load_recording(tmp_path / "run.mcap")
+    want, got = summary_dict(run), summary_dict(replayed)
+    for key in ("collisions", "min_separation", "blocked", "deadlocked", "converged"):
+        assert got[key] == want[key], key
+    assert len(replayed.steps) == len(run.steps)
+    for a, b in zip(replayed.steps, run.steps, strict=True):
+        assert (a.collisions, a.min_separation, a.blocked) == (
+            b.collisions,
+            b.min_separation,
+            b.blocked,
+        ), b.k
+    shown = {
+        "collide": want["collisions"] > 0,
+        "apart": want["collisions"] == 0 and any(s.blocked for s in run.steps),
+        "deadlock": want["deadlocked"] and want["blocked"] == [0, 1, 2, 3],
+    }
+    assert shown[case]
