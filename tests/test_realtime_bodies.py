@@ -1,7 +1,8 @@
 """Bodies in real time (docs/algorithm.md, "Bodies in real time"): the packed start over
 Zenoh, every robot on its own clock, with and without a delay on every agent link, keeps
-every pair 2 r apart at every tick, whatever the controller. Checked from the recording's
-positions, pair by pair, not from the simulator's own count alone."""
+every pair 2 r apart at every tick: DRHCC, and LQR (scaled into the same rows; Lloyd's
+runs are in ``drhcc bench bodies``). Checked from the recording's positions, pair by
+pair, not from the simulator's own count alone."""
 
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ def _closest_pairs(out: Path) -> tuple[int, float, int]:
 
 
 @pytest.mark.parametrize(
-    ("kind", "delayed"), [("drhcc", False), ("drhcc", True), ("lqr", False), ("lloyd", True)]
+    ("kind", "delayed"), [("drhcc", False), ("drhcc", True), ("lqr", True)]
 )
 def test_the_packed_start_in_real_time_never_collides(
     kind: str, delayed: bool, tmp_path: Path
