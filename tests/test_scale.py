@@ -1,5 +1,6 @@
 """Neighbourhood-scoped traffic over a real Zenoh router: every agent hears only the tiles
-its cell can depend on, and still cuts exactly the simulator's cells, step by step."""
+its cell can depend on, and still cuts exactly the simulator's cells, step by step, and
+the true cells, as an independent reference (tests/test_independent_cvt.py) makes them."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.geometry.voronoi import all_cells, cell_metrics
 from agents.net import protocol
 from agents.net.bus import LEASE_MS
 from sim.launch.launcher import Launch, run_zenoh
@@ -19,6 +19,13 @@ from sim.record.recording import read_messages
 from sim.world.local import run_local
 from sim.world.records import RunResult
 from sim.world.scenario import Scenario, load_scenario, scenario_from_table
+from tests.test_independent_cvt import (
+    diameter,
+    neighbour_bounds,
+    references,
+    region_polygon,
+    voronoi_cells,
+)
 
 
 def _steps(sc: Scenario, updates: int) -> Scenario:
@@ -54,10 +61,26 @@ def _agent_centroids(mcap: Path) -> dict[tuple[int, int], dict]:
 
 def _mismatches(sc: Scenario, net: RunResult, reports: dict[tuple[int, int], dict]) -> dict:
     """Per kind, the robot-steps where an agent's neighbour set or centroid differs from
-    the simulator's, or from the cells cut afresh here from the true positions."""
-    counts = {"missing": 0, "inexact": 0, "neighbours": 0, "centroid": 0, "fresh": 0}
+    the simulator's, or from the independent reference of tests/test_independent_cvt.py
+    (GEOS's Voronoi cells of the true positions in S, their centroids in closed form):
+    the neighbours are every robot whose cell shares an edge with the agent's (give or
+    take the edges too short for rounding to tell), and the centroid is the reference's to
+    the product's accuracy (docs/algorithm.md section 2) plus the reference's own bound."""
+    counts = {"missing": 0, "inexact": 0, "neighbours": 0, "centroid": 0, "reference": 0}
+    s = region_polygon(sc.table)
+    diam = diameter(s)
+    uniform = sc.table["density"]["kind"] == "uniform"
+    accuracy = (1e-12 if uniform else 1e-6) * diam
     for step in net.steps[:-1]:
-        fresh = all_cells(sc.region, step.ids, step.positions)
+        cells = voronoi_cells(s, step.positions)
+        refs = references(cells, sc.table["density"])
+        sure, unsure = neighbour_bounds(cells, diam)
+        must: dict[int, set[int]] = {rid: set() for rid in step.ids}
+        may: dict[int, set[int]] = {rid: set() for rid in step.ids}
+        for pairs, into in ((sure, must), (sure | unsure, may)):
+            for i, j in map(tuple, pairs):
+                into[step.ids[i]].add(step.ids[j])
+                into[step.ids[j]].add(step.ids[i])
         for i, rid in enumerate(step.ids):
             msg = reports.get((step.k, rid))
             if msg is None:
@@ -66,10 +89,10 @@ def _mismatches(sc: Scenario, net: RunResult, reports: dict[tuple[int, int], dic
             counts["inexact"] += msg.get("exact") is not True
             counts["neighbours"] += tuple(msg["neighbours"]) != step.neighbours[i]
             counts["centroid"] += not np.array_equal(np.array(msg["c"]), step.centroids[i])
-            own = cell_metrics(fresh[i], sc.density).centroid
-            counts["fresh"] += tuple(msg["neighbours"]) != fresh[i].neighbours or (
-                not np.array_equal(np.array(msg["c"]), own)
-            )
+            said = set(msg["neighbours"])
+            off = float(np.linalg.norm(np.array(msg["c"]) - refs.centroid[i]))
+            bound = accuracy + float(refs.centroid_error[i])
+            counts["reference"] += not must[rid] <= said <= may[rid] or off > bound
     return counts
 
 
