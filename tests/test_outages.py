@@ -4,6 +4,7 @@ with one line and exit code 1 instead of stepping nothing to its end."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -68,3 +69,65 @@ def test_a_world_that_empties_ends_the_run_with_exit_1(tmp_path: Path) -> None:
     assert summary["sim_time"] < 1.0  # it did not step an empty world to the end (30 s)
     _, info = load_recording(out / "run.mcap")
     assert info.complete
+
+
+LAPSE_LEASE = 500  # [ms] of every session: a short lease, so that a short freeze lapses it
+LAPSE_FROM = 0.3  # [s] of sim time the freeze begins after (a progress line): exact before
+
+
+def test_a_live_agent_that_does_not_run_past_its_lease_makes_the_run_say_inexact(
+    tmp_path: Path,
+) -> None:
+    """No fault plan: robot 4's agent process is stopped (SIGSTOP) for three leases, as a
+    starved process would be, then runs again. The router's link to it expires, so robot
+    4 leaves the world (lost) and comes back (returned) once its session reconnects. The
+    run is not exact: its summary counts the updates touched, all of them between the
+    freeze and the return, and it ends with the one warning line that names --lease
+    (docs/reliability.md, "Lease lapses")."""
+    out = tmp_path / "out"
+    run = start_run(
+        *("paper-uniform-20", "--lease", str(LAPSE_LEASE), "--out", str(out)),
+        *("--swarm", "lapse"),
+    )
+    pids: list[int] = []
+    try:
+        pids = agent_pids(run)  # one per robot, in id order
+        wait_for_progress(run, LAPSE_FROM)
+        os.kill(pids[4], signal.SIGSTOP)
+        time.sleep(3 * LAPSE_LEASE / 1000)  # the freeze itself lasts this long
+        os.kill(pids[4], signal.SIGCONT)
+        stdout, stderr = run.communicate(timeout=300)
+        assert run.returncode == 0, stderr[-2000:]
+        assert all(pid_gone(pid, 15.0) for pid in pids)
+    finally:
+        _stop_left(pids)
+        reap(run)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exact"] is False and summary["inexact_steps"] > 0, summary
+    warning = [line for line in stderr.splitlines() if "not exact" in line]
+    assert len(warning) == 1, stderr[-2000:]
+    assert f"{summary['inexact_steps']} of " in warning[0] and "--lease" in warning[0]
+    replayed, _ = load_recording(out / "run.mcap")
+    assert replayed.inexact_steps == summary["inexact_steps"]
+    assert sorted(summary["ids"]) == list(range(20)) and summary["converged"] is True
+    removed = [(r["id"], r["cause"]) for r in summary["removed"]]
+    if removed == [] and any("did not run for" in e["text"] for e in summary["events"]):
+        # a machine so loaded that the simulator itself missed half a lease meanwhile:
+        # its own outage kept robot 4 in the world and waited for it (docs/reliability.md,
+        # "Outages"); the run is still not exact, as asserted above
+        return
+    assert removed == [(4, "lost")], summary["removed"]
+    assert [(a["id"], a["cause"]) for a in summary["added"]] == [(4, "returned")]
+    back = summary["added"][0]["t"]
+    hit = [s.t for s in replayed.steps if not s.exact]
+    assert all(LAPSE_FROM <= t <= back for t in hit), (hit, back)
+
+
+def _stop_left(pids: list[int]) -> None:
+    """SIGCONT, then SIGKILL, to each of these agent processes still running (a test that
+    failed midway may have left one stopped)."""
+    for pid in pids:
+        if not pid_gone(pid, 0.0):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+                os.kill(pid, signal.SIGKILL)
