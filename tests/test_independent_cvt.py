@@ -14,9 +14,10 @@ The reference, also used by tests/test_scale.py:
   Owen's T function (the polar integral over the triangle of the origin and the edge)
   and whose first moment is ``-sum_edges int e^{-|z|^2/2} n ds`` (the divergence
   theorem), an erf per edge. Nothing is integrated numerically, so the reference's
-  error is the rounding of these formulas: ``REF_EPS`` bounds its effect on a centroid,
-  and ``test_the_closed_forms_agree_with_the_cubature_reference`` holds the formulas to
-  tests/test_integrate.py's independent cubature within its error estimate.
+  error is the rounding of these formulas: ``references`` bounds it per cell from
+  OWENS_T_EPS (Owen's T is accurate in absolute terms, which weighs in a density's
+  tails) and ROUND_EPS, and two tests hold the formulas to tests/test_integrate.py's
+  independent cubature within its error estimate plus that bound.
 """
 
 from __future__ import annotations
