@@ -42,9 +42,7 @@ def _closest_pairs(out: Path) -> tuple[int, float, int]:
     return ticks, closest, close
 
 
-@pytest.mark.parametrize(
-    ("kind", "delayed"), [("drhcc", False), ("drhcc", True), ("lqr", True)]
-)
+@pytest.mark.parametrize(("kind", "delayed"), [("drhcc", False), ("drhcc", True), ("lqr", True)])
 def test_the_packed_start_in_real_time_never_collides(
     kind: str, delayed: bool, tmp_path: Path
 ) -> None:
