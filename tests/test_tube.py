@@ -16,6 +16,7 @@ from agents.control.tube import (
     scaled_from,
     tube_radius,
     tube_rows,
+    within_box,
 )
 from agents.geometry.region import ConvexRegion
 
@@ -140,3 +141,27 @@ def test_every_controller_follows_its_previous_plan_when_it_cannot_keep_the_rows
         else:
             assert np.all(np.abs(positions - reference)[: N - 1] <= 0.002 + 1e-9)
             assert not np.array_equal(res.plan, previous)
+
+
+def test_rows_no_position_in_the_nesting_box_can_reach_are_left_out_and_nothing_else() -> None:
+    """within_box drops the rows that cannot bind inside the nesting box: every position
+    in the box obeys the pruned rows exactly when it obeys the full ones, and rows were
+    dropped (robots far away)."""
+    rng = np.random.default_rng(11)
+    k, start = 20, np.array([0.5, 0.5])
+    reference = start + np.cumsum(rng.uniform(-0.005, 0.005, (N, 2)), axis=0)
+    others = [
+        Announcement(k - 1, start + offset, np.tile(start + offset, (N, 1)))
+        for offset in ([0.063, 0.0], [0.0, -0.065], [0.4, 0.3], [-0.5, 0.1])
+    ]
+    rows = tube_rows(start, reference, k, others, [], RADIUS, (DT, RHO, ACCEL))
+    half = np.full((N, 2), 0.004)
+    pruned = within_box(rows, reference, half)
+    dropped = np.isfinite(rows.b) & ~np.isfinite(pruned.b)
+    assert dropped.sum() > 0 and np.isfinite(pruned.b).sum() > 0
+    for _ in range(2000):
+        x = reference + rng.uniform(-1, 1, (N, 2)) * half
+        full = np.einsum("kqd,kd->kq", rows.a, x) <= rows.b
+        kept = np.einsum("kqd,kd->kq", pruned.a, x) <= pruned.b
+        assert np.array_equal(full.all(), kept.all())
+        assert np.all(full[dropped])  # a dropped row holds anywhere in the box

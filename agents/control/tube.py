@@ -183,6 +183,17 @@ def _unit(v: FloatArray, fallback: FloatArray) -> FloatArray:
     return v / np.hypot(v[:, 0], v[:, 1])[:, None]
 
 
+def within_box(rows: TubeRows, reference: FloatArray, half: FloatArray) -> TubeRows:
+    """``rows`` without those no position in the nesting box can reach: p(k) within
+    ``half`` (N, 2) [m] of ``reference`` (N, 2) [m] (inf-norm) gives a^T p(k) at most
+    a^T ref(k) + |a|_1 half(k), so a row with b above that never binds, and is made
+    inactive (b = inf). The QP's solutions are those of the full rows; it has fewer."""
+    reach = np.einsum("kqd,kd->kq", rows.a, reference)
+    reach += np.einsum("kqd,kd->kq", np.abs(rows.a), np.where(np.isfinite(half), half, np.inf))
+    b = np.where(reach < rows.b, np.inf, rows.b)
+    return TubeRows(rows.a, b, rows.clear)
+
+
 @dataclass(frozen=True)
 class TubeGuard:
     """What a robot with a body keeps to in real time: the per-step ``rows``, the

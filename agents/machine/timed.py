@@ -43,7 +43,13 @@ import numpy as np
 from agents.arrays import FloatArray
 from agents.control.controllers import Controller, RobotView, make_controller
 from agents.control.problem import rollout, shift_and_pad
-from agents.control.tube import Announcement, TubeGuard, nesting_half_widths, tube_rows
+from agents.control.tube import (
+    Announcement,
+    TubeGuard,
+    nesting_half_widths,
+    tube_rows,
+    within_box,
+)
 from agents.geometry.voronoi import cell_metrics, voronoi_cell
 from agents.hearing.heard import Heard
 from agents.hearing.receive import checked_plan, decode_pending
@@ -351,7 +357,9 @@ class TimedRobots:
         if robot.k >= 0:  # nested in what it announced at robot.k (its plan, or held)
             ticks = np.arange(k + 2, k + n + 1, dtype=float)
             half[: n - 1] = nesting_half_widths(ticks, robot.k, k, dt, params.replan_accel)[:, None]
-        return TubeGuard(rows, reference - half, reference + half, previous)
+        return TubeGuard(
+            within_box(rows, reference, half), reference - half, reference + half, previous
+        )
 
     def _plan_message(
         self,
