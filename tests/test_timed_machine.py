@@ -505,7 +505,9 @@ def test_the_clock_applies_each_robot_s_newest_plan_by_its_stamp() -> None:
     (not the one of 3, which came later) over ticks 6-13, none past that one's horizon
     (tick 14), none before its first (tick 0). B's only plan, stamped 1, comes when its
     horizon is past: B holds still throughout. Two plans applied, the one of 4 two ticks
-    after its pose (late: A moved otherwise than it announced); 2 + 15 held robot-ticks."""
+    after its pose; three late, every plan taken after the tick after its pose, applied
+    or not (the one of 4, the one of 3 it overtook, B's): their robots' neighbours heard
+    plans the world did not move them along; 2 + 15 held robot-ticks."""
     table = {**TABLE, "timing": {**TABLE["timing"], "duration": 0.15}}
     config = SimConfig(scenario_from_table(table, "clock.toml"), SWARM, clock="realtime")
     world = MemoryWorld(config)
@@ -534,5 +536,5 @@ def test_the_clock_applies_each_robot_s_newest_plan_by_its_stamp() -> None:
         assert np.array_equal(world.poses[k + 1][A], world.poses[k][A] + DT * u_a), k
         assert np.array_equal(world.poses[k + 1][B], world.poses[k][B])
     stats = clock.stats
-    assert stats.plans == {A: 2} and stats.latencies == [1, 2] and stats.late_plans == 1
+    assert stats.plans == {A: 2} and stats.latencies == [1, 2] and stats.late_plans == 3
     assert stats.held == 2 + 15 and stats.in_world == {A: 15, B: 15}

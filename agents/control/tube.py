@@ -141,7 +141,7 @@ def _announcement_rows(
     normals = _unit(far - ref, fallback=far - start)
     tube_near = np.einsum("ij,ij->i", normals, near) - _spread(ends - 1 - j.k, dt, rho, accel)
     tube_far = np.einsum("ij,ij->i", normals, far) - _spread(ends - j.k, dt, rho, accel)
-    reach = normals @ j.p - rho * np.abs(ends - j.k)
+    reach = normals @ j.p - rho * np.maximum(np.abs(ends - 1 - j.k), np.abs(ends - j.k))
     return normals, np.maximum(np.minimum(tube_near, tube_far), reach) - 2.0 * radius
 
 

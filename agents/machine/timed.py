@@ -42,10 +42,11 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.control.controllers import Controller, RobotView, make_controller
-from agents.control.problem import rollout, shift_and_pad
+from agents.control.problem import rollout
 from agents.control.tube import (
     Announcement,
     TubeGuard,
+    TubeRows,
     nesting_half_widths,
     tube_rows,
     within_box,
@@ -103,6 +104,16 @@ def as_of(plan: FloatArray | None, age: int, m: int) -> FloatArray | None:
         return out
     out[-shift:] = u[: len(u) + shift]
     out[:-shift] = u[0]
+    return out
+
+
+def _inputs_from(plan: FloatArray | None, start: int, n: int) -> FloatArray:
+    """(n, 2) [m/s] the inputs of ``plan`` from index ``start`` on, zero past its end
+    (and all zero without a plan): what the world will apply of it from then on."""
+    out = np.zeros((n, 2))
+    if plan is not None and start < len(plan):
+        rest = np.asarray(plan, dtype=float)[max(start, 0) :]
+        out[: min(len(rest), n)] = rest[:n]
     return out
 
 
@@ -284,7 +295,7 @@ class TimedRobots:
             nbrs.append(RobotView(j, p_j, cen[1], as_of(plan, at - k_j, m)))
             ages.append((k - k_j) * setup.params.dt)
         own_prev = as_of(robot.own_plan, at - robot.k_plan, m)
-        guard = self._tube_guard(robot, k, ahead, expected, own_prev)
+        guard = self._tube_guard(robot, k, ahead)
         own = RobotView(robot.id, ahead, met.centroid, own_prev)
         res = robot.controller.step(own, nbrs, guard)
         if self.link is not None and (extra := self.link.extra_compute(robot.id, k)) > 0:
@@ -321,24 +332,29 @@ class TimedRobots:
         robot: TimedRobot,
         k: int,
         ahead: FloatArray,
-        expected: list[int],
-        own_prev: FloatArray | None,
     ) -> TubeGuard | None:
         """With bodies, what the plan from the pose of tick k keeps to
-        (``agents.control.tube``): 2 r from the announcements of the robots it expects
-        and from the tiles of those it has no fresh one of, its positions nested in its
-        own last announcement (made at ``robot.k``; none before the first), else it
-        follows its previous plan (inputs from tick k + 1: ``own_prev`` shifted)."""
+        (``agents.control.tube``): 2 r from the announcements of every robot the newest
+        roster puts in its view (gone tokens or not) and from the tiles of those it has
+        no fresh announcement of, its positions nested in its own last announcement
+        (made at ``robot.k``; none before the first), else it follows its previous plan
+        (its inputs from tick k + 1 on, exactly as the world will apply them). With no
+        roster of the last N ticks it cannot know who is near, and follows."""
         setup, w = self.setup, self.heard
         params = setup.params
         if not params.buffered:
             return None
         n, dt, rho = params.horizon, params.dt, setup.tick_move
-        previous = shift_and_pad(own_prev, params.update_every, n)
+        previous = _inputs_from(robot.own_plan, k + 1 - robot.k_plan, n)
         reference = rollout(ahead, previous, dt)  # ticks k + 2 .. k + N + 1
         announced, squares = [], []
         roster = w.roster_at(k)
-        for j in expected:
+        if roster is None or k - roster.k > self.age_limit:  # who may be near is not known
+            rows = tube_rows(ahead, reference, k, [], [], params.radius, (dt, rho, 1.0))
+            stale = TubeRows(rows.a, rows.b, False)
+            return TubeGuard(stale, reference, reference, previous, "the roster is too old")
+        tiles = setup.grid.within(ahead, robot.view)
+        for j in (j for j in roster.in_tiles(tiles) if j != robot.id):  # gone ones too
             entry = w.latest_pos.get(j)
             if entry is not None and k - entry[0] <= self.age_limit:
                 k_j, p_j = entry

@@ -81,9 +81,10 @@ class ClockStats:
     ages: list[float] = field(default_factory=list)  # [s] of sim time
     timers: dict[int, tuple[int, int]] = field(default_factory=dict)  # id -> (ticks, skipped)
     held: int = 0  # robot-ticks with no plan input (none came, or it ran out)
-    #: plans first applied later than the tick after their pose: their robot moved, for
-    #: a tick or more, otherwise than its plan announced (the bodies' guarantee in real
-    #: time counts on none: docs/algorithm.md, "Bodies in real time")
+    #: plans the world took later than the tick after their pose, applied or overtaken:
+    #: their robot moved, for a tick or more, otherwise than its plan announced (the
+    #: bodies' guarantee in real time counts on none: docs/algorithm.md, "Bodies in real
+    #: time")
     late_plans: int = 0
     late_ticks: int = 0  # ticks the simulator began a whole tick behind the wall clock
 
@@ -207,7 +208,7 @@ class RealtimeClock:
         ids, positions = world.members.ids(), world.members.positions()
         world.publish_poses(k, t, ids, positions)
         published = time.perf_counter()
-        fallbacks = self._take_plans()
+        fallbacks = self._take_plans(k)
         cells = tessellate(world.scenario.region, ids, positions)
         world.journal.neighbours(t, cells)
         centroids, costs = _metrics(cells, world.scenario.density)
@@ -225,14 +226,17 @@ class RealtimeClock:
         world.recorded(rec)
         return last
 
-    def _take_plans(self) -> int:
-        """The plans that came since the last tick: each robot's newest is kept. Returns
-        how many of them were fallbacks."""
+    def _take_plans(self, k: int) -> int:
+        """The plans that came since the last tick, taken at tick k: each robot's newest
+        is kept, and every one taken after the tick after its pose counts as late
+        (applied or overtaken: either way its robot's neighbours heard a plan the world
+        did not move it along). Returns how many of them were fallbacks."""
         fallbacks = 0
         for msg in self.world.inbox.take_arrived():
             self.stats.took(msg)
             fallbacks += bool(msg["fallback"])
             rid, k_plan = msg["id"], msg["k"]
+            self.stats.late_plans += int(k - k_plan > LEAD)
             if rid not in self.newest or k_plan > self.newest[rid][0]:
                 self.newest[rid] = (k_plan, np.array(msg["u"], dtype=float))
         return fallbacks
@@ -243,6 +247,8 @@ class RealtimeClock:
         robot-ticks held still."""
         horizon = self.world.scenario.params.horizon
         out = np.zeros((len(ids), horizon, 2))
+        for gone in set(self.newest) - set(ids):  # a robot back from absence starts anew
+            del self.newest[gone]
         for row, rid in enumerate(ids):
             self.stats.in_world[rid] = self.stats.in_world.get(rid, 0) + 1
             entry = self.newest.get(rid)
@@ -254,7 +260,6 @@ class RealtimeClock:
                 self._applied[rid] = k_plan
                 self.stats.plans[rid] = self.stats.plans.get(rid, 0) + 1
                 self.stats.latencies.append(k - k_plan)
-                self.stats.late_plans += int(k - k_plan > LEAD)
             j = k - k_plan  # u_j, u_j+1, ... from now on (input_at, for the horizon)
             out[row, : horizon - j] = plan[j:]
         return out
