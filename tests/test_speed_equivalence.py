@@ -310,7 +310,9 @@ def _reference_cost(pr: LocalProblem, u: np.ndarray) -> float:
 
 def _same_array(a: Any, b: Any) -> bool:
     if sp.issparse(a) or sp.issparse(b):
-        a, b = sp.csc_matrix(a), sp.csc_matrix(b)
+        # copies: sort_indices and eliminate_zeros work in place, and the QP's matrices
+        # are shared between robots (cached); a view would corrupt the cache's CSC
+        a, b = sp.csc_matrix(a, copy=True), sp.csc_matrix(b, copy=True)
         a.sort_indices()
         b.sort_indices()
         a.eliminate_zeros()
