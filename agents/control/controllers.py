@@ -161,6 +161,7 @@ class Controller:
         neighbours: Sequence[RobotView],
         plan: FloatArray,
         guard: Guard | TubeGuard | None = None,
+        rows: tuple[FloatArray, FloatArray] | None = None,
     ) -> FloatArray:
         """``plan`` (N,2) [m/s] with bodies (``params.buffered``; else the plan as it is):
         each input saturated into the box |u|_inf <= u_max (a body's move per update must
@@ -177,7 +178,8 @@ class Controller:
         if guard is not None and not guard.clear:
             return np.zeros_like(plan)
         p0 = np.asarray(own.position, dtype=float)
-        rows = _safe_rows(self.params, own, neighbours, guard)
+        if rows is None:  # DRHCC hands in its problem's own
+            rows = _safe_rows(self.params, own, neighbours, guard)
         assert rows is not None  # buffered
         in_s = (np.vstack([rows[0], self.region.A]), np.concatenate([rows[1], self.region.b]))
         return scaled_into(p0, saturate(plan, self.params.u_max), self.params.dt, in_s)
@@ -251,7 +253,8 @@ class DRHCC(Controller):
             # the estimated control keeps compatibility and (if the last plan did) S
             plan = shift_and_pad(own.plan, self.params.update_every, n)
             return StepResult(plan, True, result.status, problem.cost(plan), timings)
-        plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
+        solved = result.x[: 2 * n].reshape(n, 2).copy()
+        plan = self._kept_safe(own, neighbours, solved, guard, problem.safe)
         if _followed(guard, plan):
             return StepResult(plan, True, f"follow: {result.status}", problem.cost(plan), timings)
         return StepResult(plan, False, result.status, problem.cost(plan), timings)
@@ -284,7 +287,8 @@ class DRHCC(Controller):
         if result.x is None:
             plan = np.zeros((n, 2))
             return StepResult(plan, True, f"hold: {status}", problem.cost(plan), timings)
-        plan = self._kept_safe(own, neighbours, result.x[: 2 * n].reshape(n, 2).copy(), guard)
+        solved = result.x[: 2 * n].reshape(n, 2).copy()
+        plan = self._kept_safe(own, neighbours, solved, guard, problem.safe)
         status = f"follow: {status}" if _followed(guard, plan) else f"safe_stop: {status}"
         return StepResult(plan, True, status, problem.cost(plan), timings)
 

@@ -220,7 +220,8 @@ def scaled_from(
     whose positions p(k) = P(k) + s D(k) from p0 [m] keep every constraint a^T p <= b of
     the guard (its step rows, its nesting box) and of S (``region_rows``): for each one
     with a^T D > 0, s <= (b - a^T P) / (a^T D). None when the previous plan's positions P
-    already break one (by more than rounding): the robot cannot certify a new plan."""
+    already break one (by more than rounding): the robot cannot certify a new plan;
+    ``previous`` itself when s = 0."""
     prev_pos = p0 + dt * np.cumsum(previous, axis=0)
     move = dt * np.cumsum(plan - previous, axis=0)
     a_k, b_k = guard.rows.a, guard.rows.b
@@ -239,7 +240,7 @@ def scaled_from(
         binding = finite & (d > 0)
         if np.any(binding):
             s = min(s, float(np.min(np.maximum(r[binding], 0.0) / d[binding])))
-    return previous + s * (plan - previous)
+    return previous if s <= 0.0 else previous + s * (plan - previous)
 
 
 #: [m] how far the previous plan may break a constraint and still be followed as nested

@@ -74,10 +74,8 @@ class SwarmSetup:
 
     @property
     def tick_move(self) -> float:
-        """[m] rho, the farthest a robot moves in one step of dt: sqrt(2) u_max dt, with
-        the slack the plans' input bound allows (agents.net.trust.input_bound)."""
-        p = self.params
-        return math.sqrt(2.0) * p.u_max * (1.0 + trust.INPUT_TOL) * p.dt
+        """[m] rho, the farthest a robot moves in one step of dt (``trust.step_reach``)."""
+        return trust.step_reach(self.params, self.region)
 
     @property
     def contact_reach(self) -> float:

@@ -42,7 +42,7 @@ import numpy as np
 
 from agents.arrays import FloatArray
 from agents.control.controllers import Controller, RobotView, make_controller
-from agents.control.problem import rollout
+from agents.control.problem import rollout, shift_and_pad
 from agents.control.tube import (
     Announcement,
     TubeGuard,
@@ -104,16 +104,6 @@ def as_of(plan: FloatArray | None, age: int, m: int) -> FloatArray | None:
         return out
     out[-shift:] = u[: len(u) + shift]
     out[:-shift] = u[0]
-    return out
-
-
-def _inputs_from(plan: FloatArray | None, start: int, n: int) -> FloatArray:
-    """(n, 2) [m/s] the inputs of ``plan`` from index ``start`` on, zero past its end
-    (and all zero without a plan): what the world will apply of it from then on."""
-    out = np.zeros((n, 2))
-    if plan is not None and start < len(plan):
-        rest = np.asarray(plan, dtype=float)[max(start, 0) :]
-        out[: min(len(rest), n)] = rest[:n]
     return out
 
 
@@ -345,14 +335,14 @@ class TimedRobots:
         if not params.buffered:
             return None
         n, dt, rho = params.horizon, params.dt, setup.tick_move
-        previous = _inputs_from(robot.own_plan, k + 1 - robot.k_plan, n)
+        # the previous plan's inputs from tick k + 1 on, as the world will apply them
+        previous = shift_and_pad(robot.own_plan, k + 1 - robot.k_plan, n)
         reference = rollout(ahead, previous, dt)  # ticks k + 2 .. k + N + 1
         announced, squares = [], []
         roster = w.roster_at(k)
         if roster is None or k - roster.k > self.age_limit:  # who may be near is not known
-            rows = tube_rows(ahead, reference, k, [], [], params.radius, (dt, rho, 1.0))
-            stale = TubeRows(rows.a, rows.b, False)
-            return TubeGuard(stale, reference, reference, previous, "the roster is too old")
+            unknown = TubeRows(np.zeros((n, 0, 2)), np.zeros((n, 0)), False)
+            return TubeGuard(unknown, reference, reference, previous, "the roster is too old")
         tiles = setup.grid.within(ahead, robot.view)
         for j in (j for j in roster.in_tiles(tiles) if j != robot.id):  # gone ones too
             entry = w.latest_pos.get(j)
@@ -363,7 +353,7 @@ class TimedRobots:
                 far = np.hypot(*(p_j - ahead)) - rho * (k + n - k_j + n)
                 if far <= 2.0 * params.radius:
                     announced.append(Announcement(k_j, p_j, path))
-            elif roster is not None and j in roster.order:
+            else:
                 lo, hi = setup.grid.square(roster.tiles[roster.order[j]])
                 squares.append((lo, hi, roster.k))
         rows = tube_rows(

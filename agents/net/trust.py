@@ -93,6 +93,12 @@ def input_bound(params: ControllerParams, region: ConvexRegion) -> float:
     return region.diameter / params.dt
 
 
+def step_reach(params: ControllerParams, region: ConvexRegion) -> float:
+    """[m] rho = sqrt(2) b dt, the farthest a plan the world takes moves a robot in one
+    step of dt (b = ``input_bound``, per axis)."""
+    return math.sqrt(2.0) * input_bound(params, region) * params.dt
+
+
 def check_plan(u: list[list[float]], horizon: int, bound: float, cost: float | None = None) -> None:
     """``infeasible_plan`` for a plan u (N,2) [m/s] (a checked message's list of points)
     with N != horizon, an input with |u|_inf > bound [m/s], or a cost H_i* (a sum of

@@ -10,7 +10,6 @@ PID on the way out: the ``stop`` message first, then SIGTERM, then SIGKILL.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import socket
@@ -30,7 +29,7 @@ from numpy.typing import NDArray
 from agents.arrays import FloatArray
 from agents.net.bus import AGENT_RUNTIME, LEASE_MS, Bus, make_config
 from agents.net.tls import SIM, SecureDir, SecureDirError
-from agents.net.trust import INPUT_TOL
+from agents.net.trust import step_reach
 from agents.node.agent import SIM_GRACE
 from faults.link import plan_to_table
 from faults.plan import SIGNAL_KINDS, FaultPlan
@@ -192,7 +191,7 @@ def make_simulator(
     params = sc.params
     clearance = 0.0
     if config.realtime and params.buffered:  # N rho: the robots' plans made before it came
-        clearance = params.horizon * math.sqrt(2.0) * params.u_max * (1 + INPUT_TOL) * params.dt
+        clearance = params.horizon * step_reach(params, sc.region)
     members = Membership.starting(sc.ids, sc.positions, extra_ids, params.radius, clearance)
     return Simulator(bus, config, recorder, members, on_step=on_step, on_request=handle_request)
 

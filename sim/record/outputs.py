@@ -14,7 +14,7 @@ from agents.errors import DrhccError
 from sim.record.figures import FigureRun, write_figures
 from sim.record.foxglove import write_density, write_foxglove, write_log, write_metrics
 from sim.record.recording import Recorder
-from sim.world.records import RunResult, StepRecord
+from sim.world.records import NOT_APPLICABLE, RunResult, StepRecord
 
 SCHEMA_VERSION = 1
 LOCAL_SWARM = "local"
@@ -340,7 +340,7 @@ def exactness_warning(summary: dict[str, Any]) -> str | None:
 def _exact_line(exact: bool | None) -> str:
     """The summary table's ``exact``: True, False, or n/a for a real-time run."""
     if exact is None:
-        return "n/a (real time: robots plan on their own clocks, never as in one process)"
+        return NOT_APPLICABLE
     return str(exact)
 
 

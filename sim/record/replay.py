@@ -62,7 +62,7 @@ from agents.node.args import format_ids
 from sim.record.outputs import LOCAL_SWARM, SCHEMA_VERSION, write_report
 from sim.record.recording import RecordedMessage, read_messages, read_metadata
 from sim.world.lockstep import Lockstep, covered, max_updates
-from sim.world.records import RunResult, RxMeter, StepRecord
+from sim.world.records import NOT_APPLICABLE, RunResult, RxMeter, StepRecord
 from sim.world.scenario import Scenario, ScenarioError, scenario_from_table
 
 __all__ = [
@@ -449,7 +449,7 @@ def _exactness(result: RunResult) -> str:
     """``yes``, ``n/a`` for a real-time run, or ``no`` with the updates it touched and
     the counts that decided it."""
     if result.exact is None:
-        return "n/a (real time: robots plan on their own clocks, never as in one process)"
+        return NOT_APPLICABLE
     if result.exact:
         return "yes (every update as in one process)"
     return (

@@ -92,6 +92,10 @@ class StepRecord:
         return not (self.missed or self.stale or self.inexact)
 
 
+#: what ``RunResult.exact`` None reads as in the summary table, replay and inspect
+NOT_APPLICABLE = "n/a (real time: robots plan on their own clocks, never as in one process)"
+
+
 @dataclass
 class RunResult:
     scenario: Scenario
