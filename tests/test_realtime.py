@@ -21,7 +21,7 @@ from agents.net import protocol
 from faults.plan import load_plan, plan_from_table
 from sim.launch.launcher import Launch, run_zenoh
 from sim.node.config import SimConfig
-from sim.record.outputs import summary_dict
+from sim.record.outputs import KEPT_UP, clock_warning, summary_dict
 from sim.record.recording import RecordedMessage, read_messages
 from sim.record.replay import load_recording
 from sim.world.local import run_local
@@ -154,8 +154,35 @@ def test_paper_gaussian_in_real_time_converges_and_replays(tmp_path: Path) -> No
     assert summary["exact"] is None and replayed.exact is None
     assert "exact" in done.stdout and "n/a (real time" in done.stdout
     assert "warning: not exact" not in done.stderr
+    behind = summary["ticks_kept"] < KEPT_UP or summary["speed_achieved"] < KEPT_UP * SPEED
+    assert ("warning: fell behind" in done.stderr) == behind, done.stderr
     shown = drhcc("inspect", str(out / "run.mcap"))
     assert shown.returncode == 0 and "exact       n/a (real time" in shown.stdout
+
+
+@pytest.mark.parametrize(
+    ("speed", "achieved", "kept", "warns"),
+    [
+        (1.0, 0.175, 0.175, True),  # far behind on both counts
+        (0.5, 0.5, 0.9, True),  # on time, but the robots skipped a tenth of their ticks
+        (0.5, 0.4, 0.99, True),  # the robots kept up with a simulator that fell behind
+        (0.1, 0.0995, 0.966, False),  # kept up
+    ],
+)
+def test_a_real_time_run_that_fell_behind_ends_on_one_warning(
+    speed: float, achieved: float, kept: float, warns: bool
+) -> None:
+    """The warning line names the speed asked for and achieved, the ticks kept, and a
+    speed to try: the rate of the ticks taken, achieved x kept. A lockstep run never
+    gets it."""
+    summary = {"clock": "realtime", "speed": speed, "speed_achieved": achieved, "ticks_kept": kept}
+    line = clock_warning(summary)
+    assert (line is not None) == warns
+    if line is not None:
+        assert f"--speed {speed:g} achieved {achieved:.3g}" in line
+        assert f"{100 * kept:.1f} % of their ticks" in line
+        assert f"about --speed {achieved * kept:.2g} or lower" in line
+    assert clock_warning({**summary, "clock": "lockstep"}) is None
 
 
 def _replays_to_the_run(replayed: RunResult, summary: dict[str, Any], mcap: Path) -> None:

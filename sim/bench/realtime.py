@@ -23,6 +23,7 @@ from typing import Any
 
 from faults.plan import FaultPlan, plan_from_table
 from sim.bench.common import scratch, swarm_at_scale, table
+from sim.record.outputs import KEPT_UP
 from sim.world.local import run_local
 from sim.world.records import RunResult
 from sim.world.scenario import Scenario, load_scenario, scenario_from_table
@@ -39,7 +40,6 @@ SIZES: tuple[tuple[int, float, tuple[float, ...]], ...] = (
 DELAYS = (0.0, 0.01, 0.05, 0.1, 0.3)
 KAPPAS = (float("inf"), 1000.0, 100.0, 10.0)  # [1/s^2], table 2
 SWEEP_SPEED = 0.1  # [sim s / wall s] of table 2: the speed 20 robots keep up with here
-KEPT = 0.95  # the share of ticks a speed must keep to count as kept up with
 PROCESSES = 20
 
 
@@ -107,12 +107,12 @@ CLOCK_HEADERS = (
 
 
 def _kept_up(rows: Sequence[Sequence[Any]]) -> str:
-    """For each size, the fastest speed that kept at least KEPT of its ticks."""
+    """For each size, the fastest speed that kept at least KEPT_UP of its ticks."""
     lines = []
     for n in dict.fromkeys(r[0] for r in rows):
-        kept = [r[1] for r in rows if r[0] == n and r[9] != "-" and float(r[9]) >= 100 * KEPT]
+        kept = [r[1] for r in rows if r[0] == n and r[9] != "-" and float(r[9]) >= 100 * KEPT_UP]
         best = f"speed {max(kept):g}" if kept else "none of the speeds run"
-        lines.append(f"- {n} robots keep {100 * KEPT:.0f} % of their ticks at: {best}")
+        lines.append(f"- {n} robots keep {100 * KEPT_UP:.0f} % of their ticks at: {best}")
     return "\n".join(lines)
 
 

@@ -33,10 +33,11 @@ def write_run(
 
 
 def print_summary(summary: dict[str, Any], name: str) -> None:
-    """The summary table, and the warning line of a run that was not exact."""
-    from sim.record.outputs import exactness_warning, summary_table
+    """The summary table, and the warning line of a run that was not exact or, in real
+    time, fell behind."""
+    from sim.record.outputs import clock_warning, exactness_warning, summary_table
 
     print(summary_table(summary))
-    warning = exactness_warning(summary)
-    if warning is not None:
-        print(f"{name}: {warning}", file=sys.stderr)
+    for warning in (exactness_warning(summary), clock_warning(summary)):
+        if warning is not None:
+            print(f"{name}: {warning}", file=sys.stderr)

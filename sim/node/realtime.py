@@ -96,9 +96,10 @@ class ClockStats:
             self.timers[rid] = (msg["ticks"], msg["overruns"])
         self.ages.extend(msg.get("ages", ()))
 
-    def summary(self, lock: Lockstep) -> dict[str, Any]:
+    def summary(self, lock: Lockstep, speed: float) -> dict[str, Any]:
         """The summary.json fields of a real-time run (rates in Hz of sim time), with
-        the speed achieved: the sim time reached over the run's wall time."""
+        the ``speed`` asked for and the speed achieved [sim s / wall s]: the sim time
+        reached over the run's wall time."""
         rates = [
             self.plans.get(rid, 0) / (n * self.dt) for rid, n in self.in_world.items() if n > 0
         ]
@@ -122,6 +123,7 @@ class ClockStats:
             "held_robot_ticks": self.held,
             "late_plans": self.late_plans,
             "sim_late_ticks": self.late_ticks,
+            "speed": speed,
             "speed_achieved": _speed(lock),
         }
 

@@ -250,7 +250,7 @@ class Simulator:
                 self.waits.watch.stop()
         self.put(f"{self.prefix}/sim/control", self.stop_payload())
         steps = lock.steps
-        measured = clock.stats.summary(lock) if clock is not None else {}
+        measured = clock.stats.summary(lock, clock.speed) if clock is not None else {}
         self.journal.clock(steps[-1].t if steps else 0.0, self.config.clock, measured)
         return lock.result(
             steps[-1].ids if steps else list(self.scenario.ids),

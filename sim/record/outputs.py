@@ -337,6 +337,33 @@ def exactness_warning(summary: dict[str, Any]) -> str | None:
     )
 
 
+#: the share of its ticks a real-time run must keep, at 0.95 of the speed asked for or
+#: better, to count as having kept up (``clock_warning``, ``drhcc bench realtime``)
+KEPT_UP = 0.95
+
+
+def clock_warning(summary: dict[str, Any]) -> str | None:
+    """One line for a real-time run that fell behind (None for one that kept up, or a
+    lockstep run): the speed asked for and achieved, the ticks kept, and a speed this
+    machine would keep up with. That speed is the achieved speed times the share of
+    ticks kept, ``s_kept = s_achieved * kept`` [sim s / wall s]: the rate of the ticks
+    the robots did take; a guess on the safe side, since an overloaded machine also
+    spends on the ticks it skips."""
+    if summary.get("clock") != "realtime":
+        return None
+    asked, achieved, kept = (summary.get(k) for k in ("speed", "speed_achieved", "ticks_kept"))
+    if asked is None or achieved is None or kept is None:
+        return None
+    if kept >= KEPT_UP and achieved >= KEPT_UP * asked:
+        return None
+    kept_up = achieved * kept
+    return (
+        f"warning: fell behind the wall clock: --speed {asked:g} achieved {achieved:.3g} and "
+        f"the robots kept {100 * kept:.1f} % of their ticks; this machine keeps up with "
+        f"about --speed {kept_up:.2g} or lower"
+    )
+
+
 def _exact_line(exact: bool | None) -> str:
     """The summary table's ``exact``: True, False, or n/a for a real-time run."""
     if exact is None:
