@@ -18,8 +18,9 @@ whatever order the samples arrive in.
 
 ``robots`` on a link event are the senders whose traffic is affected, ``to`` the
 receivers (empty: all); the key pattern is matched against the key relative to
-``drhcc/<swarm>/`` without its tile: ``agent/<id>/position`` for
-``agent/<id>/tile/<tx>/<ty>/position``.
+``drhcc/<swarm>/`` without its tile or process: ``agent/<id>/position`` for
+``agent/<id>/tile/<tx>/<ty>/position``, ``agent/<id>/centroid`` for
+``agent/<id>/process/<process>/centroid``.
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ class LinkFaults:
         except (protocol.ProtocolError, KeyError, TypeError, ValueError):
             return [(0.0, ev)]  # malformed anyway: the decode will count it
         t = k * self.h_c
-        rel = f"agent/{sender}/{kind}"  # the key without its tile: what patterns name
+        rel = f"agent/{sender}/{kind}"  # the key without its tile or process: what patterns name
         me = min(self.hosts)
         groups = partition_at(self.plan, t)
         if groups is not None:

@@ -22,6 +22,13 @@ from sim.world.local import measure, run_local
 from sim.world.scenario import load_scenario, scenario_from_table
 
 SWARM = "default"
+
+
+def _process_name(hosted: list[int]) -> str:
+    """The ``<pid>-<nonce>-<host>`` of the process hosting ``hosted``, as its tokens'."""
+    return f"{hosted[0]}-1-test"
+
+
 HOSTED = [0, 1, 2]  # one process hosting three robots: alone in the world
 
 
@@ -52,7 +59,7 @@ def test_the_phases_publish_the_in_process_plans_from_what_came_alone() -> None:
     sc = load_scenario("paper-uniform-20")
     setup = setup_from_message(protocol.decode("scenario", scenario_message(sc, SWARM, 2.0)))
     heard = Heard(stale_limit=setup.stale_limit)
-    robots = Robots(setup, heard, HOSTED, SWARM)
+    robots = Robots(setup, heard, HOSTED, SWARM, _process_name(HOSTED))
     receiver = Receiver(SWARM, setup, heard, HOSTED, robots, lambda _: None)
     assert {w.rid for w in robots.wants} == set(HOSTED)  # the first views, before step 0
     robots.wants.clear()
@@ -104,7 +111,7 @@ def _process(table: dict[str, Any], hosted: list[int]) -> tuple[Robots, Receiver
     message = scenario_message(sc, SWARM, 2.0, sim=SIM)
     setup = setup_from_message(protocol.decode("scenario", message))
     heard = Heard(stale_limit=setup.stale_limit)
-    robots = Robots(setup, heard, hosted, SWARM)
+    robots = Robots(setup, heard, hosted, SWARM, _process_name(hosted))
     receiver = Receiver(SWARM, setup, heard, hosted, robots, lambda _: None)
     receiver.handle(Event("alive", protocol.key(SWARM, "alive", "sim", SIM), b"", 0))
     return robots, receiver, setup
@@ -128,9 +135,10 @@ def _plan_in(samples: list[tuple[str, bytes]], rid: int) -> np.ndarray | None:
 
 
 def _deliver(receiver: Receiver, samples: list[tuple[str, bytes]], kinds: set[str]) -> None:
-    """The samples published in tiles whose kind is in ``kinds`` reach ``receiver``."""
+    """The samples published in tiles, or under a process's centroid key, whose kind is
+    in ``kinds`` reach ``receiver``."""
     for key, payload in samples:
-        if "/tile/" in key and key.rsplit("/", 1)[1] in kinds:
+        if ("/tile/" in key or "/process/" in key) and key.rsplit("/", 1)[1] in kinds:
             receiver.handle(Event("put", key, payload, 0))
 
 
@@ -218,7 +226,7 @@ def _networked_step(
             busy |= robots.round(now=0.0)
             sent += list(robots.outbox.drain())
         for key, payload in sent:
-            if "/tile/" in key:
+            if "/tile/" in key or "/process/" in key:
                 for _, receiver in processes:
                     receiver.handle(Event("put", key, payload, 0))
             elif key.endswith("/plan"):
@@ -246,7 +254,7 @@ def test_step_one_plans_with_the_previous_plans_that_came_over_the_network() -> 
     processes = []
     for rid in sc.ids:
         heard = Heard(stale_limit=setup.stale_limit)
-        robots = Robots(setup, heard, [rid], SWARM)
+        robots = Robots(setup, heard, [rid], SWARM, _process_name([rid]))
         processes.append((robots, Receiver(SWARM, setup, heard, [rid], robots, lambda _: None)))
 
     for k in (0, 1):
@@ -276,3 +284,23 @@ def test_step_one_plans_with_the_previous_plans_that_came_over_the_network() -> 
         )
         assert np.abs(blind.plan - r1.plans[i]).max() > 1e-3, rid
         assert np.abs(amnesiac.plan - r1.plans[i]).max() > 1e-3, rid
+
+
+def test_a_robot_waits_for_a_new_neighbours_centroid_however_long_it_was_in_view() -> None:
+    """Centroids are heard only from neighbours' processes (agents/hearing/sources.py):
+    robot 1, long in robot 0's view but its neighbour last 20 steps ago, becomes its
+    neighbour again at step 30. Robot 0 waits for its centroid of step 30 (its old one
+    says nothing of whether the new one will come), and writes it off only once nothing
+    came for the staleness limit since it became a neighbour."""
+    from agents.machine.hosted import Robot
+    from agents.machine.waits import centroids_awaited
+
+    sc = load_scenario("paper-uniform-20")
+    heard = Heard(stale_limit=3)
+    heard.remember(heard.latest_cen, 1, 10, np.zeros(2))  # heard while a neighbour, then not
+    robot = Robot(0, make_controller(sc.params, sc.region), k=30, neighbours=(1,))
+    robot.in_view = {1: 0}
+    robot.neighbour_since = {1: 30}
+    assert centroids_awaited(heard, robot) == [1]
+    robot.k = 30 + heard.stale_limit + 1  # still nothing of it since it became one
+    assert centroids_awaited(heard, robot) == []

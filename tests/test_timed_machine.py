@@ -68,7 +68,7 @@ class Process:
         self.setup: SwarmSetup = setup_from_message(protocol.decode("scenario", message))
         assert self.setup.realtime
         self.heard = Heard(stale_limit=self.setup.stale_limit)
-        self.robots = TimedRobots(self.setup, self.heard, hosted, SWARM)
+        self.robots = TimedRobots(self.setup, self.heard, hosted, SWARM, f"{hosted[0]}-1-test")
         self.receiver = Receiver(SWARM, self.setup, self.heard, hosted, self.robots, _no_faults)
 
     def _put(self, key: str, payload: bytes) -> None:
@@ -93,12 +93,15 @@ class Process:
             self.pose(k, rid, where[rid])
 
     def published(self, kind: str, k: int, rid: int, at: np.ndarray, **fields: Any) -> None:
-        """Robot rid's ``kind`` (position or centroid) of tick k, under the tile of
-        ``at``, its position [m]."""
+        """Robot rid's ``kind`` (position or centroid) of tick k: a position under the
+        tile of ``at``, its position [m], a centroid under its process's key."""
         msg = protocol.message(kind, k, k * DT, id=rid, **fields)
         tile = self.setup.grid.xy(at)
         for first, payload in protocol.batches([msg]):
-            self._put(protocol.tile_key(SWARM, first, tile, kind), payload)
+            if kind == "centroid":  # under its process's key
+                self._put(protocol.process_key(SWARM, first, f"{first}-1-test"), payload)
+            else:
+                self._put(protocol.tile_key(SWARM, first, tile, kind), payload)
 
     def announce(self, k: int, rid: int, p: np.ndarray, plan: np.ndarray | None) -> None:
         """Robot rid's position of tick k, with the plan it made then riding on it."""

@@ -55,7 +55,7 @@ class Stranger:
     def __init__(self, endpoint: str) -> None:
         self.bus = Bus(make_config("client", connect=[endpoint]))
         prefix = protocol.key(SWARM)
-        for key in ("sim/world", "sim/control", "agent/*/tile/**"):
+        for key in ("sim/world", "sim/control", "agent/*/tile/**", "agent/*/process/**"):
             self.bus.subscribe(f"{prefix}/{key}", remote_only=True)
         raw = self.bus.fetch(f"{prefix}/sim/scenario", 60.0)
         assert raw is not None, "no scenario served"
@@ -110,11 +110,13 @@ class Stranger:
             self.put("forged_control", control, stop_message("1-2-stranger", k, t))
 
     def echo(self, key: str, payload: bytes) -> None:
-        """A victim's genuine position or centroid: the same, 1 km off, right after it."""
+        """A victim's genuine position or centroid: the same, 1 km off, right after it,
+        under the same key (a position's tile, a centroid's process)."""
         kind, key_id = protocol.parse_key(SWARM, key) or ("", None)
         if key_id is None or kind not in ("position", "centroid"):
             return
-        xy = (int(key.split("/")[-3]), int(key.split("/")[-2]))
+        process = protocol.key_process(key)  # a centroid's, else a position's tile
+        xy = (0, 0) if process is not None else (int(key.split("/")[-3]), int(key.split("/")[-2]))
         for msg in protocol.decode_batch(kind, payload, key_id):  # a process's batch
             rid = msg["id"]
             if rid not in self.victims:
@@ -124,7 +126,11 @@ class Stranger:
             tile = self.grid.index(msg["p"] if kind == "position" else msg["c"])
             lie = {"p": self.far(tile)} if kind == "position" else {"c": self.far(tile)}
             reason = "wrong_position" if kind == "position" else "wrong_centroid"
-            lie_key = protocol.tile_key(SWARM, rid, xy, kind)
+            lie_key = (
+                protocol.tile_key(SWARM, rid, xy, kind)
+                if process is None
+                else protocol.process_key(SWARM, rid, process)
+            )
             self.put(reason, lie_key, protocol.encode(kind, k, t, **{**msg, **lie}))
 
     def run(self) -> float:
@@ -331,7 +337,7 @@ class _Agent:
         raw = scenario_message(sc, SWARM, 2.0, sim=sim)
         self.setup = setup_from_message(protocol.decode("scenario", raw))
         self.heard = Heard(stale_limit=self.setup.stale_limit)
-        robots = Robots(self.setup, self.heard, [0], SWARM)
+        robots = Robots(self.setup, self.heard, [0], SWARM, "0-1-test")
         self.receiver = Receiver(SWARM, self.setup, self.heard, [0], robots, lambda _: None)
 
     def handle(self, ev: Event) -> None:

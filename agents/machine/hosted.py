@@ -35,6 +35,9 @@ class Robot:
     deadline: float = math.inf
     centroid: FloatArray = field(default_factory=lambda: np.zeros(2))
     neighbours: tuple[int, ...] = ()
+    #: id -> step it became a neighbour: its centroids are heard from then on only
+    #: (``agents.hearing.sources``), so a wait for one counts from then
+    neighbour_since: dict[int, int] = field(default_factory=dict)
     own_plan: FloatArray | None = None
     k_plan: int = -1  # the step own_plan was made at
     t_phase: float = 0.0

@@ -28,20 +28,30 @@ class Want:
 class Outbox:
     """What the hosted robots published in one round, sent together by the process:
     one sample per kind and tile for all of them (``protocol.batches``), under the first
-    one's key. The latest sample of each robot and kind is kept to answer other
-    processes' gets for a tile."""
+    one's key; centroids under the process's own key (``protocol.process_key``), which
+    the processes hosting their neighbours hear. The latest sample of each robot and
+    kind is kept to answer other processes' gets for a tile or for this process's
+    centroids."""
 
-    def __init__(self, swarm: str, grid: TileGrid) -> None:
+    def __init__(self, swarm: str, grid: TileGrid, process: str) -> None:
+        """``process``: the ``<pid>-<nonce>-<host>`` of this process's tokens."""
         self.swarm = swarm
         self.grid = grid
+        self.process = process
         #: the messages of this round, by (kind, tile or None)
         self.messages: dict[tuple[str, Tile | None], list[dict[str, Any]]] = {}
-        #: (robot, kind) -> (tile, key, payload), read by zenoh's thread (``answer``)
-        self.latest: dict[tuple[int, str], tuple[Tile, str, bytes]] = {}
+        #: (robot, kind) -> (tile or None, key, payload), read by zenoh's thread (``answer``)
+        self.latest: dict[tuple[int, str], tuple[Tile | None, str, bytes]] = {}
 
     def plan(self, msg: dict[str, Any]) -> None:
         """A robot's plan, under no tile."""
         self.messages.setdefault(("plan", None), []).append(msg)
+
+    def centroid(self, msg: dict[str, Any]) -> None:
+        """A robot's centroid, under the process's key (kept alone, to answer a get)."""
+        key = protocol.process_key(self.swarm, msg["id"], self.process)
+        self.latest[(msg["id"], "centroid")] = (None, key, protocol.pack(msg))
+        self.messages.setdefault(("centroid", None), []).append(msg)
 
     def in_tile(self, kind: str, position: FloatArray, msg: dict[str, Any]) -> None:
         """A position or centroid, under the tile of the robot's position [m]."""
@@ -54,7 +64,9 @@ class Outbox:
         """The round's samples (key, payload), once."""
         for (kind, tile), msgs in self.messages.items():
             for first, payload in protocol.batches(msgs):
-                if tile is None:
+                if kind == "centroid":
+                    key = protocol.process_key(self.swarm, first, self.process)
+                elif tile is None:
                     key = protocol.key(self.swarm, "agent", first, kind)
                 else:
                     key = protocol.tile_key(self.swarm, first, tile, kind)
@@ -62,10 +74,10 @@ class Outbox:
         self.messages.clear()
 
     def answer(self, selector: str) -> list[tuple[str, bytes]]:
-        """Another process asks for a tile: the latest samples that lie in it (runs on
-        zenoh's thread: reads only). Every process is asked for every tile a view gains,
-        so the usual selector, a tile's (``protocol.tile_selector``), is looked up by its
-        tile."""
+        """Another process asks for a tile, or for this process's centroids: the latest
+        samples that match (runs on zenoh's thread: reads only). Every process is asked
+        for every tile a view gains, so the usual selector, a tile's
+        (``protocol.tile_selector``), is looked up by its tile."""
         tile = protocol.selector_tile(self.swarm, selector)
         if tile is not None:
             return [(key, data) for t, key, data in list(self.latest.values()) if t == tile]

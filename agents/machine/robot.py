@@ -39,6 +39,7 @@ from agents.hearing.heard import Heard
 from agents.hearing.receive import decode_pending, neighbour_plan
 from agents.hearing.roster import Roster
 from agents.hearing.setup import SwarmSetup
+from agents.hearing.sources import NeighbourSets
 from agents.machine.hooks import LinkHook
 from agents.machine.hosted import Robot
 from agents.machine.outbox import Outbox, Want
@@ -93,11 +94,17 @@ class Robots:
     docstring): fed what came (the ``agents.hearing.receive.Listener`` calls), advanced one
     round at a time (``round``)."""
 
-    def __init__(self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str) -> None:
+    def __init__(
+        self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str, process: str
+    ) -> None:
+        """``process``: the ``<pid>-<nonce>-<host>`` of the process's tokens, which names
+        the key of its robots' centroids (``Outbox``)."""
         self.setup = setup
         self.heard = heard
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
-        self.outbox = Outbox(swarm, setup.grid)
+        self.outbox = Outbox(swarm, setup.grid, process)
+        #: whose centroids the process hears (``agents.hearing.sources``)
+        self.neighbour_sets = NeighbourSets(ids)
         #: the tiles each robot wants, in the order they were wanted: the process
         #: subscribes to them (and asks) before it sends the round's outbox
         self.wants: list[Want] = []
@@ -326,10 +333,13 @@ class Robots:
         assert cell is not None
         robot.timings["centroid"] = spent
         robot.centroid, robot.neighbours = met.centroid, cell.neighbours
+        since = robot.neighbour_since
+        robot.neighbour_since = {j: since.get(j, robot.k) for j in cell.neighbours}
         w.centroids.setdefault(robot.k, {})[robot.id] = robot.centroid
         w.remember(w.latest_cen, robot.id, robot.k, robot.centroid)
         self.heard_of(robot.id)
-        self.outbox.in_tile("centroid", robot.position, centroid_message(robot, met))
+        self.neighbour_sets.record(robot.id, cell.neighbours)
+        self.outbox.centroid(centroid_message(robot, met))
         robot.view = self.setup.view_at_least(cell.reach + self.setup.view_margin)  # next step
         robot.cell = None
         self._enter(robot, "centroids", now)

@@ -55,6 +55,7 @@ from agents.geometry.voronoi import cell_metrics, voronoi_cell
 from agents.hearing.heard import Heard
 from agents.hearing.receive import checked_plan, decode_pending
 from agents.hearing.setup import SwarmSetup
+from agents.hearing.sources import NeighbourSets
 from agents.machine.hooks import LinkHook
 from agents.machine.outbox import Outbox, Want
 from agents.machine.outgoing import FAULT_LOG_LIMIT
@@ -134,10 +135,16 @@ class TimedRobots:
     """The robots ``ids`` of one process on their own timers (the module docstring). The
     ``agents.hearing.receive.Listener`` calls are no-ops: nobody waits."""
 
-    def __init__(self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str) -> None:
+    def __init__(
+        self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str, process: str
+    ) -> None:
+        """``process``: the ``<pid>-<nonce>-<host>`` of the process's tokens, which names
+        the key of its robots' centroids (``Outbox``)."""
         self.setup = setup
         self.heard = heard
-        self.outbox = Outbox(swarm, setup.grid)
+        self.outbox = Outbox(swarm, setup.grid, process)
+        #: whose centroids the process hears (``agents.hearing.sources``)
+        self.neighbour_sets = NeighbourSets(ids)
         self.wants: list[Want] = []
         self.link: LinkHook | None = None
         self.robots: dict[int, TimedRobot] = {}
@@ -301,20 +308,24 @@ class TimedRobots:
         w.plans.setdefault(robot.id, {})[k] = plan
         w.remember(w.latest_pos, robot.id, k, position)
         w.remember(w.latest_cen, robot.id, k, met.centroid)
-        for kind, fields in (
-            ("position", {"p": position.tolist(), "u": u, "uk": k}),
-            (
-                "centroid",
-                {
-                    "c": met.centroid.tolist(),
-                    "neighbours": list(cell.neighbours),
-                    "mass": met.mass,
-                    "cost": met.cost,
-                    "exact": False,
-                },
-            ),
-        ):
-            self.outbox.in_tile(kind, position, protocol.message(kind, k, t, id=robot.id, **fields))
+        self.neighbour_sets.record(robot.id, cell.neighbours)
+        self.outbox.in_tile(
+            "position",
+            position,
+            protocol.message("position", k, t, id=robot.id, p=position.tolist(), u=u, uk=k),
+        )
+        centroid = protocol.message(
+            "centroid",
+            k,
+            t,
+            id=robot.id,
+            c=met.centroid.tolist(),
+            neighbours=list(cell.neighbours),
+            mass=met.mass,
+            cost=met.cost,
+            exact=False,
+        )
+        self.outbox.centroid(centroid)
         self.outbox.plan(self._plan_message(robot, res, u, t, ages, compute, t_cell - t0))
 
     def _tube_guard(

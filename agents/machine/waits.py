@@ -52,18 +52,19 @@ def positions_awaited(heard: Heard, robot: Robot) -> set[int]:
 
 def centroids_awaited(heard: Heard, robot: Robot) -> list[int]:
     """The robot's neighbours it still waits for in its step: those whose centroids have
-    not come (alive, not written off), and those whose position of the step has not
-    come either and whose plan of step k-1 is not known (a plan of step k-1 rides on the
-    position of step k: once that came without one, the neighbour has none, it missed
-    step k-1, and nobody waits for it). A robot the simulator released from the step is
-    not waited for."""
+    not come (alive, not written off since they became its neighbours: their centroids
+    are heard from then on, ``agents.hearing.sources``), and those whose position of the
+    step has not come either and whose plan of step k-1 is not known (a plan of step k-1
+    rides on the position of step k: once that came without one, the neighbour has none,
+    it missed step k-1, and nobody waits for it). A robot the simulator released from the
+    step is not waited for."""
     cens = heard.centroids.get(robot.k, {})
     waiting = [
         j
         for j in robot.neighbours
         if j not in cens
         and j not in heard.gone
-        and not heard.written_off(heard.latest_cen, j, robot.k, robot.in_view[j])
+        and not heard.written_off(heard.latest_cen, j, robot.k, _heard_since(robot, j))
     ]
     have = heard.positions.get(robot.k, {})
     waiting += [
@@ -125,3 +126,9 @@ class Wakeups:
         """Whether anything came of a robot since ``waiting`` counted it (Heard.arrivals)."""
         arrivals = self.heard.arrivals
         return any(arrivals[j] != seen for j, seen in waiting.items())
+
+
+def _heard_since(robot: Robot, j: int) -> int:
+    """The step from which the robot hears neighbour j's centroids: since j came into its
+    view and became its neighbour."""
+    return max(robot.in_view.get(j, robot.k), robot.neighbour_since.get(j, robot.k))

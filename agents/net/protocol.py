@@ -11,8 +11,8 @@ lists of floats [m] or [m/s].
 |                                |       | tiles (the tile index of each one's position)         |
 | ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, p [m]; u, uk: its plan of step uk (B1, C3); under |
 | ``position``                   |       | the tile of p (``agents.geometry.tiles``)             |
-| ``agent/<id>/tile/<tx>/<ty>/`` | agent | id, c [m], neighbours, mass, cost   (B4); the tile of |
-| ``centroid``                   |       | its position                                          |
+| ``agent/<id>/process/<p>/``    | agent | id, c [m], neighbours, mass, cost (B4); <p>: the      |
+| ``centroid``                   |       | process's token <pid>-<nonce>-<host>; to neighbours'  |
 | ``agent/<id>/plan``            | agent | id, u (N x 2) [m/s], fallback, cost, status, dropped,  |
 |                                |       | compute [s], stale, timings     (C2, C3)              |
 | ``agent/<id>/bye``             | agent | id, holder (its token's <pid>-<nonce>-<host>): a     |
@@ -429,9 +429,28 @@ def selector_tile(swarm: str, selector: str) -> tuple[int, int] | None:
     return tile if tile_selector(swarm, tile) == selector else None
 
 
+def process_key(swarm: str, rid: int, process: str) -> str:
+    """Where the process ``process`` (its tokens' ``<pid>-<nonce>-<host>``) publishes the
+    centroids of the robots it hosts, robot rid's first: heard by the processes hosting
+    their neighbours (``process_selector``)."""
+    return key(swarm, "agent", rid, "process", process, "centroid")
+
+
+def process_selector(swarm: str, process: str) -> str:
+    """Every centroid the process ``process`` publishes (``process_key``)."""
+    return key(swarm, "agent", "*", "process", process, "centroid")
+
+
+def key_process(full_key: str) -> str | None:
+    """The process a ``process_key`` names; None for any other key."""
+    parts = full_key.split("/")
+    return parts[5] if len(parts) == 7 and parts[4] == "process" else None
+
+
 def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
     """(kind, robot id) of a swarm key: ``agent/3/plan`` -> ("plan", 3),
-    ``agent/3/tile/1/2/position`` -> ("position", 3); None if foreign.
+    ``agent/3/tile/1/2/position`` -> ("position", 3), ``agent/3/process/<p>/centroid``
+    -> ("centroid", 3); None if foreign.
 
     Raises ProtocolError("bad_key") for a key under the swarm with a malformed id.
     """
@@ -441,6 +460,8 @@ def parse_key(swarm: str, full_key: str) -> tuple[str, int | None] | None:
     rest = parts[2:]
     if len(rest) == 6 and rest[0] == "agent" and rest[2] == "tile":
         rest = [rest[0], rest[1], rest[5]]  # agent/<id>/tile/<tx>/<ty>/<kind>
+    elif len(rest) == 5 and rest[0] == "agent" and rest[2] == "process" and rest[4] == "centroid":
+        rest = [rest[0], rest[1], rest[4]]  # agent/<id>/process/<process>/centroid
     if len(rest) == 3 and rest[0] in ("agent", "robot"):
         try:
             rid = int(rest[1])

@@ -175,6 +175,7 @@ class TokenHolders:
     def __init__(self) -> None:
         self.holder: dict[int, str] = {}  # robot -> holder of its alive token
         self.last: dict[int, str] = {}  # robot -> its latest holder, alive or not
+        self.changes = 0  # robots whose token came with a new holder, so far
 
     def alive(self, rid: int, holder: str) -> None:
         """rid's token appeared with holder; ProtocolError(wrong_token) if rid's token
@@ -182,6 +183,7 @@ class TokenHolders:
         current = self.holder.get(rid)
         if current is not None and current != holder:
             raise refuse(WRONG_TOKEN, f"robot {rid}: held by {current!r}, not {holder!r}")
+        self.changes += current != holder
         self.holder[rid] = self.last[rid] = holder
 
     def gone(self, rid: int, holder: str) -> bool:
@@ -200,6 +202,15 @@ class TokenHolders:
         holder, own = self.last.get(key_id), self.last.get(rid)
         if rid != key_id and holder is not None and own is not None and own != holder:
             raise refuse(WRONG_SENDER, f"robot {rid} in a batch of robot {key_id}'s")
+
+    def check_process(self, key_id: int, process: str) -> None:
+        """ProtocolError(wrong_sender) if a sample under a process's key
+        (``protocol.process_key``) names another process than robot key_id's latest
+        token holder: it would reach the processes that listen to that one. A robot
+        whose token has not been seen yet passes, as in ``check_batch``."""
+        holder = self.last.get(key_id)
+        if holder is not None and holder != process:
+            raise refuse(WRONG_SENDER, f"robot {key_id} under process {process!r}'s key")
 
     def check_bye(self, rid: int, holder: str) -> None:
         """ProtocolError(wrong_token) unless a ``bye`` names rid's latest token holder."""

@@ -31,6 +31,7 @@ from typing import Any
 from agents.hearing.heard import Heard
 from agents.hearing.receive import Receiver
 from agents.hearing.setup import SwarmSetup
+from agents.hearing.sources import ProcessView
 from agents.hearing.view import TileView
 from agents.machine.hooks import LinkFactory, LinkHook
 from agents.machine.robot import Robots
@@ -73,13 +74,17 @@ class AgentProcess:
         self.setup = setup
         self.heard = Heard(stale_limit=setup.stale_limit)
         machine = TimedRobots if setup.realtime else Robots  # the clock's robot machine
-        self.robots: Robots | TimedRobots = machine(setup, self.heard, ids, swarm)
+        self.robots: Robots | TimedRobots = machine(setup, self.heard, ids, swarm, bus.nonce)
         self.robots.link = link
         self.receiver = Receiver(swarm, setup, self.heard, ids, self.robots, self._new_link_table)
         self.view = TileView(bus, swarm, setup.grid)
+        self.sources = ProcessView(bus, swarm, bus.nonce)
+        self._holders_seen = 0  # the token holders' changes the sources were chosen at
         self._pruned_at = -1  # the last step whose old tables were dropped
         self._subscribe()  # the first views, before the tokens are declared
-        bus.answer(protocol.key(swarm, "agent", "*", "tile", "**"), self.robots.outbox.answer)
+        answer = self.robots.outbox.answer
+        bus.answer(protocol.key(swarm, "agent", "*", "tile", "**"), answer)
+        bus.answer(protocol.process_selector(swarm, bus.nonce), answer)
 
     def _new_link_table(self, table: dict[str, Any]) -> None:
         """The simulator changed the link faults (injected at runtime): rebuild the hook,
@@ -123,12 +128,19 @@ class AgentProcess:
 
     def _subscribe(self) -> None:
         """The tiles the robots wanted, in order: subscribed to, and the new ones of a
-        view widened mid-step asked for their latest samples."""
+        view widened mid-step asked for their latest samples. Then, when a robot's
+        neighbours or a token changed, the processes that host the neighbours
+        (``agents.hearing.sources``)."""
         for want in self.robots.wants:
             new = self.view.want(want.rid, want.tiles)
             if new and want.ask:
                 self.view.ask(new)  # the replies come as samples, like the subscriptions'
         self.robots.wants.clear()
+        nbrs, holders = self.robots.neighbour_sets, self.heard.holders
+        if nbrs.changed or holders.changes != self._holders_seen:
+            self._holders_seen = holders.changes
+            alive = holders.holder
+            self.sources.want({alive[j] for j in nbrs.others() if j in alive})
 
     def _send(self) -> None:
         """The round's wants, then its messages (a plan goes out after its robot's next
@@ -163,3 +175,4 @@ class AgentProcess:
                 self._pruned_at = lowest
                 self.heard.forget_before(lowest - 1)
                 self.view.prune()
+                self.sources.prune()

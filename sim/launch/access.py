@@ -85,12 +85,11 @@ def _speech(ident: Identity) -> list[dict[str, Any]]:
         return _speak(rid, [_ke("fault", "request")], [], [])
     own = [_ke("agent", str(r), "**") for r in ident.robots]
     tokens = [_ke("alive", str(r), "**") for r in ident.robots]
-    # an agent declares one queryable for every tile, but may reply only with its own
-    # robots' samples
+    # an agent declares one queryable for every tile and one for its own process's
+    # centroids, but may reply only with its own robots' samples
+    queryables = [_ke("agent", "*", "tile", "**"), _ke("agent", "*", "process", "**")]
     return _speak(rid, own, tokens, []) + [
-        _rule(
-            f"{rid}-queryable", "ingress", ["declare_queryable"], [_ke("agent", "*", "tile", "**")]
-        ),
+        _rule(f"{rid}-queryable", "ingress", ["declare_queryable"], queryables),
         _rule(f"{rid}-reply", "ingress", ["reply"], own),
     ]
 
