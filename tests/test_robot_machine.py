@@ -37,16 +37,14 @@ def _put(receiver: Receiver, key: tuple[Any, ...], payload: bytes) -> None:
 
 
 def _sent(robots: Robots, receiver: Receiver) -> dict[str, list[dict[str, Any]]]:
-    """The outbox's samples of one round, decoded, by kind. Those published in a tile
-    come back to the process, as Zenoh delivers a session's own samples to its own
-    subscribers (a robot's view holds its own tile); plans are subscribed to by nobody."""
+    """The outbox's samples of one round, decoded, by kind. None comes back to the
+    process: its subscriptions hear other sessions only, so its robots know each other's
+    positions and centroids from memory alone."""
     out: dict[str, list[dict[str, Any]]] = {}
     for key, payload in robots.outbox.drain():
         kind = key.rsplit("/", 1)[1]
         first = int(key.split("/")[3])
         out.setdefault(kind, []).extend(protocol.unpack_batch(payload, first))
-        if "/tile/" in key:
-            receiver.handle(Event("put", key, payload, 0))
     return out
 
 

@@ -70,12 +70,13 @@ class ProcessView:
         self.needed = set(processes) - {self.own}
         new = sorted(p for p in self.needed if p not in self.subscribed)
         for p in new:
-            self.subscribed[p] = self.bus.subscribe(protocol.process_selector(self.swarm, p))
+            selector = protocol.process_selector(self.swarm, p)
+            self.subscribed[p] = self.bus.subscribe(selector, remote_only=True)
         for p in self.needed:
             self.idle.pop(p, None)
         if new:
             selectors = [protocol.process_selector(self.swarm, p) for p in new]
-            self.bus.ask(selectors, QUERY_TIMEOUT)
+            self.bus.ask(selectors, QUERY_TIMEOUT, remote_only=True)
 
     def prune(self) -> None:
         """One step passed: undeclare the processes nobody needed for IDLE_STEPS steps."""

@@ -8,6 +8,10 @@ subscription reached the router, and arrives. A tile wanted mid-step (a cell tha
 past the view) is subscribed to and then asked for: a Zenoh ``get`` answered by the
 processes of the robots in that tile, from the latest samples they published there.
 
+Only other processes' samples are heard (``remote_only``): what the process's own robots
+publish, the robot machine keeps in memory for the others it hosts (``Heard``), so zenoh's
+loopback of a session's own samples would only be decoded and vetted again.
+
 Who is in which tile comes from the simulator's ``sim/world`` message, once per step:
 the robots a robot must hear are exactly the world's robots in its tiles.
 """
@@ -49,7 +53,7 @@ class TileView:
         self.wanted[rid] = tiles
         new = [t for t in sorted(tiles) if t not in self.subscribed]
         for t in new:
-            self.subscribed[t] = self.bus.subscribe(self._selector(t))
+            self.subscribed[t] = self.bus.subscribe(self._selector(t), remote_only=True)
         for t in tiles:
             self.idle.pop(t, None)
         return new
@@ -60,7 +64,7 @@ class TileView:
         the subscription reached the router comes in a reply, one published after it by
         the subscription: the subscription is declared before the query, on the same
         session, so the router has it by the time any process answers."""
-        self.bus.ask([self._selector(t) for t in tiles], QUERY_TIMEOUT)
+        self.bus.ask([self._selector(t) for t in tiles], QUERY_TIMEOUT, remote_only=True)
 
     def prune(self) -> None:
         """One step passed: undeclare the tiles nobody has wanted for IDLE_STEPS steps."""

@@ -225,7 +225,10 @@ class Robots:
         self._look(robot, roster or Roster.of(k, [], []))
         w.positions.setdefault(robot.k, {})[robot.id] = robot.position
         w.remember(w.latest_pos, robot.id, robot.k, robot.position)
-        self.heard_of(robot.id)  # for the robots hosted here too
+        # the robots hosted here hear it in memory alone (the process's subscriptions
+        # hear other processes only, agents.hearing.view)
+        self.position_came(robot.id, robot.k)
+        self.heard_of(robot.id)
         self.outbox.in_tile("position", robot.position, position_message(robot))
         self._enter(robot, "positions", now)
         return True

@@ -255,10 +255,10 @@ class Bus:
                     out.append(Event("put", key, payload, time.time_ns()))
         return out
 
-    def ask(self, selectors: Sequence[str], timeout: float) -> None:
+    def ask(self, selectors: Sequence[str], timeout: float, remote_only: bool = False) -> None:
         """``query_all`` without waiting: every reply joins the events as a put event
         when it comes (replies that are errors, such as the timeout after timeout [s],
-        are left out)."""
+        are left out). ``remote_only``: not asked of this session's own queryables."""
         events, inline = self.events, self.inline_callbacks
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -270,6 +270,7 @@ class Bus:
                     Event("put", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
                 )
 
+        destination = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         for selector in selectors:
             self.session.get(
                 selector,
@@ -277,6 +278,7 @@ class Bus:
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=timeout,
+                allowed_destination=destination,
             )
 
     def watch_liveliness(self, key_expr: str) -> None:
