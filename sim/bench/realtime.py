@@ -31,9 +31,9 @@ from sim.world.scenario import Scenario, load_scenario, scenario_from_table
 #: (robots, sim duration [s], speeds [sim s / wall s]) of table 1; --quick: the first
 #: speed of each and a third of the duration
 SIZES: tuple[tuple[int, float, tuple[float, ...]], ...] = (
-    (20, 3.0, (0.25, 0.1, 0.05)),
-    (100, 0.6, (0.05, 0.025, 0.01)),
-    (1000, 0.1, (0.005, 0.002)),
+    (20, 3.0, (0.5, 0.25, 0.1)),
+    (100, 0.6, (0.1, 0.05, 0.025)),
+    (1000, 0.1, (0.01, 0.005, 0.002)),
 )
 #: [s] of wall time, table 2: the sweep asked for, and 300 ms, 3 ticks of sim time at
 #: SWEEP_SPEED
