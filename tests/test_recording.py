@@ -13,14 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.record.background import BackgroundRecorder
-from sim.record.recording import (
-    RecordedMessage,
-    Recorder,
-    RecordSink,
-    read_messages,
-    read_metadata,
-)
+from sim.record.recording import RecordedMessage, Recorder, read_messages, read_metadata
 from tests.processes import ROOT, project_env
 
 LOG_SCHEMA = {
@@ -258,63 +251,3 @@ def test_recorded_message_decode_unknown_encoding() -> None:
     message = RecordedMessage("t", 0, 0, "cbor", b"\xa0")
     with pytest.raises(ValueError, match="cbor"):
         message.decode()
-
-
-def _some_calls(rec: RecordSink) -> None:
-    """A run's kinds of writes, as the simulator makes them: raw samples, updates, logs."""
-    rec.add_metadata("run", {"transport": "zenoh"})
-    for i in range(400):
-        rec.write_raw(
-            f"drhcc/s/agent/{i % 7}/plan",
-            bytes([i % 256]) * 40,
-            log_time_ns=i,
-            publish_time_ns=i // 20,
-        )
-        if i % 20 == 19:
-            rec.write(
-                "drhcc/s/world/metrics",
-                {"k": i // 20, "J": 0.5 * i},
-                log_time_ns=i,
-                publish_time_ns=i // 20,
-            )
-            log = {"message": f"step {i // 20}", "level": 2}
-            rec.write_json(
-                "/log",
-                log,
-                schema_name="foxglove.Log",
-                schema=LOG_SCHEMA,
-                log_time_ns=i,
-                publish_time_ns=0,
-            )
-
-
-def test_a_background_recorder_writes_the_file_a_recorder_writes(tmp_path: Path) -> None:
-    """The simulator's recorder hands its calls to a writer thread: the file holds the
-    same messages, times and metadata as one written in place, and is complete."""
-    with Recorder(tmp_path / "here.mcap") as here:
-        _some_calls(here)
-    with BackgroundRecorder(Recorder(tmp_path / "there.mcap")) as there:
-        _some_calls(there)
-    expected, _ = read_messages(tmp_path / "here.mcap")
-    got, complete = read_messages(tmp_path / "there.mcap")
-    assert complete and len(got) == 440
-    assert got == expected
-    assert read_metadata(tmp_path / "there.mcap") == read_metadata(tmp_path / "here.mcap")
-
-
-def test_a_background_recorders_error_reaches_the_caller_and_the_file_is_finished(
-    tmp_path: Path,
-) -> None:
-    """A write the recorder refuses (a topic's encoding changed) fails on the writer's
-    thread: the caller's next call or its close raises it, and the file is still
-    finished, with what came before."""
-    path = tmp_path / "x.mcap"
-    rec = BackgroundRecorder(Recorder(path))
-    rec.write("a", {"x": 1}, log_time_ns=0, publish_time_ns=0)
-    rec.write_raw("a", b"{}", log_time_ns=1, publish_time_ns=0, encoding="json")
-    with pytest.raises(ValueError, match="topic 'a'"):
-        rec.close()
-    messages, complete = read_messages(path)
-    assert complete and [m.decode() for m in messages] == [{"x": 1}]
-    with pytest.raises(ValueError, match="closed"):
-        rec.write("a", {"x": 2}, log_time_ns=2, publish_time_ns=0)

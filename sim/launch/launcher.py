@@ -39,7 +39,7 @@ from sim.launch.startup import agent_failures
 from sim.node.config import STARTUP_TIMEOUT, SimConfig
 from sim.node.injection import handle_request
 from sim.node.simulator import Simulator, open_recorder
-from sim.record.recording import LiveSink, RecordSink
+from sim.record.recording import LiveSink, Recorder
 from sim.world.membership import Membership
 from sim.world.records import RunResult, StepRecord
 
@@ -180,7 +180,7 @@ def stop_processes(procs: Sequence[subprocess.Popen[bytes]], grace: float = STOP
 def make_simulator(
     bus: Bus,
     config: SimConfig,
-    recorder: RecordSink | None,
+    recorder: Recorder | None,
     *,
     extra_ids: tuple[int, ...] = (),
     on_step: Callable[[StepRecord], None] | None = None,
@@ -296,7 +296,7 @@ def _router(endpoint: str, lease_ms: int, secure: SecureDir | None) -> Bus:
 
 
 def _launched_simulator(
-    bus: Bus, config: SimConfig, recorder: RecordSink, launch: Launch
+    bus: Bus, config: SimConfig, recorder: Recorder, launch: Launch
 ) -> Simulator:
     """The simulator of a launch: a plan's added robots may join, its link faults are
     served from the start, and ``launch.finish`` (set from outside, a signal handler)

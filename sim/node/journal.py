@@ -1,6 +1,6 @@
 """What the simulator process writes down: every raw sample, the world events, each update.
 
-Into the run's MCAP file (``sim.record.background.BackgroundRecorder``; none: nothing is written,
+Into the run's MCAP file (``sim.record.recording.Recorder``; none: nothing is written,
 the events are still kept for the result):
 
 - every sample seen on ``drhcc/<swarm>/**`` and every one the simulator sends, verbatim
@@ -24,7 +24,7 @@ from agents.geometry.voronoi import Cell
 from agents.net import protocol
 from sim.record.foxglove import write_foxglove, write_log, write_metrics
 from sim.record.outputs import SCHEMA_VERSION, body_size, scene_due, step_messages
-from sim.record.recording import RecordSink
+from sim.record.recording import Recorder
 from sim.world.records import StepRecord
 from sim.world.scenario import Scenario
 
@@ -36,7 +36,7 @@ LEVELS = {"fault": 3, "error": 4}
 class Journal:
     """The recording of one swarm's run (see the module docstring)."""
 
-    recorder: RecordSink | None
+    recorder: Recorder | None
     scenario: Scenario
     swarm: str
     scene_hz: float  # [1/s of sim time] the scene and world/cells (first, last always)

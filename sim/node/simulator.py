@@ -36,10 +36,9 @@ from sim.node.linktable import LinkTable
 from sim.node.realtime import RealtimeClock
 from sim.node.source import NetworkSource
 from sim.node.waits import Waits
-from sim.record.background import BackgroundRecorder
 from sim.record.foxglove import write_density
 from sim.record.outputs import SCHEMA_VERSION
-from sim.record.recording import LiveSink, Recorder, RecordSink
+from sim.record.recording import LiveSink, Recorder
 from sim.world.lockstep import Lockstep
 from sim.world.membership import Membership
 from sim.world.records import RunResult, StepRecord
@@ -104,7 +103,7 @@ class Simulator:
 
     bus: Bus
     config: SimConfig
-    recorder: RecordSink | None
+    recorder: Recorder | None
     members: Membership
     on_step: Callable[[StepRecord], None] | None = None
     before_step: BeforeStep | None = None
@@ -311,12 +310,11 @@ def run_metadata(scenario: Scenario, swarm: str, transport: str) -> dict[str, di
 
 def open_recorder(
     path: Path, scenario: Scenario, swarm: str, live: LiveSink | None = None
-) -> BackgroundRecorder:
+) -> Recorder:
     """The recorder of a networked run, the density written; ``live``: where its Foxglove
-    channels also go. Written by a thread of its own, off the steps' path
-    (``sim.record.background``)."""
+    channels also go."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    recorder = BackgroundRecorder(Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh")))
+    recorder = Recorder(path, metadata=run_metadata(scenario, swarm, "zenoh"))
     recorder.live = live
     write_density(
         recorder, scenario.density, scenario.region.vertices, swarm, log_time_ns=time.time_ns()

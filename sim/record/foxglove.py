@@ -56,7 +56,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from sim.record.recording import JSON, PROTOBUF, RecordSink, json_schema_data
+from sim.record.recording import JSON, PROTOBUF, Recorder, json_schema_data
 from sim.world.records import StepRecord
 
 __all__ = [
@@ -396,7 +396,7 @@ def swarm_of(topic: str) -> str | None:
 
 
 def write_foxglove(
-    recorder: RecordSink,
+    recorder: Recorder,
     rec: StepRecord,
     ids: Sequence[int],
     swarm: str,
@@ -424,7 +424,7 @@ def write_foxglove(
 
 
 def write_density(
-    recorder: RecordSink,
+    recorder: Recorder,
     density: Callable[[np.ndarray, np.ndarray], np.ndarray],
     region: np.ndarray,
     swarm: str,
@@ -443,7 +443,7 @@ def write_density(
 
 
 def write_log(
-    recorder: RecordSink,
+    recorder: Recorder,
     swarm: str,
     t: float,
     text: str,
@@ -464,7 +464,7 @@ def write_log(
 
 
 def write_metrics(
-    recorder: RecordSink, rec: StepRecord, swarm: str, *, log_time_ns: int | None = None
+    recorder: Recorder, rec: StepRecord, swarm: str, *, log_time_ns: int | None = None
 ) -> None:
     """Record the update's residual, J and H* on ``drhcc/<swarm>/foxglove/metrics``."""
     t_ns = _ns(rec.t)

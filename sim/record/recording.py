@@ -122,55 +122,6 @@ class LiveSink(Protocol):
     ) -> None: ...
 
 
-class RecordSink(Protocol):
-    """What writes a recording: a ``Recorder``, or a ``BackgroundRecorder``
-    (``sim.record.background``) that hands the same calls to a writer thread."""
-
-    live: LiveSink | None
-
-    def write(
-        self, topic: str, payload: dict[Any, Any], *, log_time_ns: int, publish_time_ns: int
-    ) -> None: ...
-
-    def write_raw(
-        self,
-        topic: str,
-        data: bytes,
-        *,
-        log_time_ns: int,
-        publish_time_ns: int,
-        encoding: str = ...,
-    ) -> None: ...
-
-    def write_json(
-        self,
-        topic: str,
-        payload: dict[str, Any],
-        *,
-        schema_name: str,
-        schema: dict[str, Any],
-        log_time_ns: int,
-        publish_time_ns: int,
-    ) -> None: ...
-
-    def write_protobuf(
-        self,
-        topic: str,
-        data: bytes,
-        *,
-        schema_name: str,
-        schema_data: bytes,
-        log_time_ns: int,
-        publish_time_ns: int,
-    ) -> None: ...
-
-    def add_metadata(self, name: str, data: dict[str, str]) -> None: ...
-
-    def flush(self) -> None: ...
-
-    def close(self) -> None: ...
-
-
 class Recorder:
     """Writes one MCAP file: chunked, compressed, flushed every ``flush_interval``.
 
