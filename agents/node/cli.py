@@ -7,6 +7,7 @@ does is ``agents.node.agent.AgentProcess``.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -19,7 +20,7 @@ from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
 from agents.net.tls import SecureDir, SecureDirError
 from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
 from agents.node.agent import __doc__ as agent_doc
-from agents.node.args import format_ids, lease_ms, parse_ids, positive_seconds
+from agents.node.args import format_ids, lease_ms, niceness, parse_ids, positive_seconds
 
 
 def _raise_stop(signum: int, _frame: object) -> None:
@@ -58,6 +59,14 @@ def _parser() -> argparse.ArgumentParser:
         default=SIM_GRACE,
         help="[s] keep the robots through an outage of the simulator, the router or the "
         f"link to them this long, then exit (default {SIM_GRACE:g})",
+    )
+    parser.add_argument(
+        "--nice",
+        type=niceness,
+        default=0,
+        help="run this much later to the CPU than the processes it waits on, the "
+        "simulator and its router (nice increment, 0-19; default 0; drhcc run gives its "
+        "agents 5)",
     )
     parser.add_argument(
         "--secure",
@@ -135,6 +144,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         print(f"drhcc agent: {leave}", file=sys.stderr)
         return leave.code
     connect = args.connect or [DEFAULT_ENDPOINT]
+    os.nice(args.nice)  # before the session: zenoh's threads take the main thread's
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
