@@ -23,6 +23,21 @@ from agents.node.agent import __doc__ as agent_doc
 from agents.node.args import format_ids, lease_ms, niceness, parse_ids, positive_seconds
 
 
+def _lower_priority(increment: int) -> None:
+    """Every thread of this process ``increment`` nicer, before the session: the threads
+    zenoh starts later take the main thread's. On Linux a thread's nice is its own, and a
+    thread started at import runs already; elsewhere, the process's."""
+    if increment == 0:
+        return
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        os.nice(increment)
+        return
+    for tid in tids:
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+
+
 def _raise_stop(signum: int, _frame: object) -> None:
     raise Stop(signal.Signals(signum).name)
 
@@ -144,7 +159,7 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         print(f"drhcc agent: {leave}", file=sys.stderr)
         return leave.code
     connect = args.connect or [DEFAULT_ENDPOINT]
-    os.nice(args.nice)  # before the session: zenoh's threads take the main thread's
+    _lower_priority(args.nice)
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None
