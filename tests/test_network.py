@@ -16,7 +16,7 @@ import pytest
 
 from agents.net import protocol
 from agents.net.bus import Bus, make_config
-from sim.launch.launcher import AGENT_NICE, Launch, free_port, run_zenoh
+from sim.launch.launcher import Launch, free_port, run_zenoh
 from sim.node.config import SimConfig
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
@@ -136,24 +136,11 @@ def test_no_process_left_after_a_normal_run(tmp_path: Path) -> None:
         reap(proc)
 
 
-def _thread_nices(pid: int) -> set[int]:
-    """The nice values of every thread of process pid (zenoh's and Python's)."""
-    nices = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-        nices.add(int(stat.rsplit(")", 1)[1].split()[16]))  # field 19: nice
-    return nices
-
-
 def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
-    """SIGINT to the run's process group (Ctrl-C) ends the run and all its agents. While
-    it runs, every thread of every agent is AGENT_NICE later to the CPU than the
-    simulator, whose process is the router they all wait on."""
+    """SIGINT to the run's process group (Ctrl-C) ends the run and all its agents."""
     proc, pids = _start_run(tmp_path)
     try:
         wait_for_progress(proc)
-        sim_nice = os.getpriority(os.PRIO_PROCESS, proc.pid)
-        assert [_thread_nices(pid) for pid in pids] == [{sim_nice + AGENT_NICE}] * len(pids)
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=60)
         assert all(pid_gone(pid, 15.0) for pid in pids)
@@ -219,12 +206,7 @@ def test_sigkilled_simulator_leaves_a_replayable_recording(
 
 
 @pytest.mark.parametrize(
-    ("args", "says"),
-    [
-        (("--ids", "5-2"), "--ids"),
-        (("--id", "1", "--lease", "50"), "--lease"),
-        (("--id", "1", "--nice", "20"), "--nice"),
-    ],
+    ("args", "says"), [(("--ids", "5-2"), "--ids"), (("--id", "1", "--lease", "50"), "--lease")]
 )
 def test_agent_refuses_bad_options_with_exit_2(args: tuple[str, ...], says: str) -> None:
     """`drhcc agent --ids 5-2`, or a lease too short to be safe, is refused before

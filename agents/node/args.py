@@ -28,15 +28,6 @@ def lease_ms(text: str) -> int:
     return value
 
 
-def niceness(text: str) -> int:
-    """A nice increment for the process: in [0, 19] (0: as started; more: later to the
-    CPU than the processes it waits on)."""
-    value = int(text)
-    if not 0 <= value <= 19:
-        raise argparse.ArgumentTypeError("must be in [0, 19]")
-    return value
-
-
 def stale_limit(text: str) -> int:
     """The staleness rule [steps]: in [0, 1000]."""
     value = int(text)

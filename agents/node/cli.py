@@ -7,7 +7,6 @@ does is ``agents.node.agent.AgentProcess``.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -20,22 +19,7 @@ from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
 from agents.net.tls import SecureDir, SecureDirError
 from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
 from agents.node.agent import __doc__ as agent_doc
-from agents.node.args import format_ids, lease_ms, niceness, parse_ids, positive_seconds
-
-
-def _lower_priority(increment: int) -> None:
-    """Every thread of this process ``increment`` nicer, before the session: the threads
-    zenoh starts later take the main thread's. On Linux a thread's nice is its own, and a
-    thread started at import runs already; elsewhere, the process's."""
-    if increment == 0:
-        return
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        os.nice(increment)
-        return
-    for tid in tids:
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+from agents.node.args import format_ids, lease_ms, parse_ids, positive_seconds
 
 
 def _raise_stop(signum: int, _frame: object) -> None:
@@ -74,14 +58,6 @@ def _parser() -> argparse.ArgumentParser:
         default=SIM_GRACE,
         help="[s] keep the robots through an outage of the simulator, the router or the "
         f"link to them this long, then exit (default {SIM_GRACE:g})",
-    )
-    parser.add_argument(
-        "--nice",
-        type=niceness,
-        default=0,
-        help="run this much later to the CPU than the processes it waits on, the "
-        "simulator and its router (nice increment, 0-19; default 0; drhcc run gives its "
-        "agents 5)",
     )
     parser.add_argument(
         "--secure",
@@ -159,7 +135,6 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
         print(f"drhcc agent: {leave}", file=sys.stderr)
         return leave.code
     connect = args.connect or [DEFAULT_ENDPOINT]
-    _lower_priority(args.nice)
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGINT, _raise_stop)
     bus: Bus | None = None

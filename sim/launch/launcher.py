@@ -87,15 +87,6 @@ def _z_order(positions: FloatArray, bits: int = 16) -> NDArray[np.uint64]:
     return code
 
 
-#: how much later to the CPU the agents started here run than the simulator, whose
-#: process is the swarm's router: with 20 agent processes on 2 cores (and other load),
-#: the router's threads waited 0.6-0.7 s for a core in the 1.3 s before a 1000-robot
-#: run beside two busy loops lost a live process's token (schedstat), while the agent's
-#: own threads had waited at most 50 ms: the router read its link too late for the lease
-#: (docs/reliability.md, "Lease lapses")
-AGENT_NICE = 5
-
-
 def spawn_agents(
     groups: Sequence[Sequence[int]],
     endpoint: str,
@@ -118,8 +109,6 @@ def spawn_agents(
             sys.executable,
             "-m",
             module,
-            "--nice",
-            str(AGENT_NICE),
             "--ids",
             ",".join(map(str, group)),
             "--connect",
