@@ -11,9 +11,10 @@ def add_parser(sub: Any) -> None:
     parser = sub.add_parser("bench", help="performance tables")
     parser.add_argument(
         "suite",
-        choices=("core", "net", "faults", "soak", "live", "bodies", "realtime"),
+        choices=("core", "net", "faults", "soak", "live", "bodies", "realtime", "loaded"),
         help="core: step split, swarm step, convergence; net: the Zenoh swarm; "
-        "bodies: the buffered Voronoi cells; realtime: robots on their own clocks",
+        "bodies: the buffered Voronoi cells; realtime: robots on their own clocks; "
+        "loaded: 1000 robots beside busy loops, run after run",
     )
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--minutes", type=float, default=10.0, help="soak length [min]")
@@ -47,6 +48,11 @@ def run(args: argparse.Namespace) -> int:
 
         print("## Real time: robots on their own clocks, against lockstep (this machine)\n")
         print(bench_realtime(quick=args.quick), flush=True)
+    elif args.suite == "loaded":
+        from sim.bench.loaded import BUSY_LOOPS, bench_loaded
+
+        print(f"## swarm-1000 over Zenoh, default options, beside {BUSY_LOOPS} busy loops\n")
+        print(bench_loaded(quick=args.quick), flush=True)
     elif args.suite == "faults":
         from sim.bench.faults import bench_faults
 
