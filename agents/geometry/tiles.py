@@ -2,8 +2,8 @@
 messages are published, so that a robot hears only the tiles its cell can depend on.
 
 A robot's cell is certain once it has every robot within ``Cell.reach`` of it
-(``agents.geometry.voronoi``). Positions and centroids are published under the tile of the
-sender's position (``agent/<id>/tile/<tx>/<ty>/...``); an agent subscribes to the tiles
+(``agents.geometry.voronoi``). Positions are published under the tile of the sender's
+position (``agent/<id>/tile/<tx>/<ty>/position``); an agent subscribes to the tiles
 that meet the discs of radius reach + margin around its robots, so what it receives per
 step depends on the density of robots around it, not on their number.
 
@@ -25,7 +25,7 @@ from agents.geometry.region import ConvexRegion
 
 #: tile side in mean robot spacings sqrt(|S| / n): about four robots per tile, a tile
 #: about a cell's reach across. One robot per tile made a sample of each robot's
-#: position and centroid; at 1000 robots four per tile halve the samples every process
+#: position (and then its centroid); at 1000 robots four per tile halve the samples every process
 #: receives (docs/architecture.md, "Tiles and views")
 SPACINGS_PER_TILE = 2.0
 #: at most this many tiles in all (a swarm of one robot needs one tile)

@@ -54,7 +54,7 @@ class Outbox:
         self.messages.setdefault(("centroid", None), []).append(msg)
 
     def in_tile(self, kind: str, position: FloatArray, msg: dict[str, Any]) -> None:
-        """A position or centroid, under the tile of the robot's position [m]."""
+        """A position, under the tile of the robot's position [m]."""
         tile = self.grid.xy(position)
         key = protocol.tile_key(self.swarm, msg["id"], tile, kind)
         self.latest[(msg["id"], kind)] = (tile, key, protocol.pack(msg))

@@ -14,7 +14,8 @@ first pose came. On each tick it plans from the newest data it has and waits for
    (B2), its centroid (B3), and the controller step (B5-B7) with its neighbours' newest
    centroids and their plans as of then (``as_of``);
 4. it publishes its plan stamped with k_i (the input under way first, then the new
-   plan), its position with that plan riding on it and its centroid (under its tile).
+   plan), its position with that plan riding on it and its centroid (under its
+   process's key).
 
 The robots it takes into account are those the newest roster puts in the tiles of its
 view (as in lockstep). Before its first plan a robot waits, holding still and publishing
