@@ -76,7 +76,8 @@ class Receiver:
                 return
             kind, rid = parsed
             if kind in protocol.BATCHED and rid is not None:
-                if (process := protocol.key_process(ev.key)) is not None:
+                process = protocol.key_process(ev.key) if kind == "centroid" else None
+                if process is not None:
                     self.heard.holders.check_process(rid, process)
                 for entry in protocol.unpack_batch(ev.payload, rid):
                     try:

@@ -97,8 +97,7 @@ class Robots:
     def __init__(
         self, setup: SwarmSetup, heard: Heard, ids: Sequence[int], swarm: str, process: str
     ) -> None:
-        """``process``: the ``<pid>-<nonce>-<host>`` of the process's tokens, which names
-        the key of its robots' centroids (``Outbox``)."""
+        """``process``: its tokens' ``<pid>-<nonce>-<host>``, its centroids' key (``Outbox``)."""
         self.setup = setup
         self.heard = heard
         self.robots = {rid: Robot(rid, make_controller(setup.params, setup.region)) for rid in ids}
@@ -112,12 +111,8 @@ class Robots:
         self.link: LinkHook | None = None
         #: the hosted robots the next round advances
         self.wakeups = Wakeups(heard, self.robots)
-        self._first_views()
-
-    def _first_views(self) -> None:
-        """Each robot's first view (``first_view``), wanted before its token is declared."""
-        for rid, robot in self.robots.items():
-            robot.view, want = first_view(self.setup, rid)
+        for rid, robot in self.robots.items():  # wanted before the tokens are declared
+            robot.view, want = first_view(setup, rid)
             if want is not None:
                 self.wants.append(want)
 
@@ -225,9 +220,7 @@ class Robots:
         self._look(robot, roster or Roster.of(k, [], []))
         w.positions.setdefault(robot.k, {})[robot.id] = robot.position
         w.remember(w.latest_pos, robot.id, robot.k, robot.position)
-        # the robots hosted here hear it in memory alone (the process's subscriptions
-        # hear other processes only, agents.hearing.view)
-        self.position_came(robot.id, robot.k)
+        self.position_came(robot.id, robot.k)  # hosted robots hear it here alone (view.py)
         self.heard_of(robot.id)
         self.outbox.in_tile("position", robot.position, position_message(robot))
         self._enter(robot, "positions", now)
