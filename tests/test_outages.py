@@ -11,7 +11,14 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
+
+from agents.net.bus import LEASE_MS
+from sim.record.recording import read_messages
 from sim.record.replay import load_recording
+from sim.world.local import run_local
+from sim.world.scenario import load_scenario
+from tests.foxglove_log import log_text
 from tests.processes import agent_pids, pid_gone, reap, start_run, wait_for_progress
 
 FREEZE = 6.0  # [s] of wall time the simulator is stopped: six leases
@@ -71,16 +78,64 @@ def test_a_world_that_empties_ends_the_run_with_exit_1(tmp_path: Path) -> None:
     assert info.complete
 
 
+#: [s] a freeze of a live agent just past the default lease: its link's lease runs out, and
+#: its token is back less than a lease later, once it runs again and reconnects
+SHORT_LAPSE = 1.3 * LEASE_MS / 1000
+
+
+def test_a_live_agent_whose_link_lapses_for_less_than_a_reconnect_is_waited_for(
+    tmp_path: Path,
+) -> None:
+    """No fault plan: robot 4's agent process is stopped (SIGSTOP) just past the default
+    lease, as a starved process or a late router would leave it, then runs again. Its
+    token vanishes (the recording's log says so) and comes back when its session
+    reconnects, within a lease: the step waits for it, it is sent the step's world and
+    pose again, it asks for what it missed and sends again what it sent, so no robot
+    leaves the world and the run is exact and equal to the in-process run to the bit
+    (docs/reliability.md, "Lease lapses")."""
+    out = tmp_path / "out"
+    run = start_run("paper-uniform-20", "--out", str(out), "--swarm", "lapse")
+    pids: list[int] = []
+    try:
+        pids = agent_pids(run)  # one per robot, in id order
+        wait_for_progress(run, LAPSE_FROM)
+        os.kill(pids[4], signal.SIGSTOP)
+        time.sleep(SHORT_LAPSE)  # the freeze itself lasts this long
+        os.kill(pids[4], signal.SIGCONT)
+        stdout, stderr = run.communicate(timeout=300)
+        assert run.returncode == 0, stderr[-2000:]
+    finally:
+        _stop_left(pids)
+        reap(run)
+    messages, complete = read_messages(out / "run.mcap")
+    assert complete
+    tokens = [
+        log_text(m.data).split()[0]
+        for m in messages
+        if m.topic == "drhcc/lapse/foxglove/log" and "/alive/4/" in log_text(m.data)
+    ]
+    assert tokens[-2:] == ["gone", "alive"], tokens  # the lapse happened, and ended
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["removed"] == [] and summary["added"] == [], summary
+    assert summary["exact"] is True, stderr[-2000:]
+    replayed, _ = load_recording(out / "run.mcap")
+    local = run_local(load_scenario("paper-uniform-20"))
+    assert len(replayed.steps) == len(local.steps)
+    for a, b in zip(replayed.steps, local.steps, strict=True):
+        assert np.array_equal(a.positions, b.positions), f"step {a.k} differs"
+
+
 LAPSE_LEASE = 500  # [ms] of every session: a short lease, so that a short freeze lapses it
 LAPSE_FROM = 0.3  # [s] of sim time the freeze begins after (a progress line): exact before
 
 
-def test_a_live_agent_that_does_not_run_past_its_lease_makes_the_run_say_inexact(
+def test_a_live_agent_that_does_not_run_for_longer_than_a_reconnect_makes_the_run_inexact(
     tmp_path: Path,
 ) -> None:
     """No fault plan: robot 4's agent process is stopped (SIGSTOP) for three leases, as a
-    starved process would be, then runs again. The router's link to it expires, so robot
-    4 leaves the world (lost) and comes back (returned) once its session reconnects. The
+    starved process would be, then runs again. The router's link to it expires, and its
+    token stays away for longer than it is waited for (a lease), so robot 4 leaves the
+    world (lost) and comes back (returned) once its session reconnects. The
     run is not exact: its summary counts the updates touched, all of them between the
     freeze and the return, and it ends with the one warning line that names --lease
     (docs/reliability.md, "Lease lapses")."""

@@ -55,6 +55,14 @@ class Heard:
     #: world whose token this process has not seen yet is waited for: its token and its
     #: first position race each other on the way here
     gone: set[int] = field(default_factory=set)
+    #: robots whose token vanished from a process that may still run, with the monotonic
+    #: time [s] until which they are waited for to rejoin (``agents.net.liveness``): they
+    #: are gone only then
+    vanished: dict[int, float] = field(default_factory=dict)
+    rejoin: float = 0.0  # [s] how long a vanished token is waited for (0: not at all)
+    #: how many times the simulator's token came back after it vanished: this process's
+    #: link reconnected (or the simulator ran again), and what was sent meanwhile is lost
+    reconnects: int = 0
     #: robot -> how many times anything of it came (a sample entry, its token gone): a
     #: robot waiting on others looks again only once one of theirs has changed
     arrivals: Counter[int] = field(default_factory=Counter)

@@ -22,7 +22,7 @@ from agents.arrays import FloatArray
 from agents.hearing.heard import Heard
 from agents.hearing.roster import Roster
 from agents.hearing.setup import SwarmSetup
-from agents.net import protocol, trust
+from agents.net import liveness, protocol, trust
 from agents.net.bus import Event
 
 
@@ -111,9 +111,25 @@ class Receiver:
                     h.dropped.drop(err.reason)
                     return
                 h.gone.discard(token_id)
+                h.vanished.pop(token_id, None)
             elif h.holders.gone(token_id, holder):
-                h.gone.add(token_id)  # nobody waits for it any more
-                self.listener.token_gone(token_id)
+                if h.rejoin > 0 and not liveness.process_dead(holder):
+                    h.vanished[token_id] = time.monotonic() + h.rejoin
+                else:
+                    self._give_up(token_id)
+
+    def give_up_vanished(self, now: float) -> None:
+        """The robots whose vanished tokens have been waited for long enough by monotonic
+        time ``now`` [s] are gone."""
+        h = self.heard
+        for rid in [r for r, until in h.vanished.items() if until <= now]:
+            del h.vanished[rid]
+            self._give_up(rid)
+
+    def _give_up(self, rid: int) -> None:
+        """Robot rid's token is gone for good: nobody waits for it any more."""
+        self.heard.gone.add(rid)
+        self.listener.token_gone(rid)
 
     def _control(self, m: dict[str, Any]) -> None:
         """A ``sim/control``: stop, or the close (in full or in part) of a step."""
@@ -183,9 +199,11 @@ class Receiver:
         come back on reconnect: only a simulator gone for its grace ends the agent."""
         if self.setup.sim is not None and nonce != self.setup.sim:
             return
+        h = self.heard
         if kind == "alive":
-            self.heard.sim_seen.add(nonce)
-        self.heard.sim_gone_since = time.monotonic() if kind == "gone" else None
+            h.sim_seen.add(nonce)
+            h.reconnects += h.sim_gone_since is not None
+        h.sim_gone_since = time.monotonic() if kind == "gone" else None
 
     def _vet_position(self, m: dict[str, Any], p: FloatArray) -> None:
         """A decoded position p [m] checked against what this agent knows (its roster's

@@ -78,6 +78,12 @@ class ProcessView:
             selectors = [protocol.process_selector(self.swarm, p) for p in new]
             self.bus.ask(selectors, QUERY_TIMEOUT, remote_only=True)
 
+    def ask_all(self) -> None:
+        """Ask every process subscribed to for its latest centroids (after a reconnect)."""
+        if self.subscribed:
+            selectors = [protocol.process_selector(self.swarm, p) for p in self.subscribed]
+            self.bus.ask(selectors, QUERY_TIMEOUT, remote_only=True)
+
     def prune(self) -> None:
         """One step passed: undeclare the processes nobody needed for IDLE_STEPS steps."""
         for p in list(self.subscribed):

@@ -42,9 +42,11 @@ class Outbox:
         self.messages: dict[tuple[str, Tile | None], list[dict[str, Any]]] = {}
         #: (robot, kind) -> (tile or None, key, payload), read by zenoh's thread (``answer``)
         self.latest: dict[tuple[int, str], tuple[Tile | None, str, bytes]] = {}
+        self.last_plans: dict[int, dict[str, Any]] = {}  # robot -> its latest plan
 
     def plan(self, msg: dict[str, Any]) -> None:
         """A robot's plan, under no tile."""
+        self.last_plans[msg["id"]] = msg
         self.messages.setdefault(("plan", None), []).append(msg)
 
     def centroid(self, msg: dict[str, Any]) -> None:
@@ -72,6 +74,15 @@ class Outbox:
                     key = protocol.tile_key(self.swarm, first, tile, kind)
                 yield key, payload
         self.messages.clear()
+
+    def latest_samples(self) -> list[tuple[str, bytes]]:
+        """Every robot's latest position, centroid and plan, one sample each (key,
+        payload): what goes out again after a reconnect."""
+        plans = [
+            (protocol.key(self.swarm, "agent", rid, "plan"), protocol.pack(msg))
+            for rid, msg in self.last_plans.items()
+        ]
+        return [(key, data) for _, key, data in list(self.latest.values())] + plans
 
     def answer(self, selector: str) -> list[tuple[str, bytes]]:
         """Another process asks for a tile, or for this process's centroids: the latest

@@ -62,9 +62,12 @@ class AgentProcess:
         link: LinkHook | None = None,
         link_factory: LinkFactory | None = None,
         sim_grace: float = SIM_GRACE,
+        rejoin: float = 0.0,
     ) -> None:
         """``sim_grace`` [s]: how long the simulator's token may be missing before the
-        process gives its robots up (an outage of the simulator, router or link)."""
+        process gives its robots up (an outage of the simulator, router or link);
+        ``rejoin`` [s]: how long a vanished token of another process is waited for
+        before its robots are given up (``agents.net.liveness``)."""
         self.bus = bus
         self.sim_grace = sim_grace
         self.link = link
@@ -72,7 +75,8 @@ class AgentProcess:
         self._held: list[tuple[float, int, Event]] = []  # delayed samples (due, seq, ev)
         self._seq = 0
         self.setup = setup
-        self.heard = Heard(stale_limit=setup.stale_limit)
+        self.heard = Heard(stale_limit=setup.stale_limit, rejoin=rejoin)
+        self._reconnects_seen = 0  # the reconnects the lost samples were made up for
         machine = TimedRobots if setup.realtime else Robots  # the clock's robot machine
         self.robots: Robots | TimedRobots = machine(setup, self.heard, ids, swarm, bus.nonce)
         self.robots.link = link
@@ -144,9 +148,23 @@ class AgentProcess:
 
     def _send(self) -> None:
         """The round's wants, then its messages (a plan goes out after its robot's next
-        tiles are declared: see ``Robots._solve``)."""
+        tiles are declared: see ``Robots._solve``); after a reconnect, what was lost
+        first (``_make_up``)."""
         self._subscribe()
+        if self.heard.reconnects != self._reconnects_seen:
+            self._reconnects_seen = self.heard.reconnects
+            self._make_up()
         for key, payload in self.robots.outbox.drain():
+            self.bus.put(key, payload)
+
+    def _make_up(self) -> None:
+        """The link reconnected (the simulator's token came back): what was sent to or by
+        this process while it was down is lost. Every tile and process heard is asked for
+        its latest samples, and this process's latest samples go out again (a receiver
+        takes a sample it has already as it was)."""
+        self.view.ask(list(self.view.subscribed))
+        self.sources.ask_all()
+        for key, payload in self.robots.outbox.latest_samples():
             self.bus.put(key, payload)
 
     def run(self) -> None:
@@ -154,13 +172,14 @@ class AgentProcess:
         while not (self.heard.stop or self._sim_lost()):
             now = time.monotonic()
             self._release_held(now)
+            self.receiver.give_up_vanished(now)
             busy = self.robots.round(now)
             self._send()
             if busy:
                 continue
             # nothing to do until something arrives, a held sample or a lossy wait is due;
             # wake up at least every IDLE_WAIT to see whether the simulator is lost
-            wakes = [IDLE_WAIT + now, *self.robots.deadlines()]
+            wakes = [IDLE_WAIT + now, *self.robots.deadlines(), *self.heard.vanished.values()]
             wakes += [self._held[0][0]] if self._held else []
             ev = self.bus.next_event(max(min(wakes) - now, 0.0))
             if ev is None:  # a quiet spell or a deadline: every robot looks again

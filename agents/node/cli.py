@@ -16,6 +16,7 @@ from agents.hearing.setup import SwarmSetup, setup_from_message
 from agents.machine.hooks import LinkFactory
 from agents.net import protocol
 from agents.net.bus import DEFAULT_ENDPOINT, LEASE_MS, Bus, open_client
+from agents.net.liveness import rejoin_window
 from agents.net.tls import SecureDir, SecureDirError
 from agents.node.agent import SIM_GRACE, STARTUP_TIMEOUT, AgentProcess, Stop
 from agents.node.agent import __doc__ as agent_doc
@@ -157,7 +158,10 @@ def main(argv: Sequence[str] | None = None, link_factory: LinkFactory | None = N
                 )
             else:
                 link = link_factory(message["faults"], ids, setup.tick)
-        agent = AgentProcess(bus, args.swarm, ids, setup, link, link_factory, args.sim_grace)
+        rejoin = rejoin_window(args.lease / 1000)
+        agent = AgentProcess(
+            bus, args.swarm, ids, setup, link, link_factory, args.sim_grace, rejoin
+        )
         for rid in ids:
             bus.token(f"{protocol.key(args.swarm)}/alive/{rid}/{bus.nonce}")
         agent.run()

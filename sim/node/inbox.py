@@ -6,7 +6,9 @@ decoded (``agents.net.protocol``) and checked against what the simulator knows f
 never raises out of here. What passes is the current update's: each robot's centroid
 and plan (a robot is ``pending`` until both came), its news (the first position,
 centroid and plan of the step each robot sends: the step's silence is counted from the
-latest), and the counters its agent reports on every plan. Tokens go to the membership.
+latest), and the counters its agent reports on every plan. Tokens go to the membership;
+a vanished one is waited for to rejoin (``agents.net.liveness``), and a pending robot
+whose token returns is sent the step again (``on_return``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from agents.control.controllers import StepResult
-from agents.net import protocol, trust
+from agents.net import liveness, protocol, trust
 from agents.net.bus import Event
 from sim.node.journal import Journal
 from sim.world.membership import Membership
@@ -68,6 +70,11 @@ class Inbox:
     truth: Truth
     #: a ``fault/request`` payload's handler (None: recorded, dropped, counted)
     on_request: Callable[[bytes], None] | None = None
+    #: [s] how long a vanished token is waited for to rejoin (0: not at all)
+    rejoin: float = 0.0
+    #: a robot of the step whose vanished token came back before it answered: send it
+    #: the step's world and pose again (what it was sent meanwhile is lost)
+    on_return: Callable[[int], None] | None = None
     traffic: Traffic = field(default_factory=Traffic)
     k: int = 0
     handle_time: float = 0.0  # [s] spent handling samples, summed (the step's cost)
@@ -184,13 +191,24 @@ class Inbox:
                 self.traffic.dropped.drop("bad_key")
                 return
             try:
-                if ev.kind == "alive":
-                    self.members.token_alive(token_id, parts[4])
-                else:
-                    self.members.token_gone(token_id, parts[4])
+                self._token_of(token_id, parts[4], ev.kind == "alive")
             except protocol.ProtocolError as err:
                 self.traffic.dropped.drop(err.reason)
         self.journal.token(ev.kind, ev.key, ev.recv_ns, self.k)
+
+    def _token_of(self, rid: int, holder: str, alive: bool) -> None:
+        """Robot rid's token with ``holder`` came or went: a vanished one is waited for
+        ``rejoin`` [s] unless its process is known dead; a returning one of a robot the
+        step still waits for is sent the step again."""
+        members = self.members
+        if not alive:
+            live = self.rejoin > 0 and not liveness.process_dead(holder)
+            members.token_gone(rid, holder, time.monotonic() + self.rejoin if live else None)
+            return
+        back = rid in members.vanished
+        members.token_alive(rid, holder)
+        if back and rid in self.pending and self.on_return is not None:
+            self.on_return(rid)
 
     def _plan(self, rid: int, msg: dict[str, Any]) -> None:
         """A vetted ``agent/<rid>/plan``: its counters, and the plan if of this step."""

@@ -28,6 +28,7 @@ import numpy as np
 from agents.hearing.heard import STALE_LIMIT
 from agents.net import protocol
 from agents.net.bus import Bus, Event
+from agents.net.liveness import rejoin_window
 from sim.node.config import STARTUP_TIMEOUT, SimConfig, tile_grid
 from sim.node.freeze import FreezeWatch
 from sim.node.inbox import Inbox, Traffic
@@ -123,6 +124,7 @@ class Simulator:
         hook = self.on_request
         requests = None if hook is None else partial(hook, self)
         self.inbox = Inbox(cfg.swarm, self.journal, self.members, self.truth, requests)
+        self.inbox.rejoin = rejoin_window(cfg.lease)
         self.inbox.keep_plans = cfg.realtime
         self.waits = Waits(self.bus, cfg, self.inbox, self.members, self.journal)
 
@@ -244,6 +246,7 @@ class Simulator:
                 clock = RealtimeClock(source, self.config.speed)
                 clock.run(lock)
             else:
+                self.inbox.on_return = source.resend
                 lock.run(source)
         finally:
             if self.waits.watch is not None:

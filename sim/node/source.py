@@ -93,6 +93,8 @@ class NetworkSource:
     _finish_at: int | None = field(default=None, init=False)  # the last step, once finish
     _clocks: StepClocks = field(init=False)  # the step's clocks at its phases
     _cells: Tessellation = field(init=False)  # the step's true cells
+    _world: bytes = field(init=False)  # the step's sim/world payload
+    _step: tuple[int, float, list[int], FloatArray] = field(init=False)  # k, t, ids, poses
 
     @property
     def scenario(self) -> Scenario:
@@ -215,25 +217,33 @@ class NetworkSource:
         every robot's sensed pose p_i(t_k) [m]; the truth the agents' messages of step k
         are checked against."""
         self.truth.pose(k, ids, positions)
-        self.put(
-            f"{self.config.prefix}/sim/world",
-            protocol.encode(
-                "world",
-                k,
-                t,
-                ids=ids,
-                tiles=self.config.grid.indices(positions),
-                sim=self.nonce,
-            ),
+        self._world = protocol.encode(
+            "world", k, t, ids=ids, tiles=self.config.grid.indices(positions), sim=self.nonce
         )
-        sim = self.nonce
+        self._step = (k, t, ids, positions)
+        self.put(f"{self.config.prefix}/sim/world", self._world)
         for group in self.members.by_process(ids):
-            poses = [
-                protocol.message("pose", k, t, id=rid, p=positions[row].tolist(), sim=sim)
-                for row, rid in group
-            ]
-            for first, payload in protocol.batches(poses):
-                self.put(protocol.key(self.config.swarm, "robot", first, "pose"), payload)
+            self._put_poses(group)
+
+    def resend(self, rid: int) -> None:
+        """Robot rid's token came back while the step waited for it (a link that lapsed
+        and reconnected, ``agents.net.liveness``): what was sent to its process meanwhile
+        may be lost, so the step's world and rid's pose go out again (an agent takes a
+        step's world and a pose it has already as they were)."""
+        _, _, ids, _ = self._step
+        if rid in ids:
+            self.put(f"{self.config.prefix}/sim/world", self._world)
+            self._put_poses([(ids.index(rid), rid)])
+
+    def _put_poses(self, group: list[tuple[int, int]]) -> None:
+        """The step's poses of one process's robots ((row, id) of the step), batched."""
+        k, t, _, positions = self._step
+        poses = [
+            protocol.message("pose", k, t, id=rid, p=positions[row].tolist(), sim=self.nonce)
+            for row, rid in group
+        ]
+        for first, payload in protocol.batches(poses):
+            self.put(protocol.key(self.config.swarm, "robot", first, "pose"), payload)
 
     def _close(self, k: int, t: float, due: list[int] | None) -> None:
         self.put(f"{self.config.prefix}/sim/control", close_message(self.nonce, k, t, due))

@@ -91,12 +91,14 @@ class Waits:
         return sorted(rid for rid in inbox.pending if rid not in inbox.reported and can(rid))
 
     def can_answer(self) -> Callable[[int], bool]:
-        """Whether a robot can answer this step, so is waited for: its token is alive
-        (or the simulator is in an outage of its own, after which it comes back), and it
-        is not paused by a fault (frozen: its token goes once its lease runs out)."""
-        answering = (
-            self.members.alive if self.outage is None else self.members.alive | self.outage.robots
-        )
+        """Whether a robot can answer this step, so is waited for: its token is alive,
+        or vanished a moment ago from a process that may still run (a link's reconnect,
+        ``agents.net.liveness``), or the simulator is in an outage of its own, after
+        which it comes back; and it is not paused by a fault (frozen: its token goes
+        once its lease runs out)."""
+        answering = self.members.alive | self.members.rejoining(time.monotonic())
+        if self.outage is not None:
+            answering |= self.outage.robots
         paused = self.members.paused
         return lambda rid: rid in answering and rid not in paused
 
@@ -106,7 +108,9 @@ class Waits:
         timeout = self.config.step_timeout
         while not self.step_complete():
             self.check_freeze()
-            ev = self.bus.next_event(max(self.inbox.last_news + timeout - time.monotonic(), 0.0))
+            # wake when the silence is long enough, or a vanished token is given up
+            until = min([self.inbox.last_news + timeout, *self.members.vanished.values()])
+            ev = self.bus.next_event(max(until - time.monotonic(), 0.0))
             if ev is not None:
                 self.inbox.handle(ev)
             elif time.monotonic() >= self.inbox.last_news + timeout:
@@ -153,8 +157,11 @@ class Waits:
             )
 
     def update_membership(self, t: float) -> None:
-        """Apply the tokens (adaptivity): leavers and joiners, each a world event."""
-        keep = () if self.outage is None else self.outage.robots
+        """Apply the tokens (adaptivity): leavers and joiners, each a world event. A robot
+        whose token is waited for to rejoin stays, as do an outage's robots."""
+        keep = self.members.rejoining(time.monotonic())
+        if self.outage is not None:
+            keep |= self.outage.robots
         for ch in self.members.update(t, keep):
             self.journal.event(t, ch.text, kind=ch.kind, id=ch.id, cause=ch.cause)
 

@@ -4,10 +4,12 @@ join), paused, departed, and why each changed.
 The simulator feeds it the liveliness tokens (``alive/<id>/<pid>-<nonce>-<host>``) and
 the process faults it sends; once per update ``update(t)`` applies them. A robot whose
 token vanished leaves the world at that update (``departed`` if it said goodbye, else
-``lost``); a returning or expected robot joins when its token is back (``returned``,
-``added``) and, for robots with a body, its position is at least 2 r from every robot
-in the world (until then it waits, an update at a time). The true positions [m] of the
-robots in the world live here too, since they move with the robots between the sets.
+``lost``), unless it is still waited for to rejoin (``vanished``: its token may come back
+from a link's reconnect, ``agents.net.liveness``); a returning or expected robot joins
+when its token is back (``returned``, ``added``) and, for robots with a body, its
+position is at least 2 r from every robot in the world (until then it waits, an update
+at a time). The true positions [m] of the robots in the world live here too, since they
+move with the robots between the sets.
 """
 
 from __future__ import annotations
@@ -51,6 +53,9 @@ class Membership:
     departed: set[int] = field(default_factory=set)  # said goodbye before leaving
     returning: set[int] = field(default_factory=set)  # resumed, not back yet
     paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
+    #: robots whose token vanished while their process may still run, with the monotonic
+    #: time [s] until which they are waited for to rejoin (``agents.net.liveness``)
+    vanished: dict[int, float] = field(default_factory=dict)
     token_holders: dict[int, tuple[int, str]] = field(default_factory=dict)  # (pid, host)
     holders: trust.TokenHolders = field(default_factory=trust.TokenHolders)
     extra_ids: tuple[int, ...] = ()  # robots that may join later (served to agents)
@@ -97,15 +102,27 @@ class Membership:
             raise trust.refuse(trust.NOT_MEMBER, f"a token of robot {rid}")
         self.holders.alive(rid, holder)
         self.alive.add(rid)
+        self.vanished.pop(rid, None)
         pid, _, rest = holder.partition("-")
         host = rest.partition("-")[2]
         if pid.isdigit():
             self.token_holders[rid] = (int(pid), host)
 
-    def token_gone(self, rid: int, holder: str) -> None:
-        """robot rid's token with holder vanished (another holder's changes nothing)."""
+    def token_gone(self, rid: int, holder: str, until: float | None = None) -> None:
+        """robot rid's token with holder vanished (another holder's changes nothing).
+        ``until`` [s] monotonic: it is waited for to rejoin until then (None: its process
+        is known dead). A robot paused by a fault, or that said goodbye, is not."""
         if self.holders.gone(rid, holder):
             self.alive.discard(rid)
+            if until is not None and rid not in self.paused and rid not in self.departed:
+                self.vanished[rid] = until
+
+    def rejoining(self, now: float) -> set[int]:
+        """The robots whose token vanished and that are still waited for to rejoin at
+        monotonic time ``now`` [s]; those waited for long enough are given up."""
+        for rid in [r for r, until in self.vanished.items() if until <= now]:
+            del self.vanished[rid]
+        return set(self.vanished)
 
     def said_bye(self, rid: int, holder: str) -> None:
         """robot rid leaves on purpose: its removal is ``departed`` and it never returns.

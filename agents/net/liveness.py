@@ -1,0 +1,47 @@
+"""When a robot whose liveliness token vanished is given up: the one rule, for the
+simulator and for every agent.
+
+A token vanishes when its process dies, and also when a link's lease runs out while the
+process at its other end still runs (the router read the link late on a busy machine,
+or the process was stopped for a moment): the session then reconnects by itself, and the
+token comes back within a fraction of a second. So a vanished token is given up at once
+only when its process is known to be dead (it ran on this host, and its pid runs no
+more); any other is waited for until it has been away for longer than a reconnect
+(``rejoin_window``), and the robot is taken back at once if it returns before
+(docs/reliability.md, "Lease lapses").
+"""
+
+from __future__ import annotations
+
+import os
+
+from agents.net.bus import host_name
+
+#: a vanished token is waited for this many leases before its robot is given up: a link
+#: whose lease ran out reconnects, tokens and all, within well under one (measured ~0.4 s
+#: at a 1 s lease), and a killed process elsewhere is still given up within a lease
+REJOIN_LEASES = 1.0
+
+
+def rejoin_window(lease: float) -> float:
+    """[s] how long a vanished token is waited for, at a Zenoh lease of ``lease`` [s]:
+    ``REJOIN_LEASES * lease``."""
+    return REJOIN_LEASES * lease
+
+
+def process_dead(holder: str) -> bool:
+    """Whether the process that held a token, ``<pid>-<nonce>-<host>``, is known to be
+    dead: it ran on this host (the same host name) and no process has its pid any more.
+    False when that cannot be told (another host, a malformed holder, a pid that runs):
+    the caller then waits ``rejoin_window``."""
+    pid, _, rest = holder.partition("-")
+    host = rest.partition("-")[2]
+    if not pid.isdigit() or host != host_name():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # it runs, as another user
+        return False
+    return False
