@@ -14,6 +14,7 @@ more); any other is waited for until it has been away for longer than a reconnec
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from agents.net.bus import host_name
 
@@ -31,17 +32,29 @@ def rejoin_window(lease: float) -> float:
 
 def process_dead(holder: str) -> bool:
     """Whether the process that held a token, ``<pid>-<nonce>-<host>``, is known to be
-    dead: it ran on this host (the same host name) and no process has its pid any more.
-    False when that cannot be told (another host, a malformed holder, a pid that runs):
-    the caller then waits ``rejoin_window``."""
+    dead: it ran on this host (the same host name) and its pid runs no more, or is a
+    zombie (killed, not yet reaped by its parent). False when that cannot be told
+    (another host, a malformed holder, a pid that runs): the caller then waits
+    ``rejoin_window``."""
     pid, _, rest = holder.partition("-")
     host = rest.partition("-")[2]
     if not pid.isdigit() or host != host_name():
         return False
     try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
         return True
-    except PermissionError:  # it runs, as another user
+    except OSError:  # no /proc here: ask the kernel whether the pid exists
+        return not _pid_exists(int(pid))
+    state = stat.rpartition(")")[2].split()[:1]  # the field after "(comm)"
+    return state in (["Z"], ["X"])
+
+
+def _pid_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
         return False
-    return False
+    except PermissionError:  # it runs, as another user
+        return True
+    return True

@@ -86,7 +86,9 @@ class ClockStats:
     #: bodies' guarantee in real time counts on none: docs/algorithm.md, "Bodies in real
     #: time")
     late_plans: int = 0
-    late_ticks: int = 0  # ticks the simulator began a whole tick behind the wall clock
+    #: ticks whose world (and poses) went out a whole tick behind the wall clock: counted
+    #: when they are sent, so that what the recording shows (their send times) agrees
+    late_ticks: int = 0
 
     def took(self, msg: dict[str, Any]) -> None:
         """A vetted plan message arrived: its robot's timer and its neighbours' ages."""
@@ -197,19 +199,20 @@ class RealtimeClock:
         for k in range(last + 1):
             due = start + k * self.dt / self.speed
             world.waits.pump(due, world.finish.is_set)
-            if time.monotonic() - due > self.dt / self.speed:
-                self.stats.late_ticks += 1
-            if self._tick(lock, k, k * self.dt, k == last):
+            if self._tick(lock, k, k * self.dt, k == last, due):
                 return
 
-    def _tick(self, lock: Lockstep, k: int, t: float, at_end: bool) -> bool:
-        """Sensing tick k at t [s] (the module docstring, 2-5); True: it was the last."""
+    def _tick(self, lock: Lockstep, k: int, t: float, at_end: bool, due: float) -> bool:
+        """Sensing tick k at t [s], due at monotonic time ``due`` [s] (the module
+        docstring, 2-5); True: it was the last."""
         world, t0 = self.world, time.perf_counter()
         world.begin(k)
         emptied = world.world_at(t)
         ids, positions = world.members.ids(), world.members.positions()
         world.publish_poses(k, t, ids, positions)
         published = time.perf_counter()
+        if time.monotonic() - due > self.dt / self.speed:  # sent a tick late or more
+            self.stats.late_ticks += 1
         fallbacks = self._take_plans(k)
         cells = tessellate(world.scenario.region, ids, positions)
         world.journal.neighbours(t, cells)

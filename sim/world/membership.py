@@ -53,6 +53,7 @@ class Membership:
     departed: set[int] = field(default_factory=set)  # said goodbye before leaving
     returning: set[int] = field(default_factory=set)  # resumed, not back yet
     paused: set[int] = field(default_factory=set)  # sent SIGSTOP, not SIGCONT yet
+    ended: set[int] = field(default_factory=set)  # sent SIGKILL or SIGTERM
     #: robots whose token vanished while their process may still run, with the monotonic
     #: time [s] until which they are waited for to rejoin (``agents.net.liveness``)
     vanished: dict[int, float] = field(default_factory=dict)
@@ -111,10 +112,12 @@ class Membership:
     def token_gone(self, rid: int, holder: str, until: float | None = None) -> None:
         """robot rid's token with holder vanished (another holder's changes nothing).
         ``until`` [s] monotonic: it is waited for to rejoin until then (None: its process
-        is known dead). A robot paused by a fault, or that said goodbye, is not."""
+        is known dead). A robot paused, killed or terminated by a fault, or that said
+        goodbye, is not."""
         if self.holders.gone(rid, holder):
             self.alive.discard(rid)
-            if until is not None and rid not in self.paused and rid not in self.departed:
+            signalled = rid in self.paused or rid in self.ended
+            if until is not None and not signalled and rid not in self.departed:
                 self.vanished[rid] = until
 
     def rejoining(self, now: float) -> set[int]:
@@ -155,6 +158,7 @@ class Membership:
                 self.expect_return(rid)
             else:
                 self.paused.discard(rid)
+                self.ended.add(rid)
 
     # -- the update ----------------------------------------------------------------------
 
