@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from agents.net import protocol
-from agents.net.bus import LEASE_MS
 from sim.launch.launcher import Launch, run_zenoh
 from sim.node.config import SimConfig, tile_grid
 from sim.record.recording import read_messages
@@ -111,12 +110,11 @@ def test_every_agent_cuts_the_simulators_cell_on_every_step(case: str, tmp_path:
     a share of the swarm's samples, not all."""
     make, updates = CASES[case]
     sc = _steps(make(), updates)
-    # the default step timeout: lockstep waits for liveness, so a loaded machine is slow,
-    # not inexact. The first steps of 1000 robots saturate the 2 cores for seconds, and a
-    # 1 s lease (the default) then lapses now and then: a robot's token vanishes for a
-    # moment and the step does not wait for it (docs/reliability.md, "Lease lapses")
-    lease = 4000 if len(sc.ids) >= 1000 else LEASE_MS
-    net = run_zenoh(SimConfig(sc, lease=lease / 1000), Launch(tmp_path))
+    # default options: lockstep waits for liveness, so a loaded machine is slow, not
+    # inexact. The first steps of 1000 robots saturate the 2 cores for seconds, and a
+    # link's 1 s lease then lapses now and then: the robots' tokens vanish for a moment,
+    # and the step waits for them to come back (docs/reliability.md, "Lease lapses")
+    net = run_zenoh(SimConfig(sc), Launch(tmp_path))
     local = run_local(sc)
     assert net.exact and net.missed == 0 and net.stale == 0 and net.inexact == 0
     assert len(net.steps) == len(local.steps)
