@@ -79,7 +79,8 @@ def test_a_world_that_empties_ends_the_run_with_exit_1(tmp_path: Path) -> None:
 
 
 #: [s] a freeze of a live agent just past the default lease: its link's lease runs out, and
-#: its token is back less than a lease later, once it runs again and reconnects
+#: its token is back well within the rejoin wait (two leases), once it runs again and
+#: reconnects
 SHORT_LAPSE = 1.3 * LEASE_MS / 1000
 
 
@@ -89,7 +90,7 @@ def test_a_live_agent_whose_link_lapses_for_less_than_a_reconnect_is_waited_for(
     """No fault plan: robot 4's agent process is stopped (SIGSTOP) just past the default
     lease, as a starved process or a late router would leave it, then runs again. Its
     token vanishes (the recording's log says so) and comes back when its session
-    reconnects, within a lease: the step waits for it, it is sent the step's world and
+    reconnects, within the rejoin wait: the step waits for it, it is sent the step's world and
     pose again, it asks for what it missed and sends again what it sent, so no robot
     leaves the world and the run is exact and equal to the in-process run to the bit
     (docs/reliability.md, "Lease lapses")."""
@@ -132,9 +133,9 @@ LAPSE_FROM = 0.3  # [s] of sim time the freeze begins after (a progress line): e
 def test_a_live_agent_that_does_not_run_for_longer_than_a_reconnect_makes_the_run_inexact(
     tmp_path: Path,
 ) -> None:
-    """No fault plan: robot 4's agent process is stopped (SIGSTOP) for three leases, as a
+    """No fault plan: robot 4's agent process is stopped (SIGSTOP) for five leases, as a
     starved process would be, then runs again. The router's link to it expires, and its
-    token stays away for longer than it is waited for (a lease), so robot 4 leaves the
+    token stays away for longer than it is waited for (two leases), so robot 4 leaves the
     world (lost) and comes back (returned) once its session reconnects. The
     run is not exact: its summary counts the updates touched, all of them between the
     freeze and the return, and it ends with the one warning line that names --lease
@@ -149,7 +150,7 @@ def test_a_live_agent_that_does_not_run_for_longer_than_a_reconnect_makes_the_ru
         pids = agent_pids(run)  # one per robot, in id order
         wait_for_progress(run, LAPSE_FROM)
         os.kill(pids[4], signal.SIGSTOP)
-        time.sleep(3 * LAPSE_LEASE / 1000)  # the freeze itself lasts this long
+        time.sleep(5 * LAPSE_LEASE / 1000)  # the freeze itself lasts this long
         os.kill(pids[4], signal.SIGCONT)
         stdout, stderr = run.communicate(timeout=300)
         assert run.returncode == 0, stderr[-2000:]

@@ -19,9 +19,10 @@ from pathlib import Path
 from agents.net.bus import host_name
 
 #: a vanished token is waited for this many leases before its robot is given up: a link
-#: whose lease ran out reconnects, tokens and all, within well under one (measured ~0.4 s
-#: at a 1 s lease), and a killed process elsewhere is still given up within a lease
-REJOIN_LEASES = 1.0
+#: whose lease ran out reconnects, tokens and all, mostly within 0.2-0.4 s at a 1 s lease,
+#: but beside two busy loops a 1000-robot swarm's tokens were once away for 1.19 s; a
+#: killed process on another host is given up that much later (on this one, at once)
+REJOIN_LEASES = 2.0
 
 
 def rejoin_window(lease: float) -> float:
