@@ -32,6 +32,8 @@ from typing import Any, NoReturn
 import numpy as np
 import pytest
 
+from agents.net.bus import LEASE_MS
+from agents.net.liveness import rejoin_window
 from sim.record.recording import read_messages
 from sim.record.replay import load_recording
 from sim.world.scenario import load_scenario
@@ -307,4 +309,10 @@ def test_compose_swarm_converges_and_survives_a_killed_agent_host(
     again = t[(t >= t_removed) & (residual < tol)][0]
     _say(f"converged by t = {t_kill:.2f} s, removed at {t_removed:.2f} s, again by {again:.2f} s")
     assert kill_ns < gone_ns <= removal_ns, "the tokens went before the kill, or after removal"
-    assert removal_ns - died_ns < 1e9, "robots removed over 1 s after the container ended"
+    assert gone_ns - died_ns < 1e9, "the tokens went over 1 s after the container ended"
+    # another host's process may only have lost its link: it is waited for to rejoin
+    wait = rejoin_window(LEASE_MS / 1000)
+    assert wait * 1e9 <= removal_ns - gone_ns < (wait + 1.0) * 1e9, (
+        f"robots removed {(removal_ns - gone_ns) / 1e9:.2f} s after their tokens went, "
+        f"not within 1 s after the rejoin wait of {wait:g} s"
+    )
