@@ -22,9 +22,12 @@ from sim.world.scenario import Scenario
 
 #: (robots, agent processes, updates, step timeout [s]) of ``drhcc bench net``; --quick
 #: takes a fifth of the updates. Every size runs with the default step timeout: lockstep
-#: waits for liveness, so a slow step is slow, not inexact (the ``exact`` column)
+#: waits for liveness, so a slow step is slow, not inexact (the ``exact`` column). The
+#: second row packs the 20 robots into 4 processes (``drhcc run --max-processes 4``): what
+#: a process costs, beside what a robot does
 NET_SIZES = (
     (20, 20, 150, DEFAULT_STEP_TIMEOUT),
+    (20, 4, 150, DEFAULT_STEP_TIMEOUT),
     (100, 20, 100, DEFAULT_STEP_TIMEOUT),
     (1000, 20, 20, DEFAULT_STEP_TIMEOUT),
 )
