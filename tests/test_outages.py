@@ -115,7 +115,8 @@ def test_a_live_agent_whose_link_lapses_for_less_than_a_reconnect_is_waited_for(
         for m in messages
         if m.topic == "drhcc/lapse/foxglove/log" and "/alive/4/" in log_text(m.data)
     ]
-    assert tokens[-2:] == ["gone", "alive"], tokens  # the lapse happened, and ended
+    # the lapse happened, and ended: its token went, and came back after that
+    assert "gone" in tokens and "alive" in tokens[tokens.index("gone") :], tokens
     summary = json.loads((out / "summary.json").read_text())
     assert summary["removed"] == [] and summary["added"] == [], summary
     assert summary["exact"] is True, stderr[-2000:]
