@@ -124,8 +124,12 @@ def test_corrupted_payloads_no_longer_decode() -> None:
 @pytest.mark.parametrize("plan", ["drop-20", "partition-halves"])
 def test_the_swarm_still_converges_under_link_faults(plan: str, tmp_path: Path) -> None:
     """20 % loss, or a split and a heal: the swarm converges, nobody leaves S, nobody is
-    removed (the tokens stay alive), and the agents report their link-fault decisions."""
-    sc = load_scenario("paper-uniform-20", duration=4.0)
+    removed (the tokens stay alive), and the agents report their link-fault decisions.
+    The run stops once converged; its duration is only the bound. After the heal at 1.5 s
+    the two halves' coverings merge, and how long that takes depends on where the halves
+    stood (which samples beat each step's close): 2.7, 3.1 and 3.7 s in three runs, and
+    once over 4 s, so the bound is 8 s."""
+    sc = load_scenario("paper-uniform-20", duration=8.0)
     res = run_zenoh(SimConfig(sc, step_timeout=0.3), Launch(tmp_path, faults=load_plan(plan)))
     assert res.converged and res.left_region == 0
     assert res.steps[-1].residual < sc.residual_tol * sc.region.diameter
