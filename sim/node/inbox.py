@@ -198,8 +198,8 @@ class Inbox:
 
     def _token_of(self, rid: int, holder: str, alive: bool) -> None:
         """Robot rid's token with ``holder`` came or went: a vanished one is waited for
-        ``rejoin`` [s] unless its process is known dead; a returning one of a robot the
-        step still waits for is sent the step again."""
+        ``rejoin`` [s] unless its process is known dead; a returning one is news, and if
+        the step still waits for its robot, that robot is sent the step again."""
         members = self.members
         if not alive:
             live = self.rejoin > 0 and not liveness.process_dead(holder)
@@ -207,8 +207,10 @@ class Inbox:
             return
         back = rid in members.vanished
         members.token_alive(rid, holder)
-        if back and rid in self.pending and self.on_return is not None:
-            self.on_return(rid)
+        if back:  # news: the step's silence counts from its return
+            self.last_news = time.monotonic()
+            if rid in self.pending and self.on_return is not None:
+                self.on_return(rid)
 
     def _plan(self, rid: int, msg: dict[str, Any]) -> None:
         """A vetted ``agent/<rid>/plan``: its counters, and the plan if of this step."""

@@ -104,16 +104,18 @@ class Waits:
 
     def quiet_wait(self) -> bool:
         """Handle events until the step is complete (True) or has gone ``step_timeout``
-        [s] without news (False)."""
+        [s] without news (False), not counting the time a vanished token is waited for."""
         timeout = self.config.step_timeout
         while not self.step_complete():
             self.check_freeze()
-            # wake when the silence is long enough, or a vanished token is given up
-            until = min([self.inbox.last_news + timeout, *self.members.vanished.values()])
-            ev = self.bus.next_event(max(until - time.monotonic(), 0.0))
+            # a step is not silent while a vanished token may still come back (its return
+            # is news: ``Inbox._token_of``); wake when one is given up, too
+            rejoin = list(self.members.vanished.values())
+            quiet = max([self.inbox.last_news + timeout, *rejoin])
+            ev = self.bus.next_event(max(min([quiet, *rejoin]) - time.monotonic(), 0.0))
             if ev is not None:
                 self.inbox.handle(ev)
-            elif time.monotonic() >= self.inbox.last_news + timeout:
+            elif time.monotonic() >= quiet:
                 return False
         return True
 
