@@ -113,10 +113,11 @@ class Receiver:
                 h.gone.discard(token_id)
                 h.vanished.pop(token_id, None)
             elif h.holders.gone(token_id, holder):
-                if h.rejoin > 0 and not liveness.process_dead(holder):
-                    h.vanished[token_id] = time.monotonic() + h.rejoin
-                else:
+                until = liveness.rejoin_until(holder, h.rejoin, time.monotonic())
+                if until is None:
                     self._give_up(token_id)
+                else:
+                    h.vanished[token_id] = until
 
     def give_up_vanished(self, now: float) -> None:
         """The robots whose vanished tokens have been waited for long enough by monotonic

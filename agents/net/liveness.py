@@ -31,6 +31,15 @@ def rejoin_window(lease: float) -> float:
     return REJOIN_LEASES * lease
 
 
+def rejoin_until(holder: str, window: float, now: float) -> float | None:
+    """The monotonic time [s] until which a token that vanished at ``now`` [s] from
+    ``holder`` is waited for (``now + window``), or None: it is given up at once (its
+    process is known dead, or ``window`` is 0)."""
+    if window <= 0 or process_dead(holder):
+        return None
+    return now + window
+
+
 def process_dead(holder: str) -> bool:
     """Whether the process that held a token, ``<pid>-<nonce>-<host>``, is known to be
     dead: it ran on this host (the same host name) and its pid runs no more, or is a

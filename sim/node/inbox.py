@@ -202,8 +202,8 @@ class Inbox:
         the step still waits for its robot, that robot is sent the step again."""
         members = self.members
         if not alive:
-            live = self.rejoin > 0 and not liveness.process_dead(holder)
-            members.token_gone(rid, holder, time.monotonic() + self.rejoin if live else None)
+            until = liveness.rejoin_until(holder, self.rejoin, time.monotonic())
+            members.token_gone(rid, holder, until)
             return
         back = rid in members.vanished
         members.token_alive(rid, holder)

@@ -96,9 +96,12 @@ class Waits:
         ``agents.net.liveness``), or the simulator is in an outage of its own, after
         which it comes back; and it is not paused by a fault (frozen: its token goes
         once its lease runs out)."""
-        answering = self.members.alive | self.members.rejoining(time.monotonic())
+        # a new set only when there is more than the alive ones (called on every event)
+        answering = self.members.alive
+        if rejoining := self.members.rejoining(time.monotonic()):
+            answering = answering | rejoining
         if self.outage is not None:
-            answering |= self.outage.robots
+            answering = answering | self.outage.robots
         paused = self.members.paused
         return lambda rid: rid in answering and rid not in paused
 
